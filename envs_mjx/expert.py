@@ -1,0 +1,218 @@
+"""Privileged scripted expert: solves LIBERO-Object / LIBERO-Spatial pick-and-place tasks with
+LIBERO-format actions, batched and jitted.
+
+It reads ground truth (`Env.privileged`) every step, so it follows a moved target or goal. Phases:
+
+    APPROACH -> DESCEND -> CLOSE -> LIFT -> MOVE -> LOWER -> RELEASE -> RETREAT -> DONE
+
+A grasp that closes on nothing, or an object that leaves the hand while carried, sends the phase
+back to APPROACH. Body grasps close across the object's narrow horizontal axis; rim grasps (bowls)
+pinch the wall nearest the robot (or, for a bowl in a drawer, the wall that sticks out of it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_mjx import robot, rotations
+from envs_mjx.env import Env, Privileged
+
+
+class Phase(enum.IntEnum):
+    APPROACH = 0
+    DESCEND = 1
+    CLOSE = 2
+    LIFT = 3
+    MOVE = 4
+    LOWER = 5
+    RELEASE = 6
+    RETREAT = 7
+    DONE = 8
+
+
+@dataclasses.dataclass(frozen=True)
+class ExpertConfig:
+    hover: float = 0.08  # m above the grasp point before descending
+    pos_gain: float = 0.8  # fraction of the remaining error commanded per step
+    carry_speed: float = 0.6  # max |action| on translation while holding an object
+    rot_gain: float = 0.8
+    reach_tol: float = 0.01  # m
+    descend_tol: float = 0.008  # m
+    rot_tol: float = 0.08  # rad
+    close_steps: int = 10  # gripper full swing takes 8 steps
+    release_steps: int = 8
+    lift_clearance: float = 0.04  # m between the carried object's bottom and the goal's top
+    place_clearance: float = 0.012  # m above the goal surface when releasing
+    lost_dist: float = 0.04  # m: object this far from where the grasp held it -> lost
+    empty_gap: float = 0.004  # m: jaw gap below this after closing -> empty grasp
+    phase_timeout: int = 60  # control steps in one phase before moving on / retrying
+    rim_inset: float = 0.004  # m inside the outer wall for rim grasps
+    rim_below_top: float = 0.012  # m below the rim top for the pad centre
+
+
+@struct.dataclass
+class ExpertState:
+    phase: jax.Array  # (N,) int32
+    timer: jax.Array  # (N,) int32 steps in the current phase
+    offset: jax.Array  # (N, 3) object centre - grip site, recorded at grasp [m]
+
+
+@dataclasses.dataclass(frozen=True)
+class _TaskConsts:
+    target: int  # index into Scene.movable
+    half: tuple[float, float, float]
+    grasp: str
+    goal_is_site: bool
+    goal_half_z: float  # site half height, or the goal object's top above its origin
+    rim_dir: tuple[float, float] | None  # fixed rim direction (bowl in a drawer), else toward robot
+    robot_xy: tuple[float, float]
+    surface_z: float  # m, the support surface
+
+
+_R_DOWN = np.diag([1.0, -1.0, -1.0])  # hand z down, hand x = world x (rotation pi about x)
+
+
+def _consts(env: Env) -> _TaskConsts:
+    sc = env.scene
+    info = sc.infos[sc.target]
+    goal_is_site = sc.goal not in sc.infos
+    if goal_is_site:
+        goal_half_z = float(env.mj_model.site(sc.goal).size[2])
+    else:
+        goal_half_z = float(sc.infos[sc.goal].top)
+    rim_dir = None
+    for step in sc.plan:
+        if step.name == sc.target and step.kind == "inside":
+            owner, _, _, jadr, axis = env._tables.site_local[step.ref]
+            yaw = float(np.mean([p.yaw for p in sc.plan if p.name == owner][0]))
+            c, s = np.cos(yaw), np.sin(yaw)
+            out = -np.array([[c, -s], [s, c]]) @ axis[:2]  # drawers open toward -axis
+            rim_dir = tuple(out / np.linalg.norm(out))
+    return _TaskConsts(sc.movable.index(sc.target), info.half_extents, info.grasp, goal_is_site, goal_half_z,
+                       rim_dir, tuple(sc.layout.robot_base[:2]), sc.layout.surface_z)
+
+
+def init_state(n: int) -> ExpertState:
+    return ExpertState(phase=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), offset=jnp.zeros((n, 3)))
+
+
+def make_policy(env: Env, cfg: ExpertConfig = ExpertConfig()):
+    """Returns a jitted `act(priv, expert_state) -> (actions (N, 7), expert_state)`."""
+    k = _consts(env)
+    fn = jax.vmap(lambda p, s: _act_one(p, s, k, cfg))
+
+    @jax.jit
+    def act(priv: Privileged, state: ExpertState):
+        return fn(priv, state)
+
+    return act
+
+
+def _yaw_for_axis(u, current_yaw):
+    """Hand yaw whose finger axis is parallel to u (2,), the one of +-pi closest to the current."""
+    psi = jnp.arctan2(u[0], -u[1])
+    alt = psi - jnp.pi * jnp.sign(psi)
+    d0 = jnp.abs(jnp.angle(jnp.exp(1j * (psi - current_yaw))))
+    d1 = jnp.abs(jnp.angle(jnp.exp(1j * (alt - current_yaw))))
+    return jnp.where(d0 <= d1, psi, alt)
+
+
+def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
+    """One world: privileged state (unbatched) -> (action (7,), new ExpertState)."""
+    obj = p.obj_pos[k.target]
+    obj_yaw = _quat_yaw(p.obj_quat[k.target])
+    eef, rot = p.eef_pos, p.eef_mat
+    hand_yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+    hx, hy, hz = k.half
+
+    # Grasp point and finger axis.
+    if k.grasp == "rim":
+        if k.rim_dir is not None:
+            u = jnp.asarray(k.rim_dir)
+        else:
+            d = jnp.asarray(k.robot_xy) - obj[:2]
+            u = d / (jnp.linalg.norm(d) + 1e-9)
+        r = hx - cfg.rim_inset
+        grasp = jnp.array([obj[0] + r * u[0], obj[1] + r * u[1], obj[2] + hz - cfg.rim_below_top])
+        axis = u
+    else:
+        c, sn = jnp.cos(obj_yaw), jnp.sin(obj_yaw)
+        narrow_local = jnp.array([0.0, 1.0]) if hy <= hx else jnp.array([1.0, 0.0])
+        axis = jnp.array([[c, -sn], [sn, c]]) @ narrow_local
+        grasp_z = jnp.maximum(obj[2], obj[2] + hz - 0.035)  # the hand must clear the object's top
+        grasp = jnp.array([obj[0], obj[1], grasp_z])
+    yaw_goal = _yaw_for_axis(axis, hand_yaw)
+    cy, sy = jnp.cos(yaw_goal), jnp.sin(yaw_goal)
+    rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ _R_DOWN
+
+    # Goal geometry.
+    goal = p.goal_pos
+    goal_top = goal[2] + k.goal_half_z
+    goal_floor = goal[2] - k.goal_half_z if k.goal_is_site else goal[2] + k.goal_half_z
+    below = s.offset[2] - hz  # object bottom relative to the grip site (negative)
+    carry_z = goal_top + cfg.lift_clearance - below
+    carry_z = jnp.maximum(carry_z, k.surface_z + 2 * hz + cfg.hover)
+    place_xy = goal[:2] - s.offset[:2]
+    place_z = goal_floor + cfg.place_clearance - below
+
+    phase, timer = s.phase, s.timer
+    gap = p.fingers[0] - p.fingers[1]
+    held_err = jnp.linalg.norm(obj - (eef + s.offset))
+    rot_err = jnp.linalg.norm(rotations.rot_error(rot_goal, rot))
+
+    targets = jnp.stack([
+        grasp + jnp.array([0.0, 0.0, cfg.hover]),  # APPROACH
+        grasp,  # DESCEND
+        grasp,  # CLOSE
+        jnp.array([eef[0], eef[1], carry_z]),  # LIFT
+        jnp.array([place_xy[0], place_xy[1], carry_z]),  # MOVE
+        jnp.array([place_xy[0], place_xy[1], place_z]),  # LOWER
+        eef,  # RELEASE
+        jnp.array([eef[0], eef[1], place_z + 0.12]),  # RETREAT
+        eef,  # DONE
+    ])
+    target = targets[phase]
+    err = target - eef
+    dist = jnp.linalg.norm(err)
+    xy_err = jnp.linalg.norm(err[:2])
+    timeout = timer >= cfg.phase_timeout
+
+    nxt = phase
+    nxt = jnp.where((phase == Phase.APPROACH) & (((xy_err < cfg.reach_tol) & (jnp.abs(err[2]) < 2 * cfg.reach_tol)
+                                                   & (rot_err < cfg.rot_tol) & (gap > 0.07)) | timeout),
+                    Phase.DESCEND, nxt)
+    nxt = jnp.where((phase == Phase.DESCEND) & ((dist < cfg.descend_tol) | timeout), Phase.CLOSE, nxt)
+    closed = timer >= cfg.close_steps
+    empty = closed & (gap < cfg.empty_gap)
+    nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
+    nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
+    nxt = jnp.where((phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
+    nxt = jnp.where((phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
+    nxt = jnp.where((phase == Phase.LOWER) & ((dist < cfg.reach_tol) | timeout), Phase.RELEASE, nxt)
+    holding = (phase >= Phase.LIFT) & (phase <= Phase.LOWER)
+    nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
+    nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
+    nxt = jnp.where((phase == Phase.RETREAT) & ((dist < 2 * cfg.reach_tol) | timeout), Phase.DONE, nxt)
+
+    offset = jnp.where((phase == Phase.CLOSE) & (nxt == Phase.LIFT), obj - eef, s.offset)
+    new_timer = jnp.where(nxt == phase, timer + 1, 0)
+
+    limit = jnp.where(holding, cfg.carry_speed, 1.0)
+    dpos = jnp.clip(cfg.pos_gain * err / robot.ControllerConfig.pos_scale, -limit, limit)
+    drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / robot.ControllerConfig.rot_scale, -1.0, 1.0)
+    drot = jnp.where(phase >= Phase.LIFT, drot * 0.5, drot)  # keep the carried object steady
+    close = (phase >= Phase.CLOSE) & (phase <= Phase.LOWER)
+    grip = jnp.where(close, 1.0, -1.0)
+    action = jnp.concatenate([dpos, drot, grip[None]])
+    return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset)
+
+
+def _quat_yaw(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

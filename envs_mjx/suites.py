@@ -1,0 +1,97 @@
+"""Task suites in LIBERO's order (LIBERO's `libero_suite_task_map`), with openpi's step caps.
+
+    python -m envs_mjx.suites            # lists suites and tasks, then one JSON line
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+
+from envs_mjx import bddl
+
+
+@dataclasses.dataclass(frozen=True)
+class Suite:
+    name: str
+    tasks: tuple[str, ...]  # BDDL file stems, LIBERO's task order
+    max_steps: int  # openpi's per-suite episode cap [control steps]
+
+
+SUITES = {
+    "libero_spatial": Suite("libero_spatial", (
+        "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate",
+        "pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate",
+    ), max_steps=220),
+    "libero_object": Suite("libero_object", (
+        "pick_up_the_alphabet_soup_and_place_it_in_the_basket",
+        "pick_up_the_cream_cheese_and_place_it_in_the_basket",
+        "pick_up_the_salad_dressing_and_place_it_in_the_basket",
+        "pick_up_the_bbq_sauce_and_place_it_in_the_basket",
+        "pick_up_the_ketchup_and_place_it_in_the_basket",
+        "pick_up_the_tomato_sauce_and_place_it_in_the_basket",
+        "pick_up_the_butter_and_place_it_in_the_basket",
+        "pick_up_the_milk_and_place_it_in_the_basket",
+        "pick_up_the_chocolate_pudding_and_place_it_in_the_basket",
+        "pick_up_the_orange_juice_and_place_it_in_the_basket",
+    ), max_steps=280),
+}
+
+
+def get_suite(name: str) -> Suite:
+    try:
+        return SUITES[name]
+    except KeyError:
+        raise ValueError(f"unknown suite {name!r}; available: {', '.join(SUITES)}") from None
+
+
+def load(suite: str, task: int | str) -> bddl.TaskSpec:
+    """The BDDL spec of a suite's task, by index (LIBERO's order) or file stem."""
+    s = get_suite(suite)
+    if isinstance(task, int):
+        if not 0 <= task < len(s.tasks):
+            raise ValueError(f"{suite} has tasks 0..{len(s.tasks) - 1}; got {task}")
+        task = s.tasks[task]
+    return bddl.load_task(suite, task)
+
+
+def parse_task_list(suite: str, spec: str | None) -> list[int]:
+    """'0,3' -> [0, 3]; None -> all tasks of the suite."""
+    n = len(get_suite(suite).tasks)
+    if not spec:
+        return list(range(n))
+    try:
+        out = [int(x) for x in spec.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--tasks takes comma-separated task indices like 0,3; got {spec!r}") from None
+    bad = [i for i in out if not 0 <= i < n]
+    if bad:
+        raise ValueError(f"{suite} has tasks 0..{n - 1}; got {bad}")
+    return out
+
+
+def main(argv=None):
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
+    listing = {}
+    for s in SUITES.values():
+        print(f"{s.name} (max {s.max_steps} steps)")
+        rows = []
+        for i, stem in enumerate(s.tasks):
+            spec = bddl.load_task(s.name, stem)
+            print(f"  {i}: {spec.language}")
+            rows.append({"index": i, "name": stem, "language": spec.language})
+        listing[s.name] = {"max_steps": s.max_steps, "tasks": rows}
+    print(json.dumps(listing))
+
+
+if __name__ == "__main__":
+    main()
