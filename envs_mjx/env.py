@@ -37,6 +37,7 @@ DROP_CLEARANCE = 0.002  # m, objects start this far above their support and sett
 GRIP_RATE = 0.25  # gripper command change per control step (robosuite: 0.01 per 2 ms substep x 25)
 NACON_PER_WORLD = 128 # contact slots per world (MJX-Warp sizes this across all worlds)
 NJMAX = 512  # constraint rows per world
+NACCD_PER_WORLD = 32  # convex (GJK/EPA) contact slots per world; the default (= naconmax) needs 2 GB at 8192 worlds
 
 
 @struct.dataclass
@@ -73,7 +74,9 @@ class Env:
         self.scene, self.nworld = scene, nworld
         m = scene.model
         self.mj_model = m
-        self.mx = mjx.put_model(m, impl="warp")
+        # Overflow warnings are per-step host callbacks that stall the GPU; `overflow` flags in
+        # the data still record them (eval.bench reports them).
+        self.mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
         self.ids = robot.robot_ids(m)
         self.cfg = scene.config.controller
         self._tables = _Tables.build(scene)
@@ -88,7 +91,8 @@ class Env:
     def _reset(self, keys: jax.Array) -> EnvState:
         """keys (N, 2) -> settled state. Same key, same initial state."""
         m, n = self.mj_model, self.nworld
-        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=NACON_PER_WORLD * n, njmax=NJMAX))(
+        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=NACON_PER_WORLD * n,
+                                              naccdmax=NACCD_PER_WORLD * n, njmax=NJMAX))(
             jnp.arange(n))
         qpos, mocap_pos, mocap_quat = jax.vmap(self._sample_world)(keys)
         ctrl = jnp.tile(self._home_ctrl(), (n, 1))

@@ -52,6 +52,8 @@ class ExpertConfig:
     lost_dist: float = 0.04  # m: object this far from where the grasp held it -> lost
     empty_gap: float = 0.004  # m: jaw gap below this after closing -> empty grasp
     phase_timeout: int = 60  # control steps in one phase before moving on / retrying
+    settle_steps: int = 6  # LOWER: steps before a stalled descent counts as resting on the goal
+    rest_speed: float = 0.01  # m/s
     rim_inset: float = 0.004  # m inside the outer wall for rim grasps
     rim_below_top: float = 0.012  # m below the rim top for the pad centre
 
@@ -194,7 +196,8 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
     nxt = jnp.where((phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
-    nxt = jnp.where((phase == Phase.LOWER) & ((dist < cfg.reach_tol) | timeout), Phase.RELEASE, nxt)
+    resting = (timer > cfg.settle_steps) & (jnp.abs(p.eef_vel[2]) < cfg.rest_speed)  # object sits on the goal
+    nxt = jnp.where((phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
     holding = (phase >= Phase.LIFT) & (phase <= Phase.LOWER)
     nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
@@ -216,3 +219,30 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
 def _quat_yaw(q):
     w, x, y, z = q[0], q[1], q[2], q[3]
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig()):
+    """Runs the expert from `env.reset(keys)` for `max_steps` control steps in one jitted scan.
+
+    Returns (success (N,) bool - the goal held at some step, steps_to_success (N,) int32 with
+    max_steps where it never held, final EnvState).
+    """
+    act = make_policy(env, cfg)
+    n = env.nworld
+
+    def body(carry, _):
+        state, es, done, when = carry
+        a, es = act(env.privileged(state), es)
+        state = env.step(state, a)
+        ok = env.success(state)
+        when = jnp.where(ok & ~done, state.t, when)
+        return (state, es, done | ok, when), None
+
+    @jax.jit
+    def run(keys):
+        state = env.reset(keys)
+        init = (state, init_state(n), jnp.zeros(n, bool), jnp.full(n, max_steps, jnp.int32))
+        (state, _, done, when), _ = jax.lax.scan(body, init, None, length=max_steps)
+        return done, when, state
+
+    return run(keys)
