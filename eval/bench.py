@@ -1,6 +1,7 @@
 """Benchmarks. Figures go to docs/BENCHMARKS.md with the command and the machine.
 
     python -m eval.bench env --suite libero_object --worlds 4096 --steps 200 [--render none|policy|schedule]
+    python -m eval.bench controller --suite libero_object --worlds 16 --steps 40
 
 `env`: batched env steps per second with random LIBERO actions. --render policy adds both policy
 cameras at 256x256 every 5 steps (the replan interval); --render schedule adds, on top, both
@@ -65,6 +66,44 @@ def bench_env(suite: str, task: int, worlds: int, steps: int, render: str) -> di
             "device_kind": jax.devices()[0].device_kind}
 
 
+def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int = 0) -> dict:
+    """How well commanded eef displacements are achieved: random translation actions (|a| <= 1 per
+    axis, gripper open), error between commanded (0.05 m x a) and achieved grip-site displacement
+    over each control step; also the rotation error for random rotation actions (|a| <= 0.3)."""
+    import numpy as np
+
+    from envs_mjx import robot, rotations, scene, suites
+    from envs_mjx.env import Env
+
+    env = Env(scene.build_scene(suites.load(suite, task)), nworld=worlds)
+    state = env.reset(jax.vmap(jax.random.PRNGKey)(jnp.arange(worlds)))
+    rng = np.random.default_rng(seed)
+    cfg = robot.ControllerConfig()
+    pos_err, rot_err, cmd_norm = [], [], []
+    home = np.asarray(env.privileged(state).eef_pos)
+    for t in range(steps):
+        a = np.zeros((worlds, 7), np.float32)
+        a[:, :3] = rng.uniform(-1, 1, (worlds, 3))
+        a[:, 3:6] = rng.uniform(-0.3, 0.3, (worlds, 3))
+        p0 = env.privileged(state)
+        eef = np.asarray(p0.eef_pos)
+        a[:, :3] -= np.clip((eef - home) / cfg.pos_scale, -1, 1) * 0.5  # stay near the workspace centre
+        a[:, :3] = np.clip(a[:, :3], -1, 1)
+        state = env.step(state, jnp.asarray(a))
+        p1 = env.privileged(state)
+        d = np.asarray(p1.eef_pos) - eef
+        cmd = cfg.pos_scale * a[:, :3]
+        pos_err.append(np.linalg.norm(d - cmd, axis=1))
+        cmd_norm.append(np.linalg.norm(cmd, axis=1))
+        r_cmd = np.asarray(rotations.axisangle_to_mat(jnp.asarray(cfg.rot_scale * a[:, 3:6]))) @ np.asarray(p0.eef_mat)
+        rot_err.append(np.linalg.norm(np.asarray(jax.vmap(rotations.rot_error)(jnp.asarray(r_cmd), p1.eef_mat)), axis=1))
+    pe, re, cn = map(np.concatenate, (pos_err, rot_err, cmd_norm))
+    return {"bench": "controller", "suite": suite, "task": task, "worlds": worlds, "steps": steps,
+            "pos_err_mean_m": float(pe.mean()), "pos_err_p95_m": float(np.percentile(pe, 95)),
+            "commanded_mean_m": float(cn.mean()), "rot_err_mean_rad": float(re.mean()),
+            "rot_err_p95_rad": float(np.percentile(re, 95)), "device_kind": jax.devices()[0].device_kind}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -74,7 +113,19 @@ def main(argv=None):
     e.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
     e.add_argument("--steps", type=int, default=200)
     e.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
+    c.add_argument("--suite", default="libero_object")
+    c.add_argument("--task", type=int, default=0)
+    c.add_argument("--worlds", type=int, default=16)
+    c.add_argument("--steps", type=int, default=40)
     args = ap.parse_args(argv)
+    if args.what == "controller":
+        r = bench_controller(args.suite, args.task, args.worlds, args.steps)
+        print(f"position error per step: mean {r['pos_err_mean_m'] * 100:.2f} cm, p95 {r['pos_err_p95_m'] * 100:.2f} cm "
+              f"(commanded mean {r['commanded_mean_m'] * 100:.2f} cm); rotation error mean {r['rot_err_mean_rad']:.3f} rad, "
+              f"p95 {r['rot_err_p95_rad']:.3f} rad on {r['device_kind']}")
+        print(json.dumps(r))
+        return 0
     rows = []
     for w in [int(x) for x in args.worlds.split(",")]:
         r = bench_env(args.suite, args.task, w, args.steps, args.render)
