@@ -216,7 +216,7 @@ class Env:
             fixture_pos=d.xpos[:, fix], fixture_yaw=_yaw(d.xquat[:, fix]),
             goal_pos=self._goal_pos(d),
             eef_pos=d.site_xpos[:, self.ids.tcp_site], eef_mat=d.site_xmat[:, self.ids.tcp_site],
-            eef_vel=_site_vel(d, self.ids), fingers=d.qpos[:, self.ids.finger_qpos],
+            eef_vel=_site_vel(d, self.ids, int(self.mj_model.body_rootid[self.ids.hand_body])), fingers=d.qpos[:, self.ids.finger_qpos],
             touching=self._touching(d),
         )
 
@@ -237,10 +237,12 @@ def _yaw(quat):
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def _site_vel(d, ids):
-    # Finite-difference-free estimate: hand body linear velocity from cvel (com-based, rotational
-    # part ignored); accurate to the hand's angular rate x 0.1 m.
-    return d.cvel[:, ids.hand_body, 3:]
+def _site_vel(d, ids, root_body):
+    """(N, 3) linear velocity of the grip site [m/s]. `cvel` is a spatial velocity (angular,
+    linear) about the subtree centre of mass of the body's kinematic root."""
+    cvel = d.cvel[:, ids.hand_body]
+    arm = d.site_xpos[:, ids.tcp_site] - d.subtree_com[:, root_body]
+    return cvel[:, 3:] + jnp.cross(cvel[:, :3], arm)
 
 
 @dataclasses.dataclass(frozen=True)

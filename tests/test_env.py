@@ -108,3 +108,17 @@ def test_expert_solves_the_task(env):
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(N))
     ok, when, _ = expert.rollout(env, keys, 150)
     assert np.asarray(ok).all(), np.asarray(when)
+
+
+def test_privileged_eef_velocity_matches_motion(host, env, state0):
+    a = np.zeros((N, 7), np.float32)
+    a[:, 1] = 0.6  # +3 cm/step in y: 0.6 m/s commanded
+    a[:, 6] = -1
+    s = state0
+    for _ in range(4):
+        s = host.step(s, a)
+    p0 = env.privileged(s)
+    s = host.step(s, a)
+    p1 = env.privileged(s)
+    finite = np.asarray(p1.eef_pos - p0.eef_pos)[:, 1] / 0.05
+    np.testing.assert_allclose(np.asarray(p1.eef_vel)[:, 1], finite, rtol=0.35)
