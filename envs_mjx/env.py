@@ -213,7 +213,7 @@ class Env:
         fix = tb.fix_body
         return Privileged(
             obj_pos=d.xpos[:, obj], obj_quat=d.xquat[:, obj], obj_vel=d.qvel[:, tb.obj_dof],
-            fixture_pos=d.xpos[:, fix], fixture_yaw=_yaw(d.xquat[:, fix]),
+            fixture_pos=d.xpos[:, fix], fixture_yaw=rotations.quat_yaw(d.xquat[:, fix]),
             goal_pos=self._goal_pos(d),
             eef_pos=d.site_xpos[:, self.ids.tcp_site], eef_mat=d.site_xmat[:, self.ids.tcp_site],
             eef_vel=_site_vel(d, self.ids, int(self.mj_model.body_rootid[self.ids.hand_body])), fingers=d.qpos[:, self.ids.finger_qpos],
@@ -230,11 +230,6 @@ class Env:
         from envs_mjx import predicates
 
         return predicates.goal_satisfied(self, state)
-
-
-def _yaw(quat):
-    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def _site_vel(d, ids, root_body):

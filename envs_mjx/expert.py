@@ -128,7 +128,7 @@ def _yaw_for_axis(u, current_yaw):
 def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     """One world: privileged state (unbatched) -> (action (7,), new ExpertState)."""
     obj = p.obj_pos[k.target]
-    obj_yaw = _quat_yaw(p.obj_quat[k.target])
+    obj_yaw = rotations.quat_yaw(p.obj_quat[k.target])
     eef, rot = p.eef_pos, p.eef_mat
     hand_yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
     hx, hy, hz = k.half
@@ -214,11 +214,6 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     grip = jnp.where(close, 1.0, -1.0)
     action = jnp.concatenate([dpos, drot, grip[None]])
     return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset)
-
-
-def _quat_yaw(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig()):

@@ -80,3 +80,9 @@ def axisangle_to_mat(v: jnp.ndarray) -> jnp.ndarray:
 def rot_error(r_goal: jnp.ndarray, r: jnp.ndarray) -> jnp.ndarray:
     """World-frame axis-angle (3,) [rad] of the rotation taking `r` to `r_goal`."""
     return quat_to_axisangle(mat_to_quat(r_goal @ r.T))
+
+
+def quat_yaw(q: jnp.ndarray) -> jnp.ndarray:
+    """(..., 4) wxyz -> (...,) rotation about world z [rad] (the z-y-x Euler yaw)."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
