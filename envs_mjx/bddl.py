@@ -445,6 +445,19 @@ class _Builder:
             raise self.error(node, f"expected {what}, found {_describe(node)}")
         return node.text
 
+    def keyed(self, nodes, allowed, what: str, unknown, duplicate) -> dict[str, "_List"]:
+        """Sub-lists keyed by their head (sections, region attributes): each head must be in
+        `allowed` and appear once; `unknown(node)` / `duplicate(node, first)` word the errors."""
+        out: dict[str, _List] = {}
+        for node in nodes:
+            item = self.list_(node, what)
+            if item.head not in allowed:
+                raise self.error(item, unknown(item))
+            if item.head in out:
+                raise self.error(item, duplicate(item, out[item.head]))
+            out[item.head] = item
+        return out
+
     def list_(self, node: _Node, what: str) -> _List:
         if not isinstance(node, _List):
             raise self.error(node, f"expected {what}, found {_describe(node)}")
@@ -477,21 +490,11 @@ class _Builder:
             raise self.error(top, "expected '(problem NAME)' after 'define', found ')'")
         problem_name, problem_class = self.problem(top.items[1])
 
-        sections: dict[str, _List] = {}
-        for node in top.items[2:]:
-            section = self.list_(node, "a section like '(:language ...)'")
-            key = section.head
-            if key not in _SECTIONS:
-                raise self.error(
-                    section,
-                    f"expected one of the sections {', '.join(_SECTIONS)}, found {section.label()}",
-                )
-            if key in sections:
-                raise self.error(
-                    section,
-                    f"duplicate section {section.label()}, first given at line {sections[key].line}",
-                )
-            sections[key] = section
+        sections = self.keyed(
+            top.items[2:], _SECTIONS, "a section like '(:language ...)'",
+            unknown=lambda n: f"expected one of the sections {', '.join(_SECTIONS)}, found {n.label()}",
+            duplicate=lambda n, first: f"duplicate section {n.label()}, first given at line {first.line}",
+        )
         for key in _REQUIRED_SECTIONS:
             if key not in sections:
                 raise self.error(top, f"expected a '({key} ...)' section in '(define', found none")
@@ -620,18 +623,11 @@ class _Builder:
             raise self.error(group, "expected a region name, found '()'")
         name = self.atom(group.items[0], "a region name")
         where = f"region '{name}'"
-        attrs: dict[str, _List] = {}
-        for node in group.items[1:]:
-            attr = self.list_(node, f"an attribute ({', '.join(_REGION_ATTRS)}) of {where}")
-            key = attr.head
-            if key not in _REGION_ATTRS:
-                raise self.error(
-                    attr,
-                    f"expected one of {', '.join(_REGION_ATTRS)} in {where}, found {attr.label()}",
-                )
-            if key in attrs:
-                raise self.error(attr, f"duplicate {attr.label()} in {where}")
-            attrs[key] = attr
+        attrs = self.keyed(
+            group.items[1:], _REGION_ATTRS, f"an attribute ({', '.join(_REGION_ATTRS)}) of {where}",
+            unknown=lambda n: f"expected one of {', '.join(_REGION_ATTRS)} in {where}, found {n.label()}",
+            duplicate=lambda n, first: f"duplicate {n.label()} in {where}",
+        )
 
         if _ATTR_TARGET not in attrs:
             raise self.error(group, f"expected '({_ATTR_TARGET} NAME)' in {where}, found none")

@@ -303,7 +303,7 @@ class _Tables:
         qpos0 = m.qpos0.copy()
         qpos0[ids.arm_qpos] = robot.INIT_QPOS
         qpos0[ids.finger_qpos] = (robot.FINGER_RANGE, -robot.FINGER_RANGE)
-        goal_site = m.site(scene.goal).id if scene.goal in site_local or _has_site(m, scene.goal) else -1
+        goal_site = m.site(scene.goal).id if _has_site(m, scene.goal) else -1
         goal_body = m.body(scene.goal).id if goal_site < 0 else -1
         return _Tables(obj_body, obj_qpos, obj_dof, fix_body, fix_mocap, geom_track, len(track_bodies),
                        site_local, joint_qpos, qpos0, goal_site, goal_body)
@@ -312,7 +312,7 @@ class _Tables:
         """One world's (qpos, mocap_pos, mocap_quat) from the placement plan."""
         infos, surface = scene.infos, scene.layout.surface_z
         qpos = jnp.asarray(self.qpos0, jnp.float32)
-        nm = max(len(self.fix_mocap), 0)
+        nm = len(self.fix_mocap)
         mocap_pos = jnp.zeros((nm, 3))
         mocap_quat = jnp.tile(jnp.array([1.0, 0, 0, 0]), (nm, 1))
         pose: dict[str, tuple[jax.Array, jax.Array]] = {}  # instance -> (pos (3,), yaw)
