@@ -28,6 +28,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from envs_mjx import images as images_mod
 from envs_mjx import robot, rotations
 from envs_mjx.scene import Scene
 
@@ -81,9 +82,10 @@ class Env:
         self.cfg = scene.config.controller
         self._tables = _Tables.build(scene)
         self._render_ctx: dict = {}
+        self._to_openpi = jax.jit(images_mod.openpi_image)
         self.reset = jax.jit(self._reset)
         self.step = jax.jit(self._step)
-        self.observe = jax.jit(self._observe)
+        self._state_obs = jax.jit(self._observe)
         self.success = jax.jit(self._success)
         self.privileged = jax.jit(self._privileged)
 
@@ -149,6 +151,27 @@ class Env:
         return ctrl, grip
 
     # --- observation ------------------------------------------------------------------------
+    def observe(self, state: EnvState, images: str | None = None) -> dict:
+        """{"state": (N, 8)} plus, on request, both views:
+
+        images="policy": {"agentview", "wrist"}: (N, 224, 224, 3) uint8 in openpi's format (256x256
+          render, mirrored as openpi's 180-degree rotation of robosuite's frames, resized to 224);
+        images="verifier": {"agentview", "wrist"}: (N, 112, 112, 3) uint8 upright renders.
+        Only the requested views are rendered.
+        """
+        obs = self._state_obs(state)
+        if images is None:
+            return obs
+        if images == "policy":
+            views = self.render(state, images_mod.POLICY_RENDER)
+            views = {k: self._to_openpi(v) for k, v in views.items()}
+        elif images == "verifier":
+            views = self.render(state, images_mod.VERIFIER_RES)
+        else:
+            raise ValueError(f"images={images!r}; expected None, 'policy' or 'verifier'")
+        obs["agentview"], obs["wrist"] = views["agentview"], views["robot0_eye_in_hand"]
+        return obs
+
     def _observe(self, state: EnvState) -> dict:
         """{"state": (N, 8)}: grip-site position (3), hand axis-angle (3), finger qpos (2) - the
         layout of openpi's LIBERO `observation/state`."""

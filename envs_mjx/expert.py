@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_mjx import robot, rotations
+from envs_mjx import perturb, robot, rotations
 from envs_mjx.env import Env, Privileged
 
 
@@ -41,6 +41,7 @@ class ExpertConfig:
     hover: float = 0.08  # m above the grasp point before descending
     pos_gain: float = 0.8  # fraction of the remaining error commanded per step
     carry_speed: float = 0.6  # max |action| on translation while holding an object
+    lift_speed: float = 0.3  # max |action| while lifting: a fast lift makes rim grasps slip
     rot_gain: float = 0.8
     reach_tol: float = 0.01  # m
     descend_tol: float = 0.008  # m
@@ -56,6 +57,9 @@ class ExpertConfig:
     rest_speed: float = 0.01  # m/s
     rim_inset: float = 0.004  # m inside the outer wall for rim grasps
     rim_below_top: float = 0.012  # m below the rim top for the pad centre
+    # The two self-corrections. The stand-in VLA (corrector.policy.scripted) turns both off.
+    check_grasp: bool = True  # an empty grasp sends it back to APPROACH
+    retry: bool = True  # an object lost while carried sends it back to APPROACH
 
 
 @struct.dataclass
@@ -63,6 +67,7 @@ class ExpertState:
     phase: jax.Array  # (N,) int32
     timer: jax.Array  # (N,) int32 steps in the current phase
     offset: jax.Array  # (N, 3) object centre - grip site, recorded at grasp [m]
+    grasp_z: jax.Array  # (N,) grip-site height at grasp [m]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +106,8 @@ def _consts(env: Env) -> _TaskConsts:
 
 
 def init_state(n: int) -> ExpertState:
-    return ExpertState(phase=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), offset=jnp.zeros((n, 3)))
+    return ExpertState(phase=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), offset=jnp.zeros((n, 3)),
+                       grasp_z=jnp.zeros(n))
 
 
 def make_policy(env: Env, cfg: ExpertConfig = ExpertConfig()):
@@ -159,7 +165,9 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     goal_floor = goal[2] - k.goal_half_z if k.goal_is_site else goal[2] + k.goal_half_z
     below = s.offset[2] - hz  # object bottom relative to the grip site (negative)
     carry_z = goal_top + cfg.lift_clearance - below
-    carry_z = jnp.maximum(carry_z, k.surface_z + 2 * hz + cfg.hover)
+    # Carry above the goal, above the surface, and at least `hover` above where the object was
+    # picked (out of a drawer, off the cabinet top).
+    carry_z = jnp.maximum(carry_z, jnp.maximum(k.surface_z + 2 * hz, s.grasp_z) + cfg.hover)
     place_xy = goal[:2] - s.offset[:2]
     place_z = goal_floor + cfg.place_clearance - below
 
@@ -193,51 +201,65 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     closed = timer >= cfg.close_steps
     empty = closed & (gap < cfg.empty_gap)
     nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
-    nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
+    if cfg.check_grasp:
+        nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
+    else:
+        nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.LIFT, nxt)
     nxt = jnp.where((phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
     nxt = jnp.where((phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
     resting = (timer > cfg.settle_steps) & (jnp.abs(p.eef_vel[2]) < cfg.rest_speed)  # object sits on the goal
     nxt = jnp.where((phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
     holding = (phase >= Phase.LIFT) & (phase <= Phase.LOWER)
-    nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
+    if cfg.retry:
+        nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
     nxt = jnp.where((phase == Phase.RETREAT) & ((dist < 2 * cfg.reach_tol) | timeout), Phase.DONE, nxt)
 
-    offset = jnp.where((phase == Phase.CLOSE) & (nxt == Phase.LIFT), obj - eef, s.offset)
+    grasped = (phase == Phase.CLOSE) & (nxt == Phase.LIFT)
+    offset = jnp.where(grasped, obj - eef, s.offset)
+    grasp_z = jnp.where(grasped, eef[2], s.grasp_z)
     new_timer = jnp.where(nxt == phase, timer + 1, 0)
 
-    limit = jnp.where(holding, cfg.carry_speed, 1.0)
+    limit = jnp.where(phase == Phase.LIFT, cfg.lift_speed, jnp.where(holding, cfg.carry_speed, 1.0))
     dpos = jnp.clip(cfg.pos_gain * err / robot.ControllerConfig.pos_scale, -limit, limit)
     drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / robot.ControllerConfig.rot_scale, -1.0, 1.0)
     drot = jnp.where(phase >= Phase.LIFT, drot * 0.5, drot)  # keep the carried object steady
     close = (phase >= Phase.CLOSE) & (phase <= Phase.LOWER)
     grip = jnp.where(close, 1.0, -1.0)
     action = jnp.concatenate([dpos, drot, grip[None]])
-    return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset)
+    return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset,
+                               grasp_z=grasp_z)
 
 
-def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig()):
-    """Runs the expert from `env.reset(keys)` for `max_steps` control steps in one jitted scan.
+def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig(),
+            conditions: jax.Array | None = None, perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig()):
+    """Runs the expert from `env.reset(keys)` for `max_steps` control steps in one jitted scan,
+    under the perturbation protocol (`conditions` (N,) indices into `perturb.CONDITIONS`; default
+    all clean; schedules from `perturb.schedule_keys(keys)`).
 
     Returns (success (N,) bool - the goal held at some step, steps_to_success (N,) int32 with
-    max_steps where it never held, final EnvState).
+    max_steps where it never held, final EnvState, perturb.Events).
     """
     act = make_policy(env, cfg)
+    pert = perturb.Perturber(env, perturb_cfg)
     n = env.nworld
-
-    def body(carry, _):
-        state, es, done, when = carry
-        a, es = act(env.privileged(state), es)
-        state = env.step(state, a)
-        ok = env.success(state)
-        when = jnp.where(ok & ~done, state.t, when)
-        return (state, es, done | ok, when), None
+    if conditions is None:
+        conditions = jnp.zeros(n, jnp.int32)
 
     @jax.jit
-    def run(keys):
-        state = env.reset(keys)
-        init = (state, init_state(n), jnp.zeros(n, bool), jnp.full(n, max_steps, jnp.int32))
-        (state, _, done, when), _ = jax.lax.scan(body, init, None, length=max_steps)
-        return done, when, state
+    def run(keys, sched):
+        def body(carry, _):
+            state, es, ev, done, when = carry
+            a, es = act(env.privileged(state), es)
+            state, ev, _ = pert.step(state, sched, ev, a)
+            ok = env.success(state)
+            when = jnp.where(ok & ~done, state.t, when)
+            return (state, es, ev, done | ok, when), None
 
-    return run(keys)
+        state = env.reset(keys)
+        init = (state, init_state(n), pert.init_events(sched), jnp.zeros(n, bool), jnp.full(n, max_steps, jnp.int32))
+        (state, _, ev, done, when), _ = jax.lax.scan(body, init, None, length=max_steps)
+        return done, when, state, ev
+
+    sched = pert.schedule(perturb.schedule_keys(keys), jnp.asarray(conditions))
+    return run(keys, sched)

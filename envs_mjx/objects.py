@@ -181,7 +181,9 @@ _BOWLS = {  # outer radius, half height, wall half-thickness [m], colour
 def _bowl(body, name, category):
     r, hz, wall, rgba = _BOWLS[category]
     base_h = 0.004
-    _col(body, f"{name}_base", GEOM.mjGEOM_CYLINDER, (r * 0.6, base_h), pos=(0, 0, -hz + base_h), rgba=rgba)
+    # The floor spans the walls, so a bowl stacked on a narrower ramekin rests on its rim instead of
+    # swallowing it (and lifting it along).
+    _col(body, f"{name}_base", GEOM.mjGEOM_CYLINDER, (r - 2 * wall, base_h), pos=(0, 0, -hz + base_h), rgba=rgba)
     _ring(body, name, r - wall, wall, hz - base_h, base_h, 8, rgba)
     return ObjectInfo(category, (r, r, hz), radius=r, grasp="rim", grasp_width=4 * wall, top=hz)
 

@@ -2,10 +2,16 @@
 
     python -m eval.bench env --suite libero_object --worlds 4096 --steps 200 [--render none|policy|schedule]
     python -m eval.bench controller --suite libero_object --worlds 16 --steps 40
+    python -m eval.bench policy --transport inprocess --batch 1024 --iters 20 [--policy noop]
+    python -m eval.bench policy --transport websocket --batch 64 --connections 8 [--policy noop]
 
 `env`: batched env steps per second with random LIBERO actions. --render policy adds both policy
 cameras at 256x256 every 5 steps (the replan interval); --render schedule adds, on top, both
 verifier cameras at 112x112 every 2 steps (the paper's schedule). Prints one JSON line last.
+
+`policy`: frozen-policy transport, `infer_batch` over B openpi LIBERO observations (two 224x224x3
+images, state (8,), prompt), in-process or through our websocket server on 127.0.0.1 (run in this
+process, so client and server share the CPU). Prints requests/s, p50/p95 batch latency, JSON last.
 """
 
 from __future__ import annotations
@@ -104,6 +110,45 @@ def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int =
             "rot_err_p95_rad": float(np.percentile(re, 95)), "device_kind": jax.devices()[0].device_kind}
 
 
+def bench_policy(policy: str, transport: str, batch: int, iters: int, connections: int) -> dict:
+    """Time `infer_batch` over `batch` LIBERO observations, `iters` times after one warm-up batch (which
+    also opens the websocket connections)."""
+    import contextlib
+    import os
+
+    import numpy as np
+
+    from corrector.policy import registry, wire
+    from corrector.policy.client import WebsocketPolicy
+    from corrector.policy.server import serve
+
+    rng = np.random.default_rng(0)
+    # One image pair for every row: encoding cost does not depend on pixel values.
+    image, wrist = (rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(2))
+    obs = [{"observation/image": image, "observation/wrist_image": wrist,
+            "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": "put the bowl on the plate"}
+           for _ in range(batch)]
+    with contextlib.ExitStack() as stack:
+        if transport == "websocket":
+            server = stack.enter_context(serve(registry.make(policy), "127.0.0.1", 0))
+            pol = stack.enter_context(WebsocketPolicy(port=server.port, connections=connections))
+        else:
+            pol = registry.make(policy)
+        pol.infer_batch(obs)
+        lat, failed = [], 0
+        for _ in range(iters):
+            t0 = time.perf_counter()
+            pol.infer_batch(obs)
+            lat.append(time.perf_counter() - t0)
+            failed += len(pol.last_errors)
+    lat_ms = 1000 * np.array(lat)
+    return {"bench": "policy", "policy": policy, "transport": transport, "batch": batch, "iters": iters,
+            "connections": connections if transport == "websocket" else None,
+            "requests_per_s": batch * iters / sum(lat), "batch_p50_ms": float(np.percentile(lat_ms, 50)),
+            "batch_p95_ms": float(np.percentile(lat_ms, 95)), "failed_rows": failed,
+            "request_bytes": len(wire.packb(obs[0])), "cpus": os.cpu_count()}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -118,7 +163,22 @@ def main(argv=None):
     c.add_argument("--task", type=int, default=0)
     c.add_argument("--worlds", type=int, default=16)
     c.add_argument("--steps", type=int, default=40)
+    p = sub.add_parser("policy", help="frozen-policy infer_batch throughput, in-process or over websocket")
+    p.add_argument("--policy", default="noop", help="registered embedded policy")
+    p.add_argument("--transport", default="inprocess", choices=["inprocess", "websocket"])
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--iters", type=int, default=20)
+    p.add_argument("--connections", type=int, default=8, help="websocket connections in flight")
     args = ap.parse_args(argv)
+    if args.what == "policy":
+        r = bench_policy(args.policy, args.transport, args.batch, args.iters, args.connections)
+        c = r["connections"]
+        via = f"over websocket ({c} connection{'s' * (c != 1)})" if r["transport"] == "websocket" else "in-process"
+        print(f"{r['policy']} {via}, batch {r['batch']}: {r['requests_per_s']:,.0f} requests/s, batch latency "
+              f"p50 {r['batch_p50_ms']:.1f} ms, p95 {r['batch_p95_ms']:.1f} ms, {r['failed_rows']} failed rows "
+              f"({r['cpus']} CPUs)")
+        print(json.dumps(r))
+        return 0
     if args.what == "controller":
         r = bench_controller(args.suite, args.task, args.worlds, args.steps)
         print(f"position error per step: mean {r['pos_err_mean_m'] * 100:.2f} cm, p95 {r['pos_err_p95_m'] * 100:.2f} cm "

@@ -1,8 +1,12 @@
-"""Expert success per task: proves the MJX tasks are solvable.
+"""Expert success per task: proves the MJX tasks are solvable, clean and under the protocol.
 
     python -m eval.expert --suite libero_object --seeds 50 [--tasks 0,3] [--condition clean]
+    python -m eval.expert --suite libero_spatial --seeds 50 --condition all
 
-Prints one line per task, then one JSON line (last) with per-task and overall success.
+`--condition` takes one condition, a comma-separated list or `all`; all conditions of a task run
+in one batch (seeds x conditions worlds) on the same seeds, so they share initial states and shift
+schedules. Prints one line per task and condition, then one JSON line (last) with per-task,
+per-condition and overall success and what the shifts did.
 """
 
 from __future__ import annotations
@@ -17,46 +21,73 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def parse_conditions(text: str) -> list[str]:
+    from envs_mjx import perturb
+
+    names = list(perturb.CONDITIONS) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise ValueError("--condition is empty; pass e.g. clean, combined or all")
+    for c in names:
+        perturb.condition_index(c)
+    return names
+
+
+def shift_summary(outcomes: np.ndarray) -> dict:
+    """Counts of `perturb.Shift` outcomes, by name, leaving out OFF."""
+    from envs_mjx.perturb import Shift
+
+    return {Shift(v).name.lower(): int((outcomes == v).sum()) for v in np.unique(outcomes) if v != Shift.OFF}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
-    ap.add_argument("--seeds", type=int, default=50, help="episodes per task (seeds 0..N-1)")
+    ap.add_argument("--seeds", type=int, default=50, help="episodes per task and condition (seeds 0..N-1)")
     ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
-    ap.add_argument("--condition", default="clean", help="perturbation condition (only 'clean' so far)")
+    ap.add_argument("--condition", default="clean", help="clean, action_noise, target_shift, goal_shift, "
+                                                          "combined, a comma-separated list, or all")
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
     args = ap.parse_args(argv)
 
-    from envs_mjx import expert, scene, suites
+    from envs_mjx import expert, perturb, scene, suites
     from envs_mjx.env import Env
 
     try:
         suite = suites.get_suite(args.suite)
         tasks = suites.parse_task_list(args.suite, args.tasks)
-        if args.condition != "clean":
-            raise ValueError(f"condition {args.condition!r} is not available yet (envs_mjx.perturb is "
-                             "not built); only 'clean' runs")
+        conditions = parse_conditions(args.condition)
         if args.seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     steps = args.max_steps or suite.max_steps
-    result = {"suite": args.suite, "condition": args.condition, "seeds": args.seeds, "max_steps": steps,
+    result = {"suite": args.suite, "conditions": conditions, "seeds": args.seeds, "max_steps": steps,
               "device": str(jax.devices()[0]), "tasks": {}}
-    total = 0
+    totals = {c: 0 for c in conditions}
+    n_seed, n_cond = args.seeds, len(conditions)
     for i in tasks:
         t0 = time.time()
-        env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=args.seeds)
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
-        ok, when, _ = expert.rollout(env, keys, steps)
-        ok = np.asarray(ok)
-        total += int(ok.sum())
-        rate = float(ok.mean())
-        result["tasks"][str(i)] = {"name": suite.tasks[i], "success": rate,
-                                   "mean_steps": float(np.asarray(when)[ok].mean()) if ok.any() else None}
-        print(f"task {i}: success {rate:.1%} ({ok.sum()}/{args.seeds}) in {time.time() - t0:.0f}s  "
-              f"{suite.tasks[i]}", flush=True)
-    result["overall"] = total / (args.seeds * len(tasks))
+        env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * n_cond)
+        perturb.Perturber(env).check(conditions)
+        # World w runs seed w % n_seed under condition w // n_seed.
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.tile(jnp.arange(n_seed), n_cond))
+        cond = jnp.repeat(jnp.array([perturb.condition_index(c) for c in conditions]), n_seed)
+        ok, when, _, ev = expert.rollout(env, keys, steps, conditions=cond)
+        ok, when = np.asarray(ok).reshape(n_cond, n_seed), np.asarray(when).reshape(n_cond, n_seed)
+        tgt, goal = np.asarray(ev.target).reshape(n_cond, n_seed), np.asarray(ev.goal).reshape(n_cond, n_seed)
+        entry = {"name": suite.tasks[i], "seconds": round(time.time() - t0, 1), "conditions": {}}
+        for j, c in enumerate(conditions):
+            totals[c] += int(ok[j].sum())
+            entry["conditions"][c] = {
+                "success": float(ok[j].mean()),
+                "mean_steps": float(when[j][ok[j]].mean()) if ok[j].any() else None,
+                "target_shift": shift_summary(tgt[j]), "goal_shift": shift_summary(goal[j])}
+            print(f"task {i} {c:>12}: success {ok[j].mean():6.1%} ({ok[j].sum()}/{n_seed})  {suite.tasks[i]}",
+                  flush=True)
+        result["tasks"][str(i)] = entry
+        print(f"task {i}: {entry['seconds']:.0f}s", flush=True)
+    result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
     print(json.dumps(result))
     return 0
 

@@ -13,8 +13,8 @@ N = 2
 
 
 @pytest.fixture(scope="module")
-def env():
-    return Env(scene.build_scene(suites.load("libero_object", 0)), nworld=N)
+def env(object_env):
+    return object_env
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_render_shapes_and_content(env, state0):
 
 def test_expert_solves_the_task(env):
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(N))
-    ok, when, _ = expert.rollout(env, keys, 150)
+    ok, when, _, _ = expert.rollout(env, keys, 150)
     assert np.asarray(ok).all(), np.asarray(when)
 
 

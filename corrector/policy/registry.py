@@ -1,0 +1,52 @@
+"""Embedded policies by name: what `python -m corrector.policy.server --policy NAME` and the benchmarks
+can build in-process.
+
+    @register("noop")
+    class NoopPolicy: ...
+
+    policy = make("noop", horizon=10)
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+
+from corrector.policy import Policy
+
+# Modules whose import registers the policies that ship with the package.
+_BUILTIN_MODULES = ("corrector.policy.noop",)
+
+_FACTORIES: dict[str, Callable[..., Policy]] = {}
+
+
+def register(name: str) -> Callable[[Callable[..., Policy]], Callable[..., Policy]]:
+    """Decorator: register `factory(**kwargs) -> Policy` (a class or a function) under `name`."""
+
+    def decorate(factory: Callable[..., Policy]) -> Callable[..., Policy]:
+        known = _FACTORIES.get(name)
+        if known is not None and known is not factory:
+            raise ValueError(f"policy {name!r} is already registered by {known.__module__}.{known.__qualname__}")
+        _FACTORIES[name] = factory
+        return factory
+
+    return decorate
+
+
+def names() -> list[str]:
+    """Registered policy names, sorted."""
+    _load_builtins()
+    return sorted(_FACTORIES)
+
+
+def make(name: str, **kwargs) -> Policy:
+    """Build the policy registered as `name` with the factory's keyword arguments."""
+    _load_builtins()
+    if name not in _FACTORIES:
+        raise ValueError(f"unknown policy {name!r}; registered: {', '.join(sorted(_FACTORIES))}")
+    return _FACTORIES[name](**kwargs)
+
+
+def _load_builtins() -> None:
+    for module in _BUILTIN_MODULES:
+        importlib.import_module(module)

@@ -1,0 +1,212 @@
+"""Serve a registered embedded policy over openpi's websocket protocol.
+
+    python -m corrector.policy.server --policy noop [--host 127.0.0.1] [--port 8000] [--api-key K] \
+        [--policy-arg horizon=10 ...]
+
+The protocol is that of openpi's `WebsocketPolicyServer`, so our `client.WebsocketPolicy` and openpi's
+`WebsocketClientPolicy` can both talk to it:
+
+- on connect the server sends one binary frame, `packb(policy.metadata)`;
+- each request is a binary frame `packb(obs)`; the reply is `packb(policy.infer(obs))` plus
+  "server_timing": {"infer_ms": time in infer, "prev_total_ms": server time for the previous request
+  on this connection (from the second request on)};
+- on any error the server sends the traceback as a text frame and closes the connection with code
+  1011 (internal error);
+- `GET /healthz` answers 200 "OK\\n".
+
+The default host is 127.0.0.1. `--host 0.0.0.0` (openpi's default) exposes the policy on every network
+the machine is on; pair it with `--api-key`, which refuses connections lacking the header
+`Authorization: Api-Key K` with HTTP 401.
+
+Concurrency: the asyncio event loop serves every connection, so frames of all connections are
+received, decoded and sent concurrently, while `policy.infer` runs on one dedicated worker thread.
+Inference calls are therefore serialized (a policy need not be thread-safe, and a GPU policy would
+serialize anyway) but never stall the other connections' I/O. openpi's server runs infer on the event
+loop itself. Neither batches requests across connections.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import hmac
+import http
+import logging
+import threading
+import time
+import traceback
+
+import websockets
+import websockets.asyncio.server as ws_server
+from websockets.frames import CloseCode
+
+from corrector.policy import Policy, registry, wire
+
+logger = logging.getLogger(__name__)
+
+ERROR_CLOSE_REASON = "Internal server error. Traceback included in previous frame."  # openpi's wording
+
+
+def _timed_infer(policy: Policy, obs: dict) -> tuple[dict, float]:
+    """policy.infer(obs) -> (a shallow copy of the reply, ms spent in infer)."""
+    t0 = time.monotonic()
+    reply = policy.infer(obs)
+    infer_ms = (time.monotonic() - t0) * 1000
+    if not isinstance(reply, dict):
+        raise TypeError(f"{type(policy).__name__}.infer returned a {type(reply).__name__}; expected a dict with 'actions'")
+    return dict(reply), infer_ms  # copy: the policy may hand out a dict it keeps
+
+
+class ServerHandle:
+    """A policy server running on its own event-loop thread. Use `serve` to start one.
+
+    `.port` is the bound port (useful with port 0); `.close()` stops listening, closes every connection
+    (code 1001) and returns once the inference in flight, if any, has finished. Also a context manager.
+    """
+
+    def __init__(self, policy: Policy, host: str, port: int, api_key: str | None):
+        self.policy, self.host, self.port = policy, host, port
+        self._api_key = api_key
+        # One worker: inference calls are serialized, the event loop stays free for I/O.
+        self._infer_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-infer")
+        self._ready = threading.Event()
+        self._startup_error: BaseException | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread = threading.Thread(target=asyncio.run, args=(self._main(),), name="policy-server", daemon=True)
+
+    @property
+    def uri(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def _start(self) -> None:
+        self._thread.start()
+        self._ready.wait()
+        if self._startup_error is not None:
+            self._thread.join()
+            self._infer_pool.shutdown()
+            raise self._startup_error
+
+    async def _main(self) -> None:
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        try:
+            server = await ws_server.serve(self._handle, self.host, self.port, compression=None, max_size=None,
+                                           process_request=self._process_request)
+        except BaseException as e:  # e.g. the port is taken: re-raised in the thread that called serve()
+            self._startup_error = e
+            self._ready.set()
+            return
+        async with server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._stop.wait()
+
+    def _process_request(self, connection: ws_server.ServerConnection, request: ws_server.Request):
+        """Before the websocket handshake: answer /healthz, refuse a missing or wrong API key."""
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._api_key is not None:
+            sent = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(sent.encode(), f"Api-Key {self._api_key}".encode()):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                          "missing or wrong API key: send the header 'Authorization: Api-Key <key>'\n")
+        return None
+
+    async def _handle(self, ws: ws_server.ServerConnection) -> None:
+        logger.info("connection from %s opened", ws.remote_address)
+        loop = asyncio.get_running_loop()
+        try:
+            await ws.send(wire.packb(self.policy.metadata))
+            prev_total_ms = None
+            async for frame in ws:  # ends when the client closes the connection
+                t0 = time.monotonic()
+                if isinstance(frame, str):
+                    raise TypeError("expected a binary msgpack frame with an observation dict, got a text frame")
+                obs = wire.unpackb(frame)
+                if not isinstance(obs, dict):
+                    raise TypeError(f"expected an observation dict, got a {type(obs).__name__}")
+                reply, infer_ms = await loop.run_in_executor(self._infer_pool, _timed_infer, self.policy, obs)
+                reply["server_timing"] = {"infer_ms": infer_ms}
+                if prev_total_ms is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total_ms
+                await ws.send(wire.packb(reply))
+                prev_total_ms = (time.monotonic() - t0) * 1000
+        except websockets.ConnectionClosed:
+            pass
+        except Exception:
+            logger.exception("request from %s failed", ws.remote_address)
+            try:  # as openpi: the traceback goes to the client, which cannot see our logs
+                await ws.send(traceback.format_exc())
+                await ws.close(code=CloseCode.INTERNAL_ERROR, reason=ERROR_CLOSE_REASON)
+            except websockets.ConnectionClosed:
+                pass
+        logger.info("connection from %s closed", ws.remote_address)
+
+    def wait(self) -> None:
+        """Block until the server stops (Ctrl-C raises KeyboardInterrupt here)."""
+        self._thread.join()
+
+    def close(self) -> None:
+        if self._loop is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._stop.set)
+            self._thread.join()
+        self._infer_pool.shutdown(cancel_futures=True)
+
+    def __enter__(self) -> ServerHandle:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None) -> ServerHandle:
+    """Start serving `policy` on ws://host:port in a background thread; returns once it listens.
+
+    port 0 picks a free port (read it from `.port`). With `api_key`, connections must send
+    `Authorization: Api-Key <api_key>`.
+    """
+    handle = ServerHandle(policy, host, port, api_key)
+    handle._start()
+    return handle
+
+
+def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
+    """"horizon=10" -> ("horizon", 10); values become int, float or bool where they parse as one."""
+    key, sep, text = item.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"--policy-arg takes key=value, got {item!r}")
+    if text.lower() in ("true", "false"):
+        return key, text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return key, kind(text)
+        except ValueError:
+            pass
+    return key, text
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", default="noop", help=f"registered policy name ({', '.join(registry.names())})")
+    ap.add_argument("--policy-arg", action="append", default=[], type=_parse_policy_arg, metavar="KEY=VALUE",
+                    help="keyword argument for the policy factory; repeat for several")
+    ap.add_argument("--host", default="127.0.0.1", help="bind address; 0.0.0.0 exposes the server to the network")
+    ap.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+    ap.add_argument("--api-key", default=None, help="require the header 'Authorization: Api-Key KEY'")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        policy = registry.make(args.policy, **dict(args.policy_arg))
+    except ValueError as e:
+        ap.error(str(e))
+    with serve(policy, args.host, args.port, args.api_key) as server:
+        print(f"serving {args.policy} on {server.uri}", flush=True)
+        try:
+            server.wait()
+        except KeyboardInterrupt:
+            pass
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,306 @@
+"""The paper's perturbation protocol, seeded and deterministic, batched over worlds.
+
+Conditions (`CONDITIONS`, in the paper's column order):
+
+- `clean`: nothing.
+- `action_noise`: zero-mean Gaussian noise (sigma 0.1) added to every normalized 7-D action before
+  it is executed, then clipped to [-1, 1]. The executed action is returned, so datasets store what
+  the robot actually did.
+- `target_shift`: the target object (the goal predicate's first argument) is moved 0.1 m in XY
+  once, at a seeded step after execution has begun.
+- `goal_shift`: the goal receptacle (the object or fixture owning the goal region, e.g. the basket
+  or the plate) is moved 0.1 m in XY once, at a seeded step; whatever rests in or on it moves too.
+- `combined`: all three.
+
+The schedule (`Schedule`) is a pytree drawn from one key per world: which perturbations are on,
+the step of each shift and the order in which shift directions are tried. Directions are tried at
+the moment of the shift, from the then-current scene: a candidate is taken when the moved
+footprint stays inside the workspace (the table, or on the floor the area LIBERO's regions span)
+and clear of every other object and fixture resting on the surface. If no direction is clear, or
+the target is held in the gripper at that moment, the shift is skipped and `Events` says why.
+A stacked target (on a cookie box, in a drawer) is blocked by its support, so it is only shifted
+where it rests on the surface. Shifted objects keep their height and orientation and start at rest.
+Same key, same schedule; same schedule and same trajectory, same shift.
+
+    pert = Perturber(env)
+    sched = pert.schedule(keys, jnp.full(n, CONDITIONS.index("combined")))
+    ev = pert.init_events(n)
+    state, ev, executed = pert.step(state, sched, ev, actions)   # replaces env.step
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from envs_mjx.env import Env, EnvState
+
+CONDITIONS = ("clean", "action_noise", "target_shift", "goal_shift", "combined")
+# (noise, target shift, goal shift) per condition
+_FLAGS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], bool)
+
+
+class Shift(enum.IntEnum):
+    """Outcome of one scheduled shift (`Events.target` / `Events.goal`)."""
+
+    OFF = 0  # not part of this condition
+    PENDING = 1  # scheduled, step not reached yet
+    APPLIED = 2
+    SKIPPED_HELD = 3  # the target was in the gripper at the shift step
+    SKIPPED_BLOCKED = 4  # no direction kept it on the surface and clear of other objects
+
+
+@dataclasses.dataclass(frozen=True)
+class PerturbConfig:
+    action_sigma: float = 0.1  # std of the noise on normalized actions (the paper's N(0, 0.1))
+    shift: float = 0.1  # m, XY displacement of target / goal (the paper's 0.1 m)
+    # Control steps at which shifts happen, uniform in [lo, hi), both after execution has begun.
+    # Target shifts fall in the approach (the expert starts closing on LIBERO-Object after ~11
+    # steps, the stand-in policy later), goal shifts mostly while the object is carried.
+    target_window: tuple[int, int] = (5, 20)
+    goal_window: tuple[int, int] = (25, 60)
+    directions: int = 16  # candidate directions, tried in a seeded order
+    clearance: float = 0.01  # m of free space kept between footprints after a shift
+    floor_margin: float = 0.10  # m around LIBERO's placement regions that counts as workspace on the floor
+    table_margin: float = 0.05  # m kept from the table edge
+
+
+@struct.dataclass
+class Schedule:
+    """Per-world perturbation schedule (shapes for N worlds)."""
+
+    condition: jax.Array  # (N,) int32 index into CONDITIONS
+    noise: jax.Array  # (N,) bool
+    target_on: jax.Array  # (N,) bool
+    goal_on: jax.Array  # (N,) bool
+    target_step: jax.Array  # (N,) int32 control step of the target shift
+    goal_step: jax.Array  # (N,) int32
+    angle0: jax.Array  # (N, 2) first candidate direction of (target, goal) shift [rad]
+    key: jax.Array  # (N, 2) noise key, folded with the step
+
+
+@struct.dataclass
+class Events:
+    """What the perturbations did so far (shapes for N worlds); part of every episode record."""
+
+    target: jax.Array  # (N,) int32 `Shift`
+    target_at: jax.Array  # (N,) int32 step it was applied or skipped (-1: not yet)
+    target_delta: jax.Array  # (N, 2) XY displacement applied [m]
+    goal: jax.Array  # (N,) int32 `Shift`
+    goal_at: jax.Array  # (N,) int32
+    goal_delta: jax.Array  # (N, 2) [m]
+
+    def record(self, i: int) -> dict:
+        """World i's events as plain Python, for episode records."""
+        out = {}
+        for name in ("target", "goal"):
+            kind = Shift(int(getattr(self, name)[i]))
+            entry = {"outcome": kind.name.lower()}
+            if kind not in (Shift.OFF, Shift.PENDING):
+                entry["step"] = int(getattr(self, f"{name}_at")[i])
+            if kind == Shift.APPLIED:
+                entry["delta_xy"] = [round(float(v), 5) for v in getattr(self, f"{name}_delta")[i]]
+            out[f"{name}_shift"] = entry
+        return out
+
+
+def schedule_keys(reset_keys: jax.Array) -> jax.Array:
+    """(N, 2) schedule keys from the episodes' reset keys: the schedule is a function of the seed
+    alone, so every configuration and condition of a seed shares shift steps and directions."""
+    return jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(reset_keys)
+
+
+def condition_index(name: str) -> int:
+    if name not in CONDITIONS:
+        raise ValueError(f"unknown perturbation condition {name!r}; choose from {', '.join(CONDITIONS)}")
+    return CONDITIONS.index(name)
+
+
+class Perturber:
+    """The protocol for one task's `Env`. Methods are jitted and batched over the env's worlds."""
+
+    def __init__(self, env: Env, cfg: PerturbConfig = PerturbConfig()):
+        self.env, self.cfg = env, cfg
+        sc, tb = env.scene, env._tables
+        self.target = sc.movable.index(sc.target)
+        owner = sc.goal if sc.goal in sc.infos else tb.site_local.get(sc.goal, (None,))[0]
+        # The goal receptacle: a movable object (basket, plate) or a fixture (cabinet, stove);
+        # None for an arena region, which has no body to move.
+        self.goal_obj = sc.movable.index(owner) if owner in sc.movable else -1
+        self.goal_fix = sc.fixtures.index(owner) if owner in sc.fixtures else -1
+        self.goal_owner = owner
+        infos = sc.infos
+        self.radius = np.array([infos[n].radius for n in sc.movable] + [infos[n].radius for n in sc.fixtures])
+        self.half_z = np.array([infos[n].half_extents[2] for n in sc.movable])
+        self.bounds = _workspace(sc, cfg)
+        self.schedule = jax.jit(self._schedule)
+        self.step = jax.jit(self._step)
+
+    @property
+    def can_shift_goal(self) -> bool:
+        return self.goal_obj >= 0 or self.goal_fix >= 0
+
+    def _schedule(self, keys: jax.Array, condition: jax.Array) -> Schedule:
+        """keys (N, 2), condition (N,) int -> Schedule."""
+        flags = jnp.asarray(_FLAGS)[condition]
+        c = self.cfg
+
+        def one(key):
+            k1, k2, k3, k4 = jax.random.split(key, 4)
+            ts = jax.random.randint(k1, (), *c.target_window)
+            gs = jax.random.randint(k2, (), *c.goal_window)
+            return ts, gs, jax.random.uniform(k3, (2,), maxval=2 * jnp.pi), k4
+
+        ts, gs, a0, nk = jax.vmap(one)(keys)
+        return Schedule(condition=condition.astype(jnp.int32), noise=flags[:, 0], target_on=flags[:, 1],
+                        goal_on=flags[:, 2] & self.can_shift_goal, target_step=ts.astype(jnp.int32),
+                        goal_step=gs.astype(jnp.int32), angle0=a0, key=nk)
+
+    def check(self, conditions) -> None:
+        """Raises ValueError for conditions this task cannot run (host side, before a run)."""
+        for name in conditions:
+            if _FLAGS[condition_index(name)][2] and not self.can_shift_goal:
+                raise ValueError(f"{self.env.scene.task.name}: goal {self.env.scene.goal!r} is an arena region "
+                                 f"with no receptacle to move, so {name!r} cannot shift it; use a condition "
+                                 "without goal_shift for this task")
+
+    def init_events(self, sched: Schedule) -> Events:
+        n = sched.condition.shape[0]
+        pend = lambda on: jnp.where(on, Shift.PENDING, Shift.OFF).astype(jnp.int32)  # noqa: E731
+        return Events(target=pend(sched.target_on), target_at=jnp.full(n, -1, jnp.int32),
+                      target_delta=jnp.zeros((n, 2)), goal=pend(sched.goal_on),
+                      goal_at=jnp.full(n, -1, jnp.int32), goal_delta=jnp.zeros((n, 2)))
+
+    def noisy(self, sched: Schedule, t: jax.Array, actions: jax.Array) -> jax.Array:
+        """actions (N, 7) -> executed actions (N, 7): noise where the schedule says, clipped."""
+        keys = jax.vmap(jax.random.fold_in)(sched.key, t)
+        eps = jax.vmap(lambda k: jax.random.normal(k, (7,)))(keys) * self.cfg.action_sigma
+        return jnp.clip(actions + jnp.where(sched.noise[:, None], eps, 0.0), -1.0, 1.0)
+
+    def _step(self, state: EnvState, sched: Schedule, ev: Events, actions: jax.Array):
+        """One control step under the protocol: (state, sched, events, actions (N, 7)) ->
+        (state, events, executed actions (N, 7)). Shifts due at the new step are applied after
+        physics, so the next observation already shows them."""
+        executed = self.noisy(sched, state.t, actions)
+        state = self.env.step(state, executed)
+        state, ev = self._shift(state, sched, ev)
+        return state, ev, executed
+
+    # --- shifts -----------------------------------------------------------------------------
+    def _shift(self, state: EnvState, sched: Schedule, ev: Events):
+        t = state.t
+        due_t = (ev.target == Shift.PENDING) & (t >= sched.target_step)
+        due_g = (ev.goal == Shift.PENDING) & (t >= sched.goal_step)
+
+        def apply(state_ev):
+            st, e = state_ev
+            priv = self.env.privileged(st)
+            d = st.data
+            k = len(self.env.scene.movable)
+            # Target.
+            held = priv.touching[:, self.target, -2] & priv.touching[:, self.target, -1]
+            delta_t, ok_t = self._direction(priv, self.target, -1, sched.angle0[:, 0], carried=None)
+            do_t = due_t & ~held & ok_t
+            outcome_t = jnp.where(held, Shift.SKIPPED_HELD, jnp.where(ok_t, Shift.APPLIED, Shift.SKIPPED_BLOCKED))
+            qpos, qvel = d.qpos, d.qvel
+            qpos, qvel = self._move_object(qpos, qvel, self.target, delta_t, do_t)
+            e = e.replace(target=jnp.where(due_t, outcome_t, e.target).astype(jnp.int32),
+                          target_at=jnp.where(due_t, t, e.target_at),
+                          target_delta=jnp.where(do_t[:, None], delta_t, e.target_delta))
+            # Goal receptacle and what rests on it.
+            mocap_pos = d.mocap_pos
+            if self.can_shift_goal:
+                gi = self.goal_obj if self.goal_obj >= 0 else k + self.goal_fix
+                # Objects resting in or on the receptacle move with it; one held in the gripper does not.
+                riders = priv.touching[:, :k, gi] & (priv.obj_pos[:, :, 2] > _owner_z(priv, self.goal_obj, self.goal_fix)[:, None])
+                riders = riders & ~(priv.touching[:, :k, -2] & priv.touching[:, :k, -1])
+                delta_g, ok_g = self._direction(priv, self.goal_obj, self.goal_fix, sched.angle0[:, 1], carried=riders)
+                do_g = due_g & ok_g
+                for j in range(k):
+                    move = do_g & ((j == self.goal_obj) | riders[:, j])
+                    qpos, qvel = self._move_object(qpos, qvel, j, delta_g, move)
+                if self.goal_fix >= 0:
+                    mid = self.env._tables.fix_mocap[self.goal_fix]
+                    step = jnp.where(do_g[:, None], jnp.pad(delta_g, ((0, 0), (0, 1))), 0.0)
+                    mocap_pos = mocap_pos.at[:, mid].add(step)
+                outcome_g = jnp.where(ok_g, Shift.APPLIED, Shift.SKIPPED_BLOCKED)
+                e = e.replace(goal=jnp.where(due_g, outcome_g, e.goal).astype(jnp.int32),
+                              goal_at=jnp.where(due_g, t, e.goal_at),
+                              goal_delta=jnp.where(do_g[:, None], delta_g, e.goal_delta))
+            d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos)
+            # Recompute positions, contacts and sensors so the next observation sees the shift.
+            d = jax.vmap(mjx.forward, in_axes=(None, 0))(self.env.mx, d)
+            return st.replace(data=d), e
+
+        return jax.lax.cond(jnp.any(due_t | due_g), apply, lambda s: s, (state, ev))
+
+    def _move_object(self, qpos, qvel, j, delta, mask):
+        """Moves movable object j by delta (N, 2) [m] in XY where mask (N,), at rest."""
+        tb = self.env._tables
+        adr, dof = int(tb.obj_qpos[j]), int(tb.obj_dof[j][0])
+        pos = qpos[:, adr:adr + 2]
+        qpos = qpos.at[:, adr:adr + 2].set(jnp.where(mask[:, None], pos + delta, pos))
+        vel = qvel[:, dof:dof + 6]
+        qvel = qvel.at[:, dof:dof + 6].set(jnp.where(mask[:, None], 0.0, vel))
+        return qpos, qvel
+
+    def _off_surface_all(self, priv):
+        """(N, K) bool: objects not resting on the arena surface (stacked, in a fixture, lifted)."""
+        return priv.obj_pos[:, :, 2] > self.env.scene.layout.surface_z + jnp.asarray(self.half_z) + 0.02
+
+    def _direction(self, priv, obj, fix, angle0, carried):
+        """First clear direction for moving object `obj` (or fixture `fix`) by cfg.shift;
+        `carried` (N, K) bool marks objects that move along (they do not block), or None.
+
+        Returns (delta (N, 2) [m], found (N,) bool)."""
+        c, k = self.cfg, len(self.env.scene.movable)
+        n_dir = c.directions
+        angles = angle0[:, None] + 2 * jnp.pi * jnp.arange(n_dir) / n_dir  # (N, D)
+        cand = c.shift * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)  # (N, D, 2)
+        me = obj if obj >= 0 else k + fix
+        centre = priv.obj_pos[:, obj, :2] if obj >= 0 else priv.fixture_pos[:, fix, :2]
+        new = centre[:, None, :] + cand  # (N, D, 2)
+        r = self.radius[me]
+        lo, hi = self.bounds
+        inside = jnp.all((new - r >= jnp.asarray(lo)) & (new + r <= jnp.asarray(hi)), axis=-1)
+        # Obstacles: other objects resting on the surface (lifted or held ones do not block), and
+        # fixtures other than the one moved.
+        others_xy = jnp.concatenate([priv.obj_pos[:, :, :2], priv.fixture_pos[:, :, :2]], axis=1)  # (N, K+F, 2)
+        nf = priv.fixture_pos.shape[1]
+        on_surface = jnp.concatenate([~self._off_surface_all(priv), jnp.ones((priv.obj_pos.shape[0], nf), bool)], axis=1)
+        block = on_surface & (jnp.arange(k + nf) != me)
+        if carried is not None:
+            block = block & ~jnp.pad(carried, ((0, 0), (0, nf)))
+        gap = jnp.linalg.norm(new[:, :, None, :] - others_xy[:, None, :, :], axis=-1)  # (N, D, K+F)
+        clear = jnp.all((gap >= r + jnp.asarray(self.radius) + c.clearance) | ~block[:, None, :], axis=-1)
+        ok = inside & clear
+        first = jnp.argmax(ok, axis=1)
+        found = jnp.any(ok, axis=1)
+        return jnp.take_along_axis(cand, first[:, None, None], axis=1)[:, 0], found
+
+
+def _owner_z(priv, obj, fix):
+    return priv.obj_pos[:, obj, 2] if obj >= 0 else priv.fixture_pos[:, fix, 2]
+
+
+def _workspace(scene, cfg: PerturbConfig):
+    """((x_lo, y_lo), (x_hi, y_hi)) [m] a shifted footprint must stay inside."""
+    if scene.layout.table:
+        from envs_mjx.scene import TABLE_HALF
+
+        hx, hy = TABLE_HALF[0] - cfg.table_margin, TABLE_HALF[1] - cfg.table_margin
+        return (-hx, -hy), (hx, hy)
+    lo = np.array([np.inf, np.inf])
+    hi = -lo
+    for p in scene.plan:
+        if p.kind == "region":
+            r = scene.infos[p.name].radius
+            lo = np.minimum(lo, np.array(p.lo) - r)
+            hi = np.maximum(hi, np.array(p.hi) + r)
+    return tuple(lo - cfg.floor_margin), tuple(hi + cfg.floor_margin)

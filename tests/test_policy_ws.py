@@ -1,0 +1,295 @@
+"""Policy server and client over real websockets on 127.0.0.1, including misbehaving servers."""
+
+import http.client
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import websockets
+import websockets.sync.client
+
+from corrector.policy import Policy, PolicyError, registry, stack_replies, validate_reply, wire
+from corrector.policy.client import WebsocketPolicy
+from corrector.policy.noop import NoopPolicy
+from corrector.policy.server import ERROR_CLOSE_REASON, serve
+
+H = 10
+SLOW_S = 0.05  # per request of the "slow" fault; the server runs requests one at a time
+HANG_S = 0.5  # the "hang" fault, against a request_timeout of 0.1 s
+
+
+@registry.register("test-faulty")
+class FaultyPolicy:
+    """Replies by obs["fault"]. "none" / "slow": a valid chunk whose column 0 echoes observation/state[0]
+    (so rows can be told apart); anything else: the named defect. Reports the keys it received."""
+
+    def __init__(self, needs_privileged: bool = False):
+        self.metadata = {"policy": "test-faulty", "action_horizon": H, "needs_privileged": needs_privileged}
+        self.last_errors = {}
+
+    def infer(self, obs):
+        fault = obs.get("fault", "none")
+        chunk = expected_chunk(obs)
+        if fault == "slow":
+            time.sleep(SLOW_S)
+        elif fault == "hang":
+            time.sleep(HANG_S)
+        elif fault == "ndim3":
+            chunk = np.stack([chunk, chunk])
+        elif fault == "dim8":
+            chunk = np.zeros((H, 8), np.float32)
+        elif fault == "nan":
+            chunk[3, 2] = np.nan
+        elif fault == "short":
+            chunk = chunk[:3]
+        elif fault == "raise":
+            raise RuntimeError(f"faulty policy exploded on state {obs['observation/state'][0]}")
+        return {"actions": chunk, "obs_keys": sorted(obs)}
+
+    def infer_batch(self, obs_list):
+        return stack_replies([self.infer(o)["actions"] for o in obs_list], H)
+
+
+def expected_chunk(obs: dict) -> np.ndarray:
+    chunk = np.zeros((H, 7), np.float32)
+    chunk[:, 0] = obs["observation/state"][0]
+    return chunk
+
+
+def libero_obs(i: int, fault: str = "none") -> dict:
+    rng = np.random.default_rng(i)
+    return {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+            "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+            "observation/state": np.full(8, i, np.float32), "prompt": "put the bowl on the plate", "fault": fault}
+
+
+@pytest.fixture
+def noop_server():
+    with serve(NoopPolicy(H), "127.0.0.1", 0) as server:
+        yield server
+
+
+@pytest.fixture
+def faulty_server():
+    with serve(registry.make("test-faulty"), "127.0.0.1", 0) as server:
+        yield server
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --- interface helpers and registry -----------------------------------------------------------------
+
+def test_validate_reply_messages():
+    good = np.zeros((H, 7), np.float64)
+    assert validate_reply({"actions": good}, 5).dtype == np.float32
+    with pytest.raises(PolicyError, match=r"policy reply is a list; expected a dict with 'actions'"):
+        validate_reply([good], 5)
+    with pytest.raises(PolicyError, match=re.escape("policy reply is a dict without 'actions' (keys: ['action', 'x'])")):
+        validate_reply({"x": 1, "action": good}, 5)
+    with pytest.raises(PolicyError, match=re.escape("policy reply has shape (10, 8); expected (H, 7)")):
+        validate_reply({"actions": np.zeros((10, 8))}, 5)
+    with pytest.raises(PolicyError, match="NaN/inf"):  # finite float64, inf once cast to float32
+        validate_reply({"actions": np.full((H, 7), 1e300)}, 5)
+    with pytest.raises(PolicyError, match="dtype <U1"):
+        validate_reply({"actions": np.full((H, 7), "a")}, 5)
+
+
+def test_stack_replies_nan_rows_and_shortest_horizon():
+    out = stack_replies([np.ones((10, 7)), None, np.full((6, 7), 2.0)], horizon=5)
+    assert out.shape == (3, 6, 7) and out.dtype == np.float32
+    assert (out[0] == 1).all() and np.isnan(out[1]).all() and (out[2] == 2).all()
+    assert stack_replies([None, None], horizon=5).shape == (2, 5, 7)
+
+
+def test_registry():
+    assert {"noop", "test-faulty"} <= set(registry.names())
+    p = registry.make("noop", horizon=4)
+    assert isinstance(p, Policy) and p.infer({})["actions"].shape == (4, 7)
+    with pytest.raises(ValueError, match=r"unknown policy 'nope'; registered: .*noop"):
+        registry.make("nope")
+    with pytest.raises(ValueError, match="already registered"):
+        registry.register("noop")(lambda: None)
+
+
+def test_noop_holds_position_with_gripper_open():
+    out = NoopPolicy(horizon=8).infer_batch([{}] * 3)
+    assert out.shape == (3, 8, 7) and out.dtype == np.float32
+    assert (out[..., :6] == 0).all() and (out[..., 6] == -1).all()
+
+
+# --- the wire protocol, seen from a raw websocket ----------------------------------------------------
+
+def test_protocol_metadata_reply_timing_and_error_frame(faulty_server):
+    with websockets.sync.client.connect(faulty_server.uri, compression=None, max_size=None) as ws:
+        assert wire.unpackb(ws.recv()) == {"policy": "test-faulty", "action_horizon": H, "needs_privileged": False}
+        ws.send(wire.packb(libero_obs(3)))
+        first = wire.unpackb(ws.recv())
+        np.testing.assert_array_equal(first["actions"], expected_chunk(libero_obs(3)))
+        assert first["server_timing"]["infer_ms"] >= 0 and "prev_total_ms" not in first["server_timing"]
+        ws.send(wire.packb(libero_obs(4)))
+        assert wire.unpackb(ws.recv())["server_timing"]["prev_total_ms"] > 0
+        ws.send(wire.packb(libero_obs(5, "raise")))
+        text = ws.recv()
+        assert isinstance(text, str) and "Traceback" in text and "faulty policy exploded on state 5.0" in text
+        with pytest.raises(websockets.ConnectionClosedError) as closed:
+            ws.recv()
+    assert closed.value.rcvd.code == 1011 and closed.value.rcvd.reason == ERROR_CLOSE_REASON
+
+
+def test_healthz(noop_server):
+    conn = http.client.HTTPConnection("127.0.0.1", noop_server.port, timeout=5)
+    conn.request("GET", "/healthz")
+    response = conn.getresponse()
+    assert response.status == 200 and response.read() == b"OK\n"
+    conn.close()
+
+
+def test_cli_serves_with_policy_args():
+    cmd = [sys.executable, "-m", "corrector.policy.server", "--policy", "noop", "--port", "0", "--policy-arg", "horizon=6"]
+    with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
+        try:
+            line = proc.stdout.readline()
+            uri = re.fullmatch(r"serving noop on (ws://127\.0\.0\.1:\d+)\n", line).group(1)
+            with WebsocketPolicy.from_uri(uri, connections=2) as client:
+                assert client.metadata == {"policy": "noop", "action_horizon": 6}
+                assert client.infer_batch([{}] * 3).shape == (3, 6, 7)
+        finally:
+            proc.terminate()
+
+
+# --- client against a well-behaved server -------------------------------------------------------------
+
+def test_noop_over_websocket_equals_in_process(noop_server):
+    obs = [libero_obs(i) for i in range(16)]
+    with WebsocketPolicy(port=noop_server.port, connections=4) as client:
+        assert client.metadata == {"policy": "noop", "action_horizon": H}
+        reply = client.infer(obs[0])
+        np.testing.assert_array_equal(reply["actions"], NoopPolicy(H).infer(obs[0])["actions"])
+        assert reply["actions"].dtype == np.float32 and "infer_ms" in reply["server_timing"]
+        batch = client.infer_batch(obs)
+        assert client.last_errors == {}
+    assert batch.shape == (16, H, 7) and batch.dtype == np.float32
+    np.testing.assert_array_equal(batch, NoopPolicy(H).infer_batch(obs))
+
+
+def test_batch_rows_keep_their_order(faulty_server):
+    obs = [libero_obs(i, "slow" if i % 3 == 0 else "none") for i in range(16)]  # uneven latency
+    with WebsocketPolicy(port=faulty_server.port, connections=4) as client:
+        batch = client.infer_batch(obs)
+    np.testing.assert_array_equal(batch, np.stack([expected_chunk(o) for o in obs]))
+
+
+def test_api_key(noop_server):
+    with serve(NoopPolicy(H), "127.0.0.1", 0, api_key="s3cret") as server:
+        with WebsocketPolicy(port=server.port, api_key="s3cret") as client:
+            assert client.infer({})["actions"].shape == (H, 7)
+        for key in (None, "wrong"):
+            with pytest.raises(PolicyError, match="refused the websocket connection with HTTP 401: wrong or missing api_key"):
+                WebsocketPolicy(port=server.port, api_key=key)
+
+
+@pytest.mark.parametrize("needs", [False, True])
+def test_privileged_keys_reach_only_servers_that_ask(needs):
+    obs = {**libero_obs(1), "privileged/qpos": np.zeros(9, np.float32)}
+    with serve(registry.make("test-faulty", needs_privileged=needs), "127.0.0.1", 0) as server:
+        with WebsocketPolicy(port=server.port) as client:
+            assert client.needs_privileged is needs
+            assert ("privileged/qpos" in client.infer(obs)["obs_keys"]) is needs
+
+
+# --- client against misbehaving servers ---------------------------------------------------------------
+
+FAULTS = {
+    "ndim3": re.escape("policy reply has shape (2, 10, 7); expected (H, 7)"),
+    "dim8": re.escape("policy reply has shape (10, 8); expected (H, 7)"),
+    "nan": re.escape("policy reply contains NaN/inf (1 of 70 values)"),
+    "short": re.escape("policy reply 'actions' has 3 rows; the loop replans every 5 actions, so it needs at least 5"),
+    "raise": r"error in policy server ws://.*(?s:.*)Traceback(?s:.*)RuntimeError: faulty policy exploded on state 2\.0",
+}
+
+
+@pytest.mark.parametrize("fault", FAULTS)
+def test_infer_raises_on_bad_reply_and_recovers(faulty_server, fault):
+    with WebsocketPolicy(port=faulty_server.port, connections=1) as client:
+        with pytest.raises(PolicyError, match=FAULTS[fault]):
+            client.infer(libero_obs(2, fault))
+        # The same client goes on: the connection is kept, or reopened after the server closed it.
+        np.testing.assert_array_equal(client.infer(libero_obs(7))["actions"], expected_chunk(libero_obs(7)))
+
+
+def test_request_timeout(faulty_server):
+    with WebsocketPolicy(port=faulty_server.port, connections=1, request_timeout=0.1) as client:
+        with pytest.raises(PolicyError, match=r"no reply from ws://.* within request_timeout=0\.1 s"):
+            client.infer(libero_obs(0, "hang"))
+        time.sleep(HANG_S)  # the server's one inference worker is still busy with the hung request
+        # Last, on one connection: a request queued behind it on the server would time out too.
+        batch = client.infer_batch([libero_obs(1), libero_obs(2), libero_obs(3, "hang")])
+        assert set(client.last_errors) == {2} and "request_timeout" in client.last_errors[2]
+        assert np.isnan(batch[2]).all()
+        np.testing.assert_array_equal(batch[:2], np.stack([expected_chunk(libero_obs(i)) for i in (1, 2)]))
+
+
+def test_infer_batch_bad_rows_are_nan_with_reasons(faulty_server):
+    faults = ["none", "ndim3", "none", "dim8", "nan", "none", "short", "raise"] * 2
+    obs = [libero_obs(i, f) for i, f in enumerate(faults)]
+    with WebsocketPolicy(port=faulty_server.port, connections=4) as client:
+        batch = client.infer_batch(obs)
+        errors = client.last_errors
+        again = client.infer_batch(obs[:3])  # connections closed by "raise" are reopened
+        assert client.last_errors == {1: errors[1]}
+    assert batch.shape == (16, H, 7)
+    bad = {i for i, f in enumerate(faults) if f != "none"}
+    assert set(errors) == bad
+    for i, f in enumerate(faults):
+        if f == "none":
+            np.testing.assert_array_equal(batch[i], expected_chunk(obs[i]))
+        else:
+            assert np.isnan(batch[i]).all()
+            pattern = FAULTS[f].replace("2\\.0", f"{i}\\.0") if f == "raise" else FAULTS[f]
+            assert re.search(pattern, errors[i]), (i, f, errors[i])
+    np.testing.assert_array_equal(again[[0, 2]], np.stack([expected_chunk(obs[0]), expected_chunk(obs[2])]))
+
+
+def test_server_killed_mid_batch():
+    server = serve(registry.make("test-faulty"), "127.0.0.1", 0)
+    obs = [libero_obs(i, "slow") for i in range(16)]  # 16 x SLOW_S of serialized inference
+    with WebsocketPolicy(port=server.port, connections=4, connect_timeout=0.5) as client:
+        killer = threading.Timer(4 * SLOW_S, server.close)
+        killer.start()
+        batch = client.infer_batch(obs)
+        killer.join()
+        assert client.last_errors, "closing the server should have failed some requests"
+        for i in range(16):
+            if i in client.last_errors:
+                assert np.isnan(batch[i]).all()
+                assert re.search(r"connection to .* lost before the reply|could not connect", client.last_errors[i])
+            else:
+                np.testing.assert_array_equal(batch[i], expected_chunk(obs[i]))
+        with pytest.raises(PolicyError, match=r"could not connect to ws://127\.0\.0\.1:\d+ within 0\.5 s .*is the server running"):
+            client.infer(obs[0])
+        after = client.infer_batch(obs[:8])  # the server is gone: every row fails, quickly
+        assert np.isnan(after).all() and set(client.last_errors) == set(range(8))
+
+
+def test_client_waits_for_a_server_that_starts_late():
+    port = free_port()
+    started = []
+    starter = threading.Timer(1.0, lambda: started.append(serve(NoopPolicy(H), "127.0.0.1", port)))
+    starter.start()
+    try:
+        with WebsocketPolicy(port=port, connect_timeout=10.0) as client:  # refused for ~1 s, then retried
+            assert client.metadata["policy"] == "noop"
+            assert client.infer({})["actions"].shape == (H, 7)
+    finally:
+        starter.join()
+        for server in started:
+            server.close()
