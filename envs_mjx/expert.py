@@ -131,8 +131,11 @@ def _yaw_for_axis(u, current_yaw):
     return jnp.where(d0 <= d1, psi, alt)
 
 
-def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
-    """One world: privileged state (unbatched) -> (action (7,), new ExpertState)."""
+def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, sees: jax.Array = True):
+    """One world: privileged state (unbatched) -> (action (7,), new ExpertState).
+
+    `sees=False` freezes the transitions that need to see a position reached (the open-loop steps
+    of a planned chunk, see corrector.policy.scripted); timers still run."""
     obj = p.obj_pos[k.target]
     obj_yaw = rotations.quat_yaw(p.obj_quat[k.target])
     eef, rot = p.eef_pos, p.eef_mat
@@ -194,10 +197,10 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
     timeout = timer >= cfg.phase_timeout
 
     nxt = phase
-    nxt = jnp.where((phase == Phase.APPROACH) & (((xy_err < cfg.reach_tol) & (jnp.abs(err[2]) < 2 * cfg.reach_tol)
+    nxt = jnp.where(sees & (phase == Phase.APPROACH) & (((xy_err < cfg.reach_tol) & (jnp.abs(err[2]) < 2 * cfg.reach_tol)
                                                    & (rot_err < cfg.rot_tol) & (gap > 0.07)) | timeout),
                     Phase.DESCEND, nxt)
-    nxt = jnp.where((phase == Phase.DESCEND) & ((dist < cfg.descend_tol) | timeout), Phase.CLOSE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.DESCEND) & ((dist < cfg.descend_tol) | timeout), Phase.CLOSE, nxt)
     closed = timer >= cfg.close_steps
     empty = closed & (gap < cfg.empty_gap)
     nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
@@ -205,15 +208,15 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig):
         nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
     else:
         nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.LIFT, nxt)
-    nxt = jnp.where((phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
-    nxt = jnp.where((phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
+    nxt = jnp.where(sees & (phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
     resting = (timer > cfg.settle_steps) & (jnp.abs(p.eef_vel[2]) < cfg.rest_speed)  # object sits on the goal
-    nxt = jnp.where((phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
     holding = (phase >= Phase.LIFT) & (phase <= Phase.LOWER)
     if cfg.retry:
         nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
-    nxt = jnp.where((phase == Phase.RETREAT) & ((dist < 2 * cfg.reach_tol) | timeout), Phase.DONE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.RETREAT) & ((dist < 2 * cfg.reach_tol) | timeout), Phase.DONE, nxt)
 
     grasped = (phase == Phase.CLOSE) & (nxt == Phase.LIFT)
     offset = jnp.where(grasped, obj - eef, s.offset)

@@ -116,6 +116,22 @@ def schedule_keys(reset_keys: jax.Array) -> jax.Array:
     return jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(reset_keys)
 
 
+def parse_conditions(text: str) -> list[str]:
+    """"clean,combined" or "all" -> condition names, validated."""
+    names = list(CONDITIONS) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
+    if not names:
+        raise ValueError("no condition given; pass e.g. clean, combined or all")
+    for c in names:
+        condition_index(c)
+    return names
+
+
+def outcome_counts(outcomes) -> dict:
+    """Counts of `Shift` outcomes (N,) by name, leaving out OFF."""
+    outcomes = np.asarray(outcomes)
+    return {Shift(v).name.lower(): int((outcomes == v).sum()) for v in np.unique(outcomes) if v != Shift.OFF}
+
+
 def condition_index(name: str) -> int:
     if name not in CONDITIONS:
         raise ValueError(f"unknown perturbation condition {name!r}; choose from {', '.join(CONDITIONS)}")

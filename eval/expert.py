@@ -21,24 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def parse_conditions(text: str) -> list[str]:
-    from envs_mjx import perturb
-
-    names = list(perturb.CONDITIONS) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
-    if not names:
-        raise ValueError("--condition is empty; pass e.g. clean, combined or all")
-    for c in names:
-        perturb.condition_index(c)
-    return names
-
-
-def shift_summary(outcomes: np.ndarray) -> dict:
-    """Counts of `perturb.Shift` outcomes, by name, leaving out OFF."""
-    from envs_mjx.perturb import Shift
-
-    return {Shift(v).name.lower(): int((outcomes == v).sum()) for v in np.unique(outcomes) if v != Shift.OFF}
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
@@ -55,7 +37,7 @@ def main(argv=None):
     try:
         suite = suites.get_suite(args.suite)
         tasks = suites.parse_task_list(args.suite, args.tasks)
-        conditions = parse_conditions(args.condition)
+        conditions = perturb.parse_conditions(args.condition)
         if args.seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
     except ValueError as e:
@@ -82,7 +64,7 @@ def main(argv=None):
             entry["conditions"][c] = {
                 "success": float(ok[j].mean()),
                 "mean_steps": float(when[j][ok[j]].mean()) if ok[j].any() else None,
-                "target_shift": shift_summary(tgt[j]), "goal_shift": shift_summary(goal[j])}
+                "target_shift": perturb.outcome_counts(tgt[j]), "goal_shift": perturb.outcome_counts(goal[j])}
             print(f"task {i} {c:>12}: success {ok[j].mean():6.1%} ({ok[j].sum()}/{n_seed})  {suite.tasks[i]}",
                   flush=True)
         result["tasks"][str(i)] = entry

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from corrector.policy import Policy
 
 # Modules whose import registers the policies that ship with the package.
-_BUILTIN_MODULES = ("corrector.policy.noop",)
+_BUILTIN_MODULES = ("corrector.policy.noop", "corrector.policy.scripted")
 
 _FACTORIES: dict[str, Callable[..., Policy]] = {}
 

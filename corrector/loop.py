@@ -1,0 +1,202 @@
+"""The host-side closed loop: a batch of environments of one task against a frozen policy.
+
+Everything per environment is array state, so one environment's replan or recovery never stalls
+the others. Each control step:
+
+1. Environments whose chunk ran out (every `replan_steps` actions; every `recovery_replan_steps`
+   in recovery) are gathered into one `policy.infer_batch` call. Observations are openpi's
+   (`observation/state`, `prompt`, the 224x224 images only if the policy takes images) plus
+   `privileged/*` keys if the policy declares `needs_privileged`.
+2. One jitted step: the perturbation protocol (action noise, shifts) and physics, the goal test.
+3. Every `monitor_every` steps the monitor (if any) sees the batch and returns per environment
+   (trigger, routed stage, context). On a trigger the pending chunk is dropped and the recovery
+   prompt `q + " Immediate recovery: " + directive` is used for up to `recovery_budget` actions,
+   then `q` is restored.
+
+An episode ends at success, at the step cap (normal steps only; recovery actions do not count
+against it), or with `policy_error` when the policy's reply for it failed. `no_assist` is this
+loop with `monitor=None`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from corrector import prompts
+from corrector.policy import scripted
+from corrector.stages import Stage
+from envs_mjx import perturb
+from envs_mjx.env import Env
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    replan_steps: int = 5  # actions executed per chunk in normal execution (openpi's LIBERO client)
+    recovery_replan_steps: int = 3
+    recovery_budget: int = 100  # actions per intervention
+    max_steps: int = 280  # normal (non-recovery) steps per episode; suites pass their cap
+    monitor_every: int = 2  # env steps between monitor samples
+
+
+class Monitor(Protocol):
+    """Decides interventions. Called every `monitor_every` env steps for the whole batch."""
+
+    def __call__(self, env: Env, state, t: int) -> tuple[np.ndarray, np.ndarray, list]:
+        """-> (trigger (N,) bool, routed stage (N,) int `Stage`, context: N `RecoveryRecord`s or None)."""
+        ...
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    seed: int
+    condition: str
+    success: bool
+    steps: int  # env steps executed until the episode ended
+    perturbation: dict  # `perturb.Events.record`
+    triggers: list  # [{"step", "stage"}] interventions
+    recovery_actions: int  # actions spent in recovery
+    policy_error: str | None = None
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConfig(),
+                 monitor: Monitor | None = None, episode_ids=None,
+                 perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
+                 progress: Callable[[int, int], None] | None = None) -> list[EpisodeRecord]:
+    """Runs one episode per world: seeds (N,), conditions (N,) names. Returns N records.
+
+    `episode_ids` (N,) int identify episodes to stateful policies (default: the world index); they
+    must be distinct within a batch. A policy sees an episode's clock start again at step 0.
+    """
+    n = env.nworld
+    seeds = np.asarray(seeds)
+    if seeds.shape != (n,):
+        raise ValueError(f"seeds has shape {seeds.shape}; expected ({n},), one per world")
+    if len(conditions) != n:
+        raise ValueError(f"{len(conditions)} conditions for {n} worlds; pass one per world")
+    cond_idx = np.array([perturb.condition_index(c) for c in conditions], np.int32)
+    ids = np.asarray(episode_ids if episode_ids is not None else np.arange(n), np.int64)
+    if len(np.unique(ids)) != n:
+        raise ValueError("episode_ids must be distinct within a batch (stateful policies key their memory on them)")
+    pert = perturb.Perturber(env, perturb_cfg)
+    pert.check(set(conditions))
+    instruction = env.scene.task.language
+    meta = getattr(policy, "metadata", {}) or {}
+    wants_priv = bool(meta.get("needs_privileged", False))
+    wants_images = bool(meta.get("needs_images", True))
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
+    sched = pert.schedule(perturb.schedule_keys(keys), jnp.asarray(cond_idx))
+    state = env.reset(keys)
+    events = pert.init_events(sched)
+
+    @jax.jit
+    def step(state, events, actions):
+        state, events, _ = pert.step(state, sched, events, actions)
+        return state, events, env.success(state)
+
+    hold = np.tile(np.array([0, 0, 0, 0, 0, 0, -1.0], np.float32), (n, 1))
+    queue = np.zeros((n, 1, 7), np.float32)
+    left = np.zeros(n, np.int32)  # actions left before the next replan
+    pos = np.zeros(n, np.int32)  # next action's index in the queue
+    active = np.ones(n, bool)
+    success = np.zeros(n, bool)
+    steps = np.zeros(n, np.int32)
+    normal_steps = np.zeros(n, np.int32)
+    recovering = np.zeros(n, bool)
+    budget = np.zeros(n, np.int32)
+    spent = np.zeros(n, np.int32)
+    record_prompt = [instruction] * n
+    errors: list[str | None] = [None] * n
+    triggers: list[list] = [[] for _ in range(n)]
+    t = 0
+    while active.any():
+        need = active & (left <= 0)
+        if need.any():
+            idx = np.nonzero(need)[0]
+            obs = _observations(env, state, idx, record_prompt, ids, steps, wants_priv, wants_images)
+            chunks = policy.infer_batch(obs)
+            bad = ~np.isfinite(chunks).all(axis=(1, 2))
+            h = chunks.shape[1]
+            if queue.shape[1] != h:
+                queue = np.zeros((n, h, 7), np.float32) if queue.shape[1] < h else queue[:, :h]
+            queue[idx] = np.nan_to_num(chunks)
+            pos[idx] = 0
+            left[idx] = np.where(recovering[idx], cfg.recovery_replan_steps, cfg.replan_steps)
+            for j in np.nonzero(bad)[0]:
+                i = idx[j]
+                errors[i] = policy.last_errors.get(int(j), "policy returned a non-finite chunk")
+                active[i] = False
+        actions = np.where(active[:, None], queue[np.arange(n), np.minimum(pos, queue.shape[1] - 1)], hold)
+        state, events, ok = step(state, events, jnp.asarray(actions))
+        ok = np.asarray(ok)
+        t += 1
+        steps[active] += 1
+        normal_steps[active & ~recovering] += 1
+        spent[active & recovering] += 1
+        budget[active & recovering] -= 1
+        pos[active] += 1
+        left[active] -= 1
+        success |= ok & active
+        ended_recovery = recovering & (budget <= 0)
+        if ended_recovery.any():
+            recovering[ended_recovery] = False
+            for i in np.nonzero(ended_recovery)[0]:
+                record_prompt[i] = instruction
+            left[ended_recovery] = 0  # replan with the original instruction
+        active &= ~success & (normal_steps < cfg.max_steps)
+        if monitor is not None and t % cfg.monitor_every == 0 and active.any():
+            trig, stage, ctx = monitor(env, state, t)
+            fire = np.asarray(trig) & active
+            for i in np.nonzero(fire)[0]:
+                rec = ctx[i] if ctx is not None and ctx[i] is not None else prompts.RecoveryRecord(
+                    Stage(int(stage[i])), prompts.object_name(env.scene.target), prompts.object_name(env.scene.goal))
+                record_prompt[i] = prompts.recovery_prompt(instruction, rec)
+                triggers[i].append({"step": int(steps[i]), "stage": Stage(int(stage[i])).name})
+            recovering |= fire
+            budget[fire] = cfg.recovery_budget
+            left[fire] = 0  # drop the pending chunk
+        if progress is not None:
+            progress(int((~active).sum()), n)
+    return [EpisodeRecord(seed=int(seeds[i]), condition=conditions[i], success=bool(success[i]), steps=int(steps[i]),
+                          perturbation=events.record(i), triggers=triggers[i], recovery_actions=int(spent[i]),
+                          policy_error=errors[i]) for i in range(n)]
+
+
+def _observations(env, state, idx, prompt, ids, steps, wants_priv, wants_images) -> list[dict]:
+    """openpi LIBERO observations for worlds `idx` (plus privileged keys / images on request)."""
+    obs = env.observe(state, images="policy" if wants_images else None)
+    st = np.asarray(obs["state"], np.float32)
+    out = [{"observation/state": st[i], "prompt": prompt[i]} for i in idx]
+    if wants_images:
+        img, wrist = np.asarray(obs["agentview"]), np.asarray(obs["wrist"])
+        for o, i in zip(out, idx):
+            o["observation/image"], o["observation/wrist_image"] = img[i], wrist[i]
+    if wants_priv:
+        priv = scripted.privileged_obs(env, env.privileged(state))
+        for o, i in zip(out, idx):
+            o.update(priv[i])
+            o["privileged/episode"] = np.int64(ids[i])
+            o["privileged/t"] = np.int32(steps[i])
+    return out
+
+
+def summarize(records: list[EpisodeRecord]) -> dict:
+    """Success rate per condition, and counts of policy errors."""
+    out: dict = {}
+    for r in records:
+        c = out.setdefault(r.condition, {"episodes": 0, "success": 0, "policy_errors": 0})
+        c["episodes"] += 1
+        c["success"] += int(r.success)
+        c["policy_errors"] += int(r.policy_error is not None)
+    for c in out.values():
+        c["success_rate"] = c["success"] / c["episodes"]
+    return out
+

@@ -1,0 +1,258 @@
+"""The embedded stand-in for a frozen VLA: the privileged expert with a VLA's weaknesses.
+
+Real VLAs fail under perturbation in recognisable ways; each is a knob of `ScriptedConfig`:
+
+- `horizon`: it plans a chunk of actions (10, like pi0.5-LIBERO) from what it saw at query time and
+  an internal model of its own motion (`track_ratio`), open loop until the next query; it decides
+  that a motion is done only from what it sees at a query.
+- `latch`: it perceives the target's position when it begins reaching for it (APPROACH) and the
+  goal's when it begins carrying (MOVE), and does not notice them move in between, except that
+  at each query it looks again with probability `notice_prob` (a deterministic function of the
+  episode id and step, so reruns repeat).
+- `check_grasp=False`: it does not check that a grasp took before lifting and carrying.
+- `retry=False`: it never goes back on its own after losing the object.
+
+It reads its instruction: a prompt carrying `Immediate recovery: <directive>` (see
+`corrector.prompts`) makes it re-perceive and re-enter the stage the directive names. A plain
+instruction again (recovery over) leaves it where it is.
+
+Inputs are openpi observations plus `privileged/*` keys (`PRIVILEGED_KEYS`, built by
+`privileged_obs`): in-process the loop adds them; over the wire the server's metadata declares
+`needs_privileged` and the client adds them (a real openpi server never receives them). Memory
+(stage, latched positions, the predicted course of the last chunk) is kept per episode, keyed by
+`privileged/episode`; `privileged/t` tells it how many actions of its last chunk ran.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import OrderedDict
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from corrector import prompts
+from corrector.policy import registry, stack_replies
+from corrector.stages import Stage
+from envs_mjx import expert, robot, rotations
+from envs_mjx.env import Privileged
+from envs_mjx.expert import ExpertConfig, ExpertState, Phase
+
+# Per-observation privileged keys: the target's pose, the goal, the hand; the task's geometry.
+PRIVILEGED_KEYS = ("target_pos", "target_quat", "goal_pos", "eef_pos", "eef_mat", "eef_vel", "fingers")
+TASK_KEYS = ("half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "robot_xy", "surface_z")
+FINGER_SPEED = 0.005  # m per step: a full 0.04 m finger swing takes 8 control steps
+MEMORY_CAP = 200_000  # episodes remembered (oldest forgotten first)
+
+# Stage of each expert phase, and the phase a recovery directive re-enters.
+STAGE_OF_PHASE = np.array([Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.MOVE, Stage.MOVE, Stage.PLACE,
+                           Stage.PLACE, Stage.SUCCESS, Stage.SUCCESS], np.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ScriptedConfig:
+    horizon: int = 10  # actions per chunk
+    latch: bool = True  # perceive target / goal only when reaching / carrying begins
+    notice_prob: float = 0.3  # chance per query of perceiving target and goal anyway
+    check_grasp: bool = False
+    retry: bool = False
+    track_ratio: float = 0.87  # fraction of a commanded displacement its motion model assumes (measured)
+    expert: ExpertConfig = ExpertConfig()
+
+
+def privileged_obs(env, priv: Privileged) -> list[dict]:
+    """Batch `Privileged` (N worlds) -> N dicts of `privileged/*` keys (without episode and t)."""
+    k = expert._consts(env)
+    a = {
+        "target_pos": np.asarray(priv.obj_pos[:, k.target], np.float32),
+        "target_quat": np.asarray(priv.obj_quat[:, k.target], np.float32),
+        "goal_pos": np.asarray(priv.goal_pos, np.float32),
+        "eef_pos": np.asarray(priv.eef_pos, np.float32),
+        "eef_mat": np.asarray(priv.eef_mat, np.float32),
+        "eef_vel": np.asarray(priv.eef_vel, np.float32),
+        "fingers": np.asarray(priv.fingers, np.float32),
+    }
+    task = {
+        "half": np.asarray(k.half, np.float32), "grasp_rim": k.grasp == "rim", "goal_is_site": k.goal_is_site,
+        "goal_half_z": float(k.goal_half_z),
+        "rim_dir": np.asarray(k.rim_dir if k.rim_dir is not None else (np.nan, np.nan), np.float32),
+        "robot_xy": np.asarray(k.robot_xy, np.float32), "surface_z": float(k.surface_z),
+    }
+    task = {f"privileged/task/{n}": v for n, v in task.items()}
+    return [{**{f"privileged/{n}": v[i] for n, v in a.items()}, **task} for i in range(a["eef_pos"].shape[0])]
+
+
+def _task_consts(obs: dict) -> expert._TaskConsts:
+    g = lambda n: obs[f"privileged/task/{n}"]  # noqa: E731
+    rim = np.asarray(g("rim_dir"), np.float64)
+    return expert._TaskConsts(
+        target=0, half=tuple(float(v) for v in g("half")), grasp="rim" if bool(g("grasp_rim")) else "body",
+        goal_is_site=bool(g("goal_is_site")), goal_half_z=float(g("goal_half_z")),
+        rim_dir=None if np.isnan(rim).any() else tuple(rim), robot_xy=tuple(float(v) for v in g("robot_xy")),
+        surface_z=float(g("surface_z")))
+
+
+@dataclasses.dataclass
+class _Memory:
+    """One episode's memory (NumPy)."""
+
+    t: int  # env step of the last query
+    chunk: dict  # predicted ExpertState fields after each action of the last chunk, each (H, ...)
+    stage_seen: int  # stage at the last query (-1: none yet)
+    target_pos: np.ndarray
+    target_quat: np.ndarray
+    goal_pos: np.ndarray
+    prompt: str
+
+
+class ScriptedPolicy:
+    """In-process stand-in VLA. `infer_batch` plans all B chunks in one jitted call."""
+
+    def __init__(self, cfg: ScriptedConfig = ScriptedConfig()):
+        self.cfg = cfg
+        self.ecfg = dataclasses.replace(cfg.expert, check_grasp=cfg.check_grasp, retry=cfg.retry)
+        self.metadata = {"policy": "scripted", "action_horizon": cfg.horizon, "needs_privileged": True,
+                         "needs_images": False}
+        self.last_errors: dict[int, str] = {}
+        self._memory: OrderedDict[int, _Memory] = OrderedDict()
+        self._plans: dict = {}
+
+    # --- protocol ---------------------------------------------------------------------------
+    def infer(self, obs: dict) -> dict:
+        return {"actions": self.infer_batch([obs])[0]}
+
+    def infer_batch(self, obs_list: list[dict]) -> np.ndarray:
+        self.last_errors = {}
+        for i, o in enumerate(obs_list):
+            missing = [f"privileged/{n}" for n in (*PRIVILEGED_KEYS, "episode", "t") if f"privileged/{n}" not in o]
+            if missing:
+                raise ValueError(f"observation {i} lacks {missing}: the scripted policy needs privileged state "
+                                 "(the loop adds it in-process; over the wire the client does, because the "
+                                 "server's metadata says needs_privileged)")
+        consts = _task_consts(obs_list[0])
+        for i, o in enumerate(obs_list[1:], 1):
+            if _task_consts(o) != consts:
+                raise ValueError(f"observation {i} is from another task than observation 0; send one task per batch")
+        mems = [self._recall(o) for o in obs_list]
+        belief, es = self._belief(obs_list, mems)
+        actions, chunk = self._plan(consts)(belief, es)
+        actions, chunk = np.asarray(actions), jax.tree.map(np.asarray, chunk)
+        for i, (o, m) in enumerate(zip(obs_list, mems)):
+            m.t = int(o["privileged/t"])
+            m.chunk = {f: v[i] for f, v in chunk.items()}
+            self._remember(int(o["privileged/episode"]), m)
+        return stack_replies(list(actions), self.cfg.horizon)
+
+    # --- memory and perception --------------------------------------------------------------
+    def _recall(self, o: dict) -> _Memory:
+        """The episode's memory; a fresh one for an unseen episode or one whose clock went back."""
+        ep, t = int(o["privileged/episode"]), int(o["privileged/t"])
+        m = self._memory.get(ep)
+        if m is not None and t > m.t:
+            return m
+        es = expert.init_state(1)
+        init = {f: np.asarray(getattr(es, f)) for f in ("phase", "timer", "offset", "grasp_z")}  # each (1, ...)
+        # t - 1: "one action ago", so `_belief` starts from the initial state.
+        return _Memory(t=t - 1, chunk=init, stage_seen=-1, target_pos=o["privileged/target_pos"],
+                       target_quat=o["privileged/target_quat"], goal_pos=o["privileged/goal_pos"], prompt="")
+
+    def _remember(self, ep: int, m: _Memory) -> None:
+        self._memory[ep] = m
+        self._memory.move_to_end(ep)
+        while len(self._memory) > MEMORY_CAP:
+            self._memory.popitem(last=False)
+
+    def _belief(self, obs_list, mems):
+        """What the policy believes at query time: its own state advanced by the actions that ran,
+        the robot as observed, target and goal as latched. Applies recovery prompts."""
+        rows = []
+        for o, m in zip(obs_list, mems):
+            ran = int(o["privileged/t"]) - m.t  # actions of the last chunk executed since
+            h = len(m.chunk["phase"])
+            j = min(max(ran, 1), h) - 1
+            st = {f: v[j] for f, v in m.chunk.items()}
+            prompt = str(o.get("prompt", ""))
+            _, stage = prompts.parse(prompt)
+            fresh = stage is not None and prompt != m.prompt  # a new directive: re-perceive, re-enter
+            if fresh:
+                st = self._reenter(st, stage, o)
+            m.prompt = prompt
+            cur = int(STAGE_OF_PHASE[int(st["phase"])])
+            begins = cur != m.stage_seen
+            look = fresh or not self.cfg.latch or self._notices(o)
+            if look or (begins and cur == Stage.APPROACH):
+                m.target_pos, m.target_quat = o["privileged/target_pos"], o["privileged/target_quat"]
+            if look or (begins and cur == Stage.MOVE):
+                m.goal_pos = o["privileged/goal_pos"]
+            m.stage_seen = cur
+            rows.append((o, m, st))
+        n = len(rows)
+        stack = lambda key: jnp.asarray(np.stack([r[0][f"privileged/{key}"] for r in rows]))  # noqa: E731
+        belief = Privileged(
+            obj_pos=jnp.asarray(np.stack([r[1].target_pos for r in rows]))[:, None],
+            obj_quat=jnp.asarray(np.stack([r[1].target_quat for r in rows]))[:, None],
+            obj_vel=jnp.zeros((n, 1, 3)), fixture_pos=jnp.zeros((n, 0, 3)), fixture_yaw=jnp.zeros((n, 0)),
+            goal_pos=jnp.asarray(np.stack([r[1].goal_pos for r in rows])),
+            eef_pos=stack("eef_pos"), eef_mat=stack("eef_mat"), eef_vel=stack("eef_vel"), fingers=stack("fingers"),
+            touching=jnp.zeros((n, 3, 3), bool))
+        es = ExpertState(**{f: jnp.asarray(np.stack([r[2][f] for r in rows])) for f in ("phase", "timer", "offset", "grasp_z")})
+        return belief, es
+
+    def _notices(self, o: dict) -> bool:
+        if self.cfg.notice_prob <= 0:
+            return False
+        rng = np.random.default_rng([int(o["privileged/episode"]) & 0x7FFFFFFF, int(o["privileged/t"])])
+        return bool(rng.random() < self.cfg.notice_prob)
+
+    def _reenter(self, st: dict, stage: Stage, o: dict) -> dict:
+        gap = float(o["privileged/fingers"][0] - o["privileged/fingers"][1])
+        holding = int(st["phase"]) in (Phase.LIFT, Phase.MOVE, Phase.LOWER) and gap > self.ecfg.empty_gap
+        if stage in (Stage.MOVE, Stage.PLACE) and holding:
+            phase = Phase.LIFT  # carry (again) toward the goal as perceived now
+        else:
+            phase = Phase.APPROACH  # open, find the object where it is now, grasp again
+        return {**st, "phase": np.int32(phase), "timer": np.int32(0)}
+
+    # --- planning ---------------------------------------------------------------------------
+    def _plan(self, consts):
+        """Jitted (belief, state) -> (actions (B, H, 7), predicted states (B, H)) for one task."""
+        if consts not in self._plans:
+            ecfg, cfg = self.ecfg, self.cfg
+            ccfg = robot.ControllerConfig()
+            # Stage changes that need to see a position reached are decided on the observation at
+            # query time only: a motion model running ahead of the lagging arm would close the
+            # gripper before the hand is there. Within the chunk, timers still run.
+            act = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, ecfg, sees), in_axes=(0, 0, None))
+
+            def predict(p: Privileged, a):
+                """The policy's motion model: commanded displacement x track_ratio."""
+                step = cfg.track_ratio * ccfg.pos_scale * a[:, :3]
+                rot = jax.vmap(rotations.axisangle_to_mat)(cfg.track_ratio * ccfg.rot_scale * a[:, 3:6])
+                close = a[:, 6] > 0
+                target_gap = jnp.where(close, 0.0, robot.FINGER_RANGE)
+                f = p.fingers[:, 0] + jnp.clip(target_gap - p.fingers[:, 0], -FINGER_SPEED, FINGER_SPEED)
+                return p.replace(eef_pos=p.eef_pos + step, eef_mat=rot @ p.eef_mat, eef_vel=step / 0.05,
+                                 fingers=jnp.stack([f, -f], axis=-1))
+
+            def plan(belief, es):
+                def body(carry, k):
+                    p, s = carry
+                    a, s = act(p, s, k == 0)
+                    holding = (s.phase >= Phase.LIFT) & (s.phase <= Phase.LOWER)
+                    p = predict(p, a)
+                    obj = jnp.where(holding[:, None], p.eef_pos + s.offset, p.obj_pos[:, 0])
+                    p = p.replace(obj_pos=obj[:, None])
+                    return (p, s), (a, s)
+
+                _, (actions, states) = jax.lax.scan(body, (belief, es), jnp.arange(cfg.horizon))
+                chunk = {f: jnp.swapaxes(getattr(states, f), 0, 1) for f in ("phase", "timer", "offset", "grasp_z")}
+                return jnp.swapaxes(actions, 0, 1), chunk
+
+            self._plans[consts] = jax.jit(plan)
+        return self._plans[consts]
+
+
+@registry.register("scripted")
+def make_scripted(**kwargs) -> ScriptedPolicy:
+    return ScriptedPolicy(ScriptedConfig(**kwargs))

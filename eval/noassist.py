@@ -1,0 +1,79 @@
+"""No Assistance: the frozen policy alone, per task, under the perturbation protocol.
+
+    python -m eval.noassist --suite libero_object --seeds 50 [--tasks 0,3] [--condition clean|combined|all]
+    python -m eval.noassist --suite libero_spatial --seeds 50 --condition clean,combined --policy ws://127.0.0.1:8000
+
+The embedded stand-in VLA (`scripted`) runs in-process by default; `--policy ws://host:port` uses
+any OpenPI server. All conditions of a task share one batch (seeds x conditions worlds), so they
+share initial states and shift schedules. Prints one line per task and condition, then one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+
+def make_policy(spec: str):
+    """"scripted" / "noop" (embedded) or "ws://host:port" (a server)."""
+    from corrector.policy import registry
+    from corrector.policy.client import WebsocketPolicy
+
+    if spec.startswith("ws://"):
+        return WebsocketPolicy.from_uri(spec)
+    return registry.make(spec)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="libero_object")
+    ap.add_argument("--seeds", type=int, default=50, help="episodes per task and condition (seeds 0..N-1)")
+    ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
+    ap.add_argument("--condition", default="clean", help="a condition, a comma-separated list, or all")
+    ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
+    args = ap.parse_args(argv)
+
+    from corrector import loop
+    from envs_mjx import perturb, scene, suites
+    from envs_mjx.env import Env
+
+    try:
+        suite = suites.get_suite(args.suite)
+        tasks = suites.parse_task_list(args.suite, args.tasks)
+        conditions = perturb.parse_conditions(args.condition)
+        if args.seeds < 1:
+            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        policy = make_policy(args.policy)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    cfg = loop.LoopConfig(max_steps=suite.max_steps)
+    result = {"suite": args.suite, "policy": args.policy, "conditions": conditions, "seeds": args.seeds,
+              "max_steps": suite.max_steps, "device": str(jax.devices()[0]), "tasks": {}}
+    totals = {c: 0 for c in conditions}
+    n_seed = args.seeds
+    for i in tasks:
+        t0 = time.time()
+        env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * len(conditions))
+        seeds = np.tile(np.arange(n_seed), len(conditions))
+        conds = [c for c in conditions for _ in range(n_seed)]
+        records = loop.run_episodes(env, policy, seeds, conds, cfg)
+        summary = loop.summarize(records)
+        entry = {"name": suite.tasks[i], "seconds": round(time.time() - t0, 1), "conditions": summary}
+        for c in conditions:
+            totals[c] += summary[c]["success"]
+            print(f"task {i} {c:>12}: success {summary[c]['success_rate']:6.1%} ({summary[c]['success']}/{n_seed})"
+                  f"  policy errors {summary[c]['policy_errors']}  {suite.tasks[i]}", flush=True)
+        result["tasks"][str(i)] = entry
+    result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

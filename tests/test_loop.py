@@ -1,0 +1,102 @@
+"""The closed loop with the embedded stand-in VLA: in-process and over a real loopback websocket,
+and policy failures that end one episode while the rest of the batch finishes."""
+
+import numpy as np
+import pytest
+
+from corrector import loop, prompts
+from corrector.policy.client import WebsocketPolicy
+from corrector.policy.scripted import ScriptedConfig, ScriptedPolicy
+from corrector.policy.server import serve
+from corrector.stages import Stage
+
+CFG = loop.LoopConfig(max_steps=140)
+SEEDS = np.array([0, 1])
+
+
+@pytest.fixture(scope="module")
+def in_process(object_env):
+    return loop.run_episodes(object_env, ScriptedPolicy(), SEEDS, ["clean", "clean"], CFG)
+
+
+def test_no_assist_solves_clean_episodes(in_process):
+    assert [r.success for r in in_process] == [True, True]
+    assert all(r.steps < CFG.max_steps and r.triggers == [] and r.recovery_actions == 0 for r in in_process)
+    assert in_process[0].perturbation == {"target_shift": {"outcome": "off"}, "goal_shift": {"outcome": "off"}}
+
+
+def test_websocket_gives_the_same_episodes(object_env, in_process):
+    with serve(ScriptedPolicy(), "127.0.0.1", 0) as server, WebsocketPolicy(port=server.port, connections=2) as pol:
+        assert pol.needs_privileged and pol.metadata["needs_images"] is False
+        remote = loop.run_episodes(object_env, pol, SEEDS, ["clean", "clean"], CFG)
+    assert [r.as_dict() for r in remote] == [r.as_dict() for r in in_process]
+
+
+class _FailsFor:
+    """Wraps a policy; the request of episode `bad` fails from step `after` on."""
+
+    def __init__(self, inner, bad, after):
+        self.inner, self.bad, self.after = inner, bad, after
+        self.metadata = inner.metadata
+        self.last_errors = {}
+
+    def infer_batch(self, obs_list):
+        out = self.inner.infer_batch(obs_list)
+        self.last_errors = {}
+        for j, o in enumerate(obs_list):
+            if int(o["privileged/episode"]) == self.bad and int(o["privileged/t"]) >= self.after:
+                out[j] = np.nan
+                self.last_errors[j] = "policy reply has shape (10, 8); expected (H, 7)"
+        return out
+
+
+def test_a_failed_reply_ends_only_that_episode(object_env):
+    recs = loop.run_episodes(object_env, _FailsFor(ScriptedPolicy(), bad=1, after=10), SEEDS, ["clean", "clean"], CFG)
+    assert recs[0].success and recs[0].policy_error is None
+    assert not recs[1].success and "expected (H, 7)" in recs[1].policy_error
+    assert recs[1].steps == 10
+
+
+def test_scripted_policy_misses_a_target_moved_mid_stage_and_recovers_when_told(object_env):
+    """Latching: with the target shifted while the hand descends (and no chance glances), the
+    stand-in closes on nothing and carries on; a recovery prompt naming the grasp makes it
+    re-perceive and succeed."""
+
+    class Once:
+        """Monitor that fires once, at step `at`, routing to GRASP."""
+
+        def __init__(self, at):
+            self.at, self.fired = at, False
+
+        def __call__(self, env, state, t):
+            fire = np.zeros(env.nworld, bool)
+            if t >= self.at and not self.fired:
+                fire[:], self.fired = True, True
+            return fire, np.full(env.nworld, int(Stage.GRASP)), None
+
+    from envs_mjx import perturb
+
+    pcfg = perturb.PerturbConfig(target_window=(16, 17))  # mid-descent for these seeds
+    blind = ScriptedConfig(notice_prob=0.0)
+    plain = loop.run_episodes(object_env, ScriptedPolicy(blind), SEEDS, ["target_shift"] * 2, CFG, perturb_cfg=pcfg)
+    assert all(r.perturbation["target_shift"]["outcome"] == "applied" for r in plain)
+    assert not any(r.success for r in plain)
+    helped = loop.run_episodes(object_env, ScriptedPolicy(blind), SEEDS, ["target_shift"] * 2,
+                               loop.LoopConfig(max_steps=200), monitor=Once(40), perturb_cfg=pcfg)
+    assert all(r.success for r in helped), [r.as_dict() for r in helped]
+    assert all(r.triggers == [{"step": 40, "stage": "GRASP"}] and r.recovery_actions > 0 for r in helped)
+
+
+def test_scripted_policy_reads_the_recovery_directive():
+    q = "pick up the alphabet soup and place it in the basket"
+    p = prompts.recovery_prompt(q, prompts.RecoveryRecord(Stage.PLACE, "alphabet soup", "basket"))
+    assert p.startswith(q + " Immediate recovery: ")
+    assert prompts.parse(p) == (q, Stage.PLACE)
+    assert prompts.parse(q) == (q, None)
+    with pytest.raises(ValueError, match="already contains"):
+        prompts.recovery_prompt(p, prompts.RecoveryRecord(Stage.MOVE, "a", "b"))
+
+
+def test_scripted_policy_without_privileged_state_is_a_clear_error():
+    with pytest.raises(ValueError, match="needs privileged state"):
+        ScriptedPolicy().infer_batch([{"observation/state": np.zeros(8, np.float32), "prompt": "x"}])
