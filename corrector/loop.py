@@ -44,7 +44,8 @@ class LoopConfig:
 
 
 class Monitor(Protocol):
-    """Decides interventions. Called every `monitor_every` env steps for the whole batch."""
+    """Decides interventions. `reset(env, state)` once, `on_step(env, state, success)` after every
+    env step (optional), and the call every `monitor_every` env steps for the whole batch."""
 
     def __call__(self, env: Env, state, t: int) -> tuple[np.ndarray, np.ndarray, list]:
         """-> (trigger (N,) bool, routed stage (N,) int `Stage`, context: N `RecoveryRecord`s or None)."""
@@ -96,6 +97,9 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     sched = pert.schedule(perturb.schedule_keys(keys), jnp.asarray(cond_idx))
     state = env.reset(keys)
     events = pert.init_events(sched)
+    if monitor is not None and hasattr(monitor, "reset"):
+        monitor.reset(env, state)
+    on_step = getattr(monitor, "on_step", None)
 
     @jax.jit
     def step(state, events, actions):
@@ -135,8 +139,10 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 errors[i] = policy.last_errors.get(int(j), "policy returned a non-finite chunk")
                 active[i] = False
         actions = np.where(active[:, None], queue[np.arange(n), np.minimum(pos, queue.shape[1] - 1)], hold)
-        state, events, ok = step(state, events, jnp.asarray(actions))
-        ok = np.asarray(ok)
+        state, events, ok_dev = step(state, events, jnp.asarray(actions))
+        if on_step is not None:
+            on_step(env, state, ok_dev)
+        ok = np.asarray(ok_dev)
         t += 1
         steps[active] += 1
         normal_steps[active & ~recovering] += 1
@@ -159,7 +165,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 rec = ctx[i] if ctx is not None and ctx[i] is not None else prompts.RecoveryRecord(
                     Stage(int(stage[i])), prompts.object_name(env.scene.target), prompts.object_name(env.scene.goal))
                 record_prompt[i] = prompts.recovery_prompt(instruction, rec)
-                triggers[i].append({"step": int(steps[i]), "stage": Stage(int(stage[i])).name})
+                triggers[i].append({"step": int(steps[i]), "stage": rec.stage.name, **({"failure": rec.failure} if rec.failure else {})})
             recovering |= fire
             budget[fire] = cfg.recovery_budget
             left[fire] = 0  # drop the pending chunk
@@ -189,11 +195,14 @@ def _observations(env, state, idx, prompt, ids, steps, wants_priv, wants_images)
 
 
 def summarize(records: list[EpisodeRecord]) -> dict:
-    """Success rate per condition, and counts of policy errors."""
+    """Per condition: success rate, triggers, recovery actions, policy errors."""
     out: dict = {}
     for r in records:
-        c = out.setdefault(r.condition, {"episodes": 0, "success": 0, "policy_errors": 0})
+        c = out.setdefault(r.condition, {"episodes": 0, "success": 0, "policy_errors": 0, "triggers": 0,
+                                         "recovery_actions": 0})
         c["episodes"] += 1
+        c["triggers"] += len(r.triggers)
+        c["recovery_actions"] += r.recovery_actions
         c["success"] += int(r.success)
         c["policy_errors"] += int(r.policy_error is not None)
     for c in out.values():

@@ -18,8 +18,9 @@ the moment of the shift, from the then-current scene: a candidate is taken when 
 footprint stays inside the workspace (the table, or on the floor the area LIBERO's regions span)
 and clear of every other object and fixture resting on the surface. If no direction is clear, or
 the target is held in the gripper at that moment, the shift is skipped and `Events` says why.
-A stacked target (on a cookie box, in a drawer) is blocked by its support, so it is only shifted
-where it rests on the surface. Shifted objects keep their height and orientation and start at rest.
+A target that does not rest on the arena surface (on a cookie box, on the stove, in a drawer) is
+not shifted (SKIPPED_BLOCKED): no 0.1 m move keeps it on its support. Shifted objects keep their
+height and orientation and start at rest.
 Same key, same schedule; same schedule and same trajectory, same shift.
 
     pert = Perturber(env)
@@ -222,6 +223,7 @@ class Perturber:
             # Target.
             held = priv.touching[:, self.target, -2] & priv.touching[:, self.target, -1]
             delta_t, ok_t = self._direction(priv, self.target, -1, sched.angle0[:, 0], carried=None)
+            ok_t = ok_t & ~self._off_surface_all(priv)[:, self.target]  # no 0.1 m move keeps it on a box / in a drawer
             do_t = due_t & ~held & ok_t
             outcome_t = jnp.where(held, Shift.SKIPPED_HELD, jnp.where(ok_t, Shift.APPLIED, Shift.SKIPPED_BLOCKED))
             qpos, qvel = d.qpos, d.qvel

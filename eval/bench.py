@@ -28,6 +28,26 @@ POLICY_RES, POLICY_EVERY = 256, 5  # openpi renders 256 and replans every 5 acti
 VERIFIER_RES, VERIFIER_EVERY = 112, 2  # verifier windows are sampled every 2 env steps
 
 
+def overflow_names(data) -> dict:
+    """MJX-Warp's per-world overflow bitmask -> {flag name: worlds with it set}. LS_ITERATIONS /
+    ITERATIONS mean the solver hit its iteration cap (a quality flag); the others mean dropped
+    contacts or constraints and invalidate a run."""
+    flags = getattr(data._impl, "overflow", None)
+    if flags is None:
+        return {}
+    import numpy as np
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    flags = np.asarray(flags)
+    out = {}
+    for m in OverflowType:
+        if m.value and (m.value & (m.value - 1)) == 0:  # single bits only
+            k = int(((flags & m.value) != 0).sum())
+            if k:
+                out[m.name] = k
+    return out
+
+
 def bench_env(suite: str, task: int, worlds: int, steps: int, render: str) -> dict:
     from envs_mjx import scene, suites
     from envs_mjx.env import Env
@@ -65,7 +85,7 @@ def bench_env(suite: str, task: int, worlds: int, steps: int, render: str) -> di
     t0 = time.time()
     state = run(steps, state)
     wall = time.time() - t0
-    overflow = int(jnp.sum(state.data._impl.overflow)) if hasattr(state.data._impl, "overflow") else None
+    overflow = overflow_names(state.data)
     return {"bench": "env", "suite": suite, "task": task, "worlds": worlds, "steps": steps, "render": render,
             "env_steps_per_s": worlds * steps / wall, "wall_s": wall, "reset_and_compile_s": reset_s,
             "step_compile_s": compile_s, "overflow_flags": overflow, "device": str(jax.devices()[0]),

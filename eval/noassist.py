@@ -1,6 +1,7 @@
-"""No Assistance: the frozen policy alone, per task, under the perturbation protocol.
+"""No Assistance (the frozen policy alone) or Rule + Prompt, per task, under the perturbation protocol.
 
     python -m eval.noassist --suite libero_object --seeds 50 [--tasks 0,3] [--condition clean|combined|all]
+    python -m eval.noassist --suite libero_object --seeds 50 --config rule_prompt --condition combined
     python -m eval.noassist --suite libero_spatial --seeds 50 --condition clean,combined --policy ws://127.0.0.1:8000
 
 The embedded stand-in VLA (`scripted`) runs in-process by default; `--policy ws://host:port` uses
@@ -36,9 +37,11 @@ def main(argv=None):
     ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
     ap.add_argument("--condition", default="clean", help="a condition, a comma-separated list, or all")
     ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
+    ap.add_argument("--config", default="no_assist", choices=("no_assist", "rule_prompt"),
+                    help="rule_prompt: the privileged teacher drives the gate and prompt recovery")
     args = ap.parse_args(argv)
 
-    from corrector import loop
+    from corrector import loop, teacher
     from envs_mjx import perturb, scene, suites
     from envs_mjx.env import Env
 
@@ -53,7 +56,7 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     cfg = loop.LoopConfig(max_steps=suite.max_steps)
-    result = {"suite": args.suite, "policy": args.policy, "conditions": conditions, "seeds": args.seeds,
+    result = {"suite": args.suite, "policy": args.policy, "config": args.config, "conditions": conditions, "seeds": args.seeds,
               "max_steps": suite.max_steps, "device": str(jax.devices()[0]), "tasks": {}}
     totals = {c: 0 for c in conditions}
     n_seed = args.seeds
@@ -62,13 +65,15 @@ def main(argv=None):
         env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * len(conditions))
         seeds = np.tile(np.arange(n_seed), len(conditions))
         conds = [c for c in conditions for _ in range(n_seed)]
-        records = loop.run_episodes(env, policy, seeds, conds, cfg)
+        monitor = teacher.RuleMonitor(env) if args.config == "rule_prompt" else None
+        records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor)
         summary = loop.summarize(records)
         entry = {"name": suite.tasks[i], "seconds": round(time.time() - t0, 1), "conditions": summary}
         for c in conditions:
             totals[c] += summary[c]["success"]
             print(f"task {i} {c:>12}: success {summary[c]['success_rate']:6.1%} ({summary[c]['success']}/{n_seed})"
-                  f"  policy errors {summary[c]['policy_errors']}  {suite.tasks[i]}", flush=True)
+                  f"  triggers {summary[c]['triggers']}  policy errors {summary[c]['policy_errors']}  "
+                  f"{suite.tasks[i]}", flush=True)
         result["tasks"][str(i)] = entry
     result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
     print(json.dumps(result))

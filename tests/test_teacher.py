@@ -1,0 +1,104 @@
+"""The privileged rule teacher on hand-built privileged states (no physics): each stage change
+and each failure rule, the alarm that drives the gate, and firing once per incident."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from corrector.stages import Stage
+from corrector.teacher import Failure, Teacher, TeacherConfig
+from envs_mjx.env import Privileged
+
+TARGET = np.array([0.0, 0.0, 0.03])
+GOAL = np.array([0.2, 0.2, 0.01])
+OPEN, CLOSED_ON_OBJ, EMPTY = 0.08, 0.05, 0.001
+
+
+def priv(eef, gap=OPEN, target=TARGET, goal=GOAL, fingers_on=(False, False), vel=0.0):
+    touching = np.zeros((1, 3, 3), bool)
+    touching[0, 0, 1] = touching[0, 1, 0] = fingers_on[0]
+    touching[0, 0, 2] = touching[0, 2, 0] = fingers_on[1]
+    f = lambda x: jnp.asarray(np.asarray(x, np.float32))[None]  # noqa: E731
+    return Privileged(obj_pos=f([target]), obj_quat=f([[1.0, 0, 0, 0]]), obj_vel=f([[vel, 0, 0]]),
+                      fixture_pos=jnp.zeros((1, 0, 3)), fixture_yaw=jnp.zeros((1, 0)), goal_pos=f(goal),
+                      eef_pos=f(eef), eef_mat=f(np.eye(3)), eef_vel=jnp.zeros((1, 3)),
+                      fingers=f([gap / 2, -gap / 2]), touching=jnp.asarray(touching))
+
+
+def run(seq, cfg=TeacherConfig(), success=None):
+    t = Teacher(target=0, cfg=cfg)
+    s = t.init(seq[0])
+    outs = []
+    for i, p in enumerate(seq):
+        ok = jnp.array([success is not None and i >= success])
+        s, o = t.step(s, p, ok)
+        outs.append((Stage(int(o.stage[0])), Failure(int(o.failure[0])), float(o.risk[0]), int(o.route_stage[0])))
+    return outs
+
+
+HOLD = (True, True)
+NOMINAL = [
+    priv([0.0, -0.2, 0.30]),  # far: APPROACH
+    priv([0.0, 0.0, 0.12]),  # above the target: ALIGN
+    priv([0.0, 0.0, 0.04], gap=0.06),  # jaws closing at the target: GRASP
+    priv([0.0, 0.0, 0.04], gap=CLOSED_ON_OBJ, fingers_on=HOLD),
+    priv([0.0, 0.0, 0.10], gap=CLOSED_ON_OBJ, target=[0.0, 0.0, 0.09], fingers_on=HOLD),  # lifted: MOVE
+    priv([0.19, 0.19, 0.10], gap=CLOSED_ON_OBJ, target=[0.19, 0.19, 0.09], fingers_on=HOLD),  # over goal: PLACE
+]
+
+
+def test_nominal_episode_walks_the_stages_without_failures():
+    out = run(NOMINAL + [NOMINAL[-1]], success=6)
+    assert [o[0] for o in out] == [Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.GRASP, Stage.MOVE, Stage.PLACE,
+                                   Stage.SUCCESS]
+    assert all(o[1] == Failure.NONE and o[2] == 0.0 for o in out)
+
+
+def test_target_moved_during_approach_fires_once_and_holds_the_alarm():
+    moved = [0.1, 0.0, 0.03]
+    seq = [priv([0.0, -0.2, 0.30])] + [priv([0.0, -0.1, 0.25], target=moved)] * 4
+    out = run(seq)
+    assert [o[1] for o in out] == [Failure.NONE, Failure.TARGET_MOVED, Failure.NONE, Failure.NONE, Failure.NONE]
+    assert [o[2] for o in out] == [0.0, 1.0, 1.0, 1.0, 1.0]  # sustained for the gate's k samples
+    assert out[-1][3] == Stage.APPROACH
+    # Forward progress (reaching the moved target) clears it.
+    out = run(seq + [priv([0.1, 0.0, 0.12], target=moved)])
+    assert out[-1][0] == Stage.ALIGN and out[-1][2] == 0.0
+
+
+def test_empty_grasp():
+    seq = NOMINAL[:3] + [priv([0.0, 0.0, 0.04], gap=EMPTY)]
+    out = run(seq)
+    assert out[-1][1] == Failure.EMPTY_GRASP and out[-1][3] == Stage.GRASP and out[-1][2] == 1.0
+
+
+def test_drop_during_transport_after_lost_steps():
+    carried = NOMINAL[:5]
+    fallen = priv([0.1, 0.1, 0.15], gap=EMPTY, target=[0.05, 0.05, 0.03])
+    out = run(carried + [fallen] * 3)
+    assert [o[1] for o in out[-3:]] == [Failure.NONE, Failure.NONE, Failure.DROPPED]
+    assert out[-1][3] == Stage.MOVE
+
+
+def test_goal_moved_while_carrying():
+    moved_goal = GOAL + np.array([0.1, 0.0, 0.0])
+    carrying = priv([0.05, 0.05, 0.15], gap=CLOSED_ON_OBJ, target=[0.05, 0.05, 0.14], fingers_on=HOLD, goal=moved_goal)
+    out = run(NOMINAL[:5] + [carrying])
+    assert out[-1][1] == Failure.GOAL_MOVED and out[-1][3] == Stage.PLACE
+
+
+def test_misplaced_release():
+    released = priv([0.3, 0.3, 0.10], gap=OPEN, target=[0.3, 0.3, 0.03])
+    out = run(NOMINAL + [released])
+    assert out[-1][1] == Failure.MISPLACED and out[-1][3] == Stage.PLACE
+
+
+def test_timeout_reenters_the_stalled_stage():
+    cfg = TeacherConfig(timeouts=(5, 60, 40, 100, 60))
+    out = run([priv([0.0, -0.2, 0.30])] * 7, cfg)
+    fired = [i for i, o in enumerate(out) if o[1] == Failure.TIMEOUT]
+    assert fired == [5] and out[5][3] == Stage.APPROACH
+
+
+def test_no_failure_after_success():
+    out = run([priv([0.3, 0.3, 0.10], target=[0.3, 0.3, 0.03])] * 3, TeacherConfig(timeouts=(1, 1, 1, 1, 1)), success=0)
+    assert all(o[0] == Stage.SUCCESS and o[1] == Failure.NONE for o in out)
