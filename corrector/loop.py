@@ -10,11 +10,13 @@ the others. Each control step:
 2. One jitted step: the perturbation protocol (action noise, shifts) and physics, the goal test.
 3. Every `monitor_every` steps the monitor (if any) sees the batch and returns per environment
    (trigger, routed stage, context). On a trigger the pending chunk is dropped and the recovery
-   prompt `q + " Immediate recovery: " + directive` is used for up to `recovery_budget` actions,
-   then `q` is restored.
+   prompt `q + " Immediate recovery: " + directive` is used for `recovery_budget` actions, then
+   `q` is restored. Recovery ends only by its budget (or success), the same rule for Rule + Prompt
+   and Learned + Prompt; a trigger during recovery restarts it with the new directive.
 
 An episode ends at success, at the step cap (normal steps only; recovery actions do not count
-against it), or with `policy_error` when the policy's reply for it failed. `no_assist` is this
+against it, and at most `max_interventions` x `recovery_budget` of them run), or with
+`policy_error` when the policy's reply for it failed. `no_assist` is this
 loop with `monitor=None`.
 """
 
@@ -39,6 +41,7 @@ class LoopConfig:
     replan_steps: int = 5  # actions executed per chunk in normal execution (openpi's LIBERO client)
     recovery_replan_steps: int = 3
     recovery_budget: int = 100  # actions per intervention
+    max_interventions: int = 3  # per episode; later triggers are ignored, which bounds episode length
     max_steps: int = 280  # normal (non-recovery) steps per episode; suites pass their cap
     monitor_every: int = 2  # env steps between monitor samples
 
@@ -120,6 +123,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     record_prompt = [instruction] * n
     errors: list[str | None] = [None] * n
     triggers: list[list] = [[] for _ in range(n)]
+    n_triggers = np.zeros(n, np.int32)
     t = 0
     while active.any():
         need = active & (left <= 0)
@@ -160,13 +164,14 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
         active &= ~success & (normal_steps < cfg.max_steps)
         if monitor is not None and t % cfg.monitor_every == 0 and active.any():
             trig, stage, ctx = monitor(env, state, t)
-            fire = np.asarray(trig) & active
+            fire = np.asarray(trig) & active & (n_triggers < cfg.max_interventions)
             for i in np.nonzero(fire)[0]:
                 rec = ctx[i] if ctx is not None and ctx[i] is not None else prompts.RecoveryRecord(
                     Stage(int(stage[i])), prompts.object_name(env.scene.target), prompts.object_name(env.scene.goal))
                 record_prompt[i] = prompts.recovery_prompt(instruction, rec)
                 triggers[i].append({"step": int(steps[i]), "stage": rec.stage.name, **({"failure": rec.failure} if rec.failure else {})})
             recovering |= fire
+            n_triggers += fire
             budget[fire] = cfg.recovery_budget
             left[fire] = 0  # drop the pending chunk
         if progress is not None:
