@@ -18,7 +18,8 @@ Rules (thresholds in `TeacherConfig`), each a `Failure`:
 - TIMEOUT: no stage change for `timeouts[stage]` steps.
 
 A failure event fires once per incident: the references it compares against are re-read when it
-fires, and its stage is where the fix begins (`RECOVERY_STAGE`). Used as a monitor, the teacher
+fires (so a target that keeps moving, pushed or rolling, fires again each `moved_dist`), and its
+stage is where the fix begins (`RECOVERY_STAGE`). Used as a monitor, the teacher
 drives `corrector.gate` with p = 1 on events and one-hot stages (Rule + Prompt).
 """
 
