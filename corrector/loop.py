@@ -73,11 +73,13 @@ class EpisodeRecord:
 def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConfig(),
                  monitor: Monitor | None = None, episode_ids=None,
                  perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
-                 progress: Callable[[int, int], None] | None = None) -> list[EpisodeRecord]:
+                 progress: Callable[[int, int], None] | None = None, observers=()) -> list[EpisodeRecord]:
     """Runs one episode per world: seeds (N,), conditions (N,) names. Returns N records.
 
     `episode_ids` (N,) int identify episodes to stateful policies (default: the world index); they
     must be distinct within a batch. A policy sees an episode's clock start again at step 0.
+    `observers` get `reset(env, state)` and, after every env step, `on_step(env, state, executed
+    actions (N, 7), success (N,), active (N,) bool)` (e.g. a dataset recorder).
     """
     n = env.nworld
     seeds = np.asarray(seeds)
@@ -103,11 +105,13 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     if monitor is not None and hasattr(monitor, "reset"):
         monitor.reset(env, state)
     on_step = getattr(monitor, "on_step", None)
+    for ob in observers:
+        ob.reset(env, state)
 
     @jax.jit
     def step(state, events, actions):
-        state, events, _ = pert.step(state, sched, events, actions)
-        return state, events, env.success(state)
+        state, events, executed = pert.step(state, sched, events, actions)
+        return state, events, env.success(state), executed
 
     hold = np.tile(np.array([0, 0, 0, 0, 0, 0, -1.0], np.float32), (n, 1))
     queue = np.zeros((n, 1, 7), np.float32)
@@ -143,9 +147,12 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 errors[i] = policy.last_errors.get(int(j), "policy returned a non-finite chunk")
                 active[i] = False
         actions = np.where(active[:, None], queue[np.arange(n), np.minimum(pos, queue.shape[1] - 1)], hold)
-        state, events, ok_dev = step(state, events, jnp.asarray(actions))
+        was_active = active.copy()
+        state, events, ok_dev, executed = step(state, events, jnp.asarray(actions))
         if on_step is not None:
             on_step(env, state, ok_dev)
+        for ob in observers:
+            ob.on_step(env, state, executed, ok_dev, was_active)
         ok = np.asarray(ok_dev)
         t += 1
         steps[active] += 1

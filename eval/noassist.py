@@ -20,16 +20,6 @@ import jax
 import numpy as np
 
 
-def make_policy(spec: str):
-    """"scripted" / "noop" (embedded) or "ws://host:port" (a server)."""
-    from corrector.policy import registry
-    from corrector.policy.client import WebsocketPolicy
-
-    if spec.startswith("ws://"):
-        return WebsocketPolicy.from_uri(spec)
-    return registry.make(spec)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
@@ -42,6 +32,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
 
     from corrector import loop, teacher
+    from corrector.policy import registry
     from envs_mjx import perturb, scene, suites
     from envs_mjx.env import Env
 
@@ -51,7 +42,7 @@ def main(argv=None):
         conditions = perturb.parse_conditions(args.condition)
         if args.seeds < 1:
             raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-        policy = make_policy(args.policy)
+        policy = registry.from_spec(args.policy)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

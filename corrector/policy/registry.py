@@ -50,3 +50,12 @@ def make(name: str, **kwargs) -> Policy:
 def _load_builtins() -> None:
     for module in _BUILTIN_MODULES:
         importlib.import_module(module)
+
+
+def from_spec(spec: str) -> Policy:
+    """A command line's `--policy`: a registered name ("scripted", "noop") or "ws://host:port"."""
+    if spec.startswith("ws://"):
+        from corrector.policy.client import WebsocketPolicy
+
+        return WebsocketPolicy.from_uri(spec)
+    return make(spec)

@@ -1,0 +1,221 @@
+"""Verifier dataset: roll out the frozen policy under the protocol and record what a verifier sees.
+
+    python -m train.collect --suite libero_object --episodes 120 \\
+        --conditions clean,action_noise,target_shift,goal_shift,combined --out data/verifier/object
+    [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64]
+
+`--episodes` per task; episode e runs seed e under condition `conditions[e % len(conditions)]`.
+Every `SAMPLE_EVERY` (2) env steps it stores: agent-view and wrist RGB at 112x112 uint8, the 8-D
+state, the 7-D action actually executed (after noise), the teacher's stage and any teacher failure
+event in the last 2 steps. Rollouts are No Assistance; `--mix-recovery F` runs a fraction F of
+the episodes as Rule + Prompt, so recovery behaviour is in the data too.
+
+Layout (robomimic / LIBERO-like), one HDF5 shard per batch of episodes:
+
+    shard_<task>_<first episode>.hdf5
+      data/ attrs: suite, task, language
+        demo_<episode>/ attrs: seed, condition, config, success, steps, perturbation (JSON)
+          obs/agentview_rgb (T, 112, 112, 3) uint8   obs/eye_in_hand_rgb (T, 112, 112, 3) uint8
+          obs/state (T, 8) float32                    actions (T, 7) float32
+          labels/stage (T,) int8   labels/failure (T,) int8 (corrector.teacher.Failure)   labels/t (T,) int32
+    manifest.json: the run's arguments and every finished shard with its episodes
+
+Shards are written to a temporary name and renamed, then the manifest is rewritten the same way,
+so a killed collection leaves no half-written file; rerunning the same command skips finished
+shards and resumes with the first missing one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+SAMPLE_EVERY = 2  # env steps between stored samples (the verifier's window stride)
+_ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
+
+
+class Recorder:
+    """Loop observer: buffers samples per world until the episode ends (host memory, uint8)."""
+
+    def __init__(self, teacher_cfg=None):
+        from corrector import teacher
+
+        self.teacher_mod = teacher
+        self.teacher_cfg = teacher_cfg or teacher.TeacherConfig()
+
+    def reset(self, env, state) -> None:
+        self.teacher = self.teacher_mod.Teacher.for_env(env, self.teacher_cfg)
+        self.tstate = self.teacher.init(env.privileged(state))
+        n = env.nworld
+        self.buf = [{"agentview_rgb": [], "eye_in_hand_rgb": [], "state": [], "actions": [], "stage": [],
+                     "failure": [], "t": []} for _ in range(n)]
+        self.pending_failure = np.zeros(n, np.int8)
+        self.t = 0
+
+    def on_step(self, env, state, executed, success, active) -> None:
+        self.tstate, out = self.teacher.step(self.tstate, env.privileged(state), success)
+        self.t += 1
+        f = np.asarray(out.failure, np.int8)
+        self.pending_failure = np.where(f != 0, f, self.pending_failure)
+        if self.t % SAMPLE_EVERY:
+            return
+        obs = env.observe(state, images="verifier")
+        arrays = {"agentview_rgb": np.asarray(obs["agentview"]), "eye_in_hand_rgb": np.asarray(obs["wrist"]),
+                  "state": np.asarray(obs["state"], np.float32), "actions": np.asarray(executed, np.float32),
+                  "stage": np.asarray(out.stage, np.int8), "failure": self.pending_failure}
+        for i in np.nonzero(active)[0]:
+            b = self.buf[i]
+            for k, v in arrays.items():
+                b[k].append(v[i])
+            b["t"].append(self.t)
+        self.pending_failure = np.zeros_like(self.pending_failure)
+
+
+def write_shard(path: str, suite: str, task: int, language: str, episodes: list[int], records, recorder,
+                configs: list[str]) -> None:
+    """Atomic: writes `path + ".tmp"`, then renames."""
+    import h5py
+
+    tmp = path + ".tmp"
+    with h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        data.attrs.update({"suite": suite, "task": task, "language": language})
+        for e, rec, buf, cfg in zip(episodes, records, recorder.buf, configs):
+            g = data.create_group(f"demo_{e}")
+            g.attrs.update({"seed": rec.seed, "condition": rec.condition, "config": cfg, "success": rec.success,
+                            "steps": rec.steps, "perturbation": json.dumps(rec.perturbation),
+                            "triggers": json.dumps(rec.triggers)})
+            t = len(buf["t"])
+            obs = g.create_group("obs")
+            for k in ("agentview_rgb", "eye_in_hand_rgb"):
+                obs.create_dataset(k, data=np.stack(buf[k]) if t else np.zeros((0, 112, 112, 3), np.uint8),
+                                   compression="gzip", compression_opts=1, chunks=True if t else None)
+            obs.create_dataset("state", data=np.asarray(buf["state"], np.float32).reshape(t, 8))
+            g.create_dataset("actions", data=np.asarray(buf["actions"], np.float32).reshape(t, 7))
+            lab = g.create_group("labels")
+            lab.create_dataset("stage", data=np.asarray(buf["stage"], np.int8))
+            lab.create_dataset("failure", data=np.asarray(buf["failure"], np.int8))
+            lab.create_dataset("t", data=np.asarray(buf["t"], np.int32))
+    os.replace(tmp, path)
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="libero_object")
+    ap.add_argument("--episodes", type=int, default=120, help="episodes per task")
+    ap.add_argument("--conditions", default="clean,action_noise,target_shift,goal_shift,combined")
+    ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
+    ap.add_argument("--out", required=True, help="output folder (created; reruns resume in it)")
+    ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
+    ap.add_argument("--mix-recovery", type=float, default=0.0, help="fraction of episodes run as Rule + Prompt")
+    ap.add_argument("--shard-size", type=int, default=64, help="episodes per batch and shard")
+    ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
+    args = ap.parse_args(argv)
+
+    from tqdm import tqdm
+
+    from corrector import loop, teacher
+    from envs_mjx import perturb, scene, suites
+    from envs_mjx.env import Env
+    from corrector.policy.registry import from_spec
+
+    try:
+        suite = suites.get_suite(args.suite)
+        tasks = suites.parse_task_list(args.suite, args.tasks)
+        conditions = perturb.parse_conditions(args.conditions)
+        if args.episodes < 1 or args.shard_size < 1:
+            raise ValueError("--episodes and --shard-size must be >= 1")
+        if not 0.0 <= args.mix_recovery <= 1.0:
+            raise ValueError(f"--mix-recovery {args.mix_recovery} is not a fraction in [0, 1]")
+        policy = from_spec(args.policy)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    os.makedirs(args.out, exist_ok=True)
+    manifest_path = os.path.join(args.out, "manifest.json")
+    run_args = {"suite": args.suite, "episodes": args.episodes, "conditions": conditions, "policy": args.policy,
+                "mix_recovery": args.mix_recovery, "shard_size": args.shard_size, "max_steps": args.max_steps,
+                "sample_every": SAMPLE_EVERY}
+    manifest = {"args": run_args, "shards": {}}
+    if os.path.exists(manifest_path):
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+        if manifest["args"] != run_args:
+            print(f"error: {args.out} holds a collection made with other arguments ({manifest['args']}); "
+                  "use another --out or the same arguments to resume", file=sys.stderr)
+            return 2
+    cfg = loop.LoopConfig(max_steps=args.max_steps or suite.max_steps)
+    plan = [(i, e0) for i in tasks for e0 in range(0, args.episodes, args.shard_size)]
+    total = len(tasks) * args.episodes
+    done = sum(len(s["episodes"]) for s in manifest["shards"].values())
+    bar = tqdm(total=total, initial=done, unit="ep", desc=args.suite)
+    t0 = time.time()
+    for task, e0 in plan:
+        name = f"shard_{task}_{e0}.hdf5"
+        if name in manifest["shards"]:
+            continue
+        episodes = list(range(e0, min(e0 + args.shard_size, args.episodes)))
+        n = len(episodes)
+        key = (args.suite, task, n)
+        if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
+            _ENVS.clear()
+            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=n)
+        env = _ENVS[key]
+        conds = [conditions[e % len(conditions)] for e in episodes]
+        # Rule + Prompt for a deterministic fraction of the episodes (by episode index).
+        rule = np.array([(e * 0.6180339887) % 1.0 < args.mix_recovery for e in episodes])
+        rec = Recorder()
+        if rule.any():
+            mon = teacher.RuleMonitor(env)
+            masked = _MaskedMonitor(mon, rule)
+        else:
+            masked = None
+        records = loop.run_episodes(env, policy, np.asarray(episodes), conds, cfg, monitor=masked, observers=[rec])
+        configs = ["rule_prompt" if r else "no_assist" for r in rule]
+        write_shard(os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec,
+                    configs)
+        manifest["shards"][name] = {"task": task, "episodes": episodes,
+                                    "success": [r.success for r in records], "samples": [len(b["t"]) for b in rec.buf]}
+        _write_json(manifest_path, manifest)
+        bar.update(n)
+    bar.close()
+    shards = manifest["shards"].values()
+    summary = {"out": args.out, "episodes": sum(len(s["episodes"]) for s in shards),
+               "samples": sum(sum(s["samples"]) for s in shards),
+               "success_rate": float(np.mean([x for s in shards for x in s["success"]])) if shards else None,
+               "seconds": round(time.time() - t0, 1)}
+    print(json.dumps(summary))
+    return 0
+
+
+class _MaskedMonitor:
+    """A monitor that only triggers in the worlds of `mask` (the Rule + Prompt share of a batch)."""
+
+    def __init__(self, inner, mask):
+        self.inner, self.mask = inner, mask
+
+    def reset(self, env, state):
+        self.inner.reset(env, state)
+
+    def on_step(self, env, state, success):
+        self.inner.on_step(env, state, success)
+
+    def __call__(self, env, state, t):
+        trig, route, ctx = self.inner(env, state, t)
+        return np.asarray(trig) & self.mask, route, ctx
+
+
+if __name__ == "__main__":
+    sys.exit(main())
