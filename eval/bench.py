@@ -148,6 +148,8 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
     obs = [{"observation/image": image, "observation/wrist_image": wrist,
             "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": "put the bowl on the plate"}
            for _ in range(batch)]
+    if registry.make(policy).metadata.get("needs_privileged"):
+        _add_privileged(obs, rng)
     with contextlib.ExitStack() as stack:
         if transport == "websocket":
             server = stack.enter_context(serve(registry.make(policy), "127.0.0.1", 0))
@@ -156,7 +158,10 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
             pol = registry.make(policy)
         pol.infer_batch(obs)
         lat, failed = [], 0
-        for _ in range(iters):
+        for it in range(iters):
+            for o in obs:  # a stateful policy sees its episodes advance by one replan interval
+                if "privileged/t" in o:
+                    o["privileged/t"] = np.int32(POLICY_EVERY * (it + 1))
             t0 = time.perf_counter()
             pol.infer_batch(obs)
             lat.append(time.perf_counter() - t0)
@@ -167,6 +172,30 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
             "requests_per_s": batch * iters / sum(lat), "batch_p50_ms": float(np.percentile(lat_ms, 50)),
             "batch_p95_ms": float(np.percentile(lat_ms, 95)), "failed_rows": failed,
             "request_bytes": len(wire.packb(obs[0])), "cpus": os.cpu_count()}
+
+
+def _add_privileged(obs: list[dict], rng) -> None:
+    """Privileged keys for policies that declare needs_privileged (the stand-in VLA): LIBERO-Object
+    task 0's geometry, the hand at its home pose, targets scattered on the floor."""
+    import numpy as np
+
+    from corrector.policy.scripted import privileged_obs
+    from envs_mjx import scene, suites
+    from envs_mjx.env import Env, Privileged
+
+    env = Env(scene.build_scene(suites.load("libero_object", 0)), nworld=1)
+    n, k = len(obs), len(env.scene.movable)
+    obj = np.zeros((n, k, 3), np.float32)
+    obj[:, :, :2] = rng.uniform(-0.25, 0.25, (n, k, 2))
+    obj[:, :, 2] = 0.04
+    priv = Privileged(obj_pos=obj, obj_quat=np.tile([1.0, 0, 0, 0], (n, k, 1)), obj_vel=np.zeros((n, k, 3)),
+                      fixture_pos=np.zeros((n, 0, 3)), fixture_yaw=np.zeros((n, 0)),
+                      goal_pos=np.tile([0.1, 0.25, 0.07], (n, 1)), eef_pos=np.tile([-0.15, 0.0, 0.25], (n, 1)),
+                      eef_mat=np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1)), eef_vel=np.zeros((n, 3)),
+                      fingers=np.tile([0.04, -0.04], (n, 1)), touching=np.zeros((n, k + 2, k + 2), bool))
+    for i, (o, p) in enumerate(zip(obs, privileged_obs(env, priv))):
+        o.update(p)
+        o["privileged/episode"], o["privileged/t"] = np.int64(i), np.int32(0)
 
 
 def main(argv=None):
