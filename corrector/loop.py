@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from corrector import prompts
-from corrector.policy import scripted
+from corrector.policy import privileged
 from corrector.stages import Stage
 from envs_mjx import perturb
 from envs_mjx.env import Env
@@ -137,9 +137,10 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
             chunks = policy.infer_batch(obs)
             bad = ~np.isfinite(chunks).all(axis=(1, 2))
             h = chunks.shape[1]
-            if queue.shape[1] != h:
-                queue = np.zeros((n, h, 7), np.float32) if queue.shape[1] < h else queue[:, :h]
-            queue[idx] = np.nan_to_num(chunks)
+            if queue.shape[1] < h:  # longer chunks than before: widen, keeping the other worlds' queues
+                queue = np.pad(queue, ((0, 0), (0, h - queue.shape[1]), (0, 0)))
+            queue[idx] = 0.0
+            queue[idx, :h] = np.nan_to_num(chunks)
             pos[idx] = 0
             left[idx] = np.where(recovering[idx], cfg.recovery_replan_steps, cfg.replan_steps)
             for j in np.nonzero(bad)[0]:
@@ -174,7 +175,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
             fire = np.asarray(trig) & active & (n_triggers < cfg.max_interventions)
             for i in np.nonzero(fire)[0]:
                 rec = ctx[i] if ctx is not None and ctx[i] is not None else prompts.RecoveryRecord(
-                    Stage(int(stage[i])), prompts.object_name(env.scene.target), prompts.object_name(env.scene.goal))
+                    Stage(int(stage[i])), *prompts.context_names(env.scene))
                 record_prompt[i] = prompts.recovery_prompt(instruction, rec)
                 triggers[i].append({"step": int(steps[i]), "stage": rec.stage.name, **({"failure": rec.failure} if rec.failure else {})})
             recovering |= fire
@@ -198,9 +199,9 @@ def _observations(env, state, idx, prompt, ids, steps, wants_priv, wants_images)
         for o, i in zip(out, idx):
             o["observation/image"], o["observation/wrist_image"] = img[i], wrist[i]
     if wants_priv:
-        priv = scripted.privileged_obs(env, env.privileged(state))
-        for o, i in zip(out, idx):
-            o.update(priv[i])
+        priv = privileged.privileged_obs(env, env.privileged(state), idx)
+        for o, p, i in zip(out, priv, idx):
+            o.update(p)
             o["privileged/episode"] = np.int64(ids[i])
             o["privileged/t"] = np.int32(steps[i])
     return out

@@ -71,6 +71,11 @@ def parse(prompt: str) -> tuple[str, Stage | None]:
     return q, Stage.UNKNOWN_FAILURE
 
 
+def context_names(scene) -> tuple[str, str]:
+    """(object, goal) words for a scene's recovery records: "alphabet soup", "basket"."""
+    return object_name(scene.target), object_name(scene.goal_owner or scene.goal)
+
+
 def object_name(instance: str) -> str:
     """BDDL instance name -> words: "alphabet_soup_1" -> "alphabet soup"."""
     base = re.sub(r"_\d+$", "", instance)

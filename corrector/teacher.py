@@ -191,9 +191,7 @@ class RuleMonitor:
 
     def __init__(self, env, cfg: TeacherConfig = TeacherConfig(), gate_cfg: gate.GateConfig = gate.GateConfig()):
         self.teacher, self.gate_cfg = Teacher.for_env(env, cfg), gate_cfg
-        self.object = prompts.object_name(env.scene.target)
-        goal_owner = env.scene.goal if env.scene.goal in env.scene.infos else env._tables.site_local[env.scene.goal][0]
-        self.goal = prompts.object_name(goal_owner)
+        self.object, self.goal = prompts.context_names(env.scene)
         self.state = self.gate = self.out = None
         self.failures = None  # (N,) last failure type seen, for the records
 

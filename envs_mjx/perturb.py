@@ -144,9 +144,9 @@ class Perturber:
 
     def __init__(self, env: Env, cfg: PerturbConfig = PerturbConfig()):
         self.env, self.cfg = env, cfg
-        sc, tb = env.scene, env._tables
+        sc = env.scene
         self.target = sc.movable.index(sc.target)
-        owner = sc.goal if sc.goal in sc.infos else tb.site_local.get(sc.goal, (None,))[0]
+        owner = sc.goal_owner
         # The goal receptacle: a movable object (basket, plate) or a fixture (cabinet, stove);
         # None for an arena region, which has no body to move.
         self.goal_obj = sc.movable.index(owner) if owner in sc.movable else -1

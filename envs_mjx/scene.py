@@ -86,6 +86,17 @@ class Scene:
     target: str  # goal's first argument: the object to move
     goal: str  # goal's second argument: an object or a region/site full name
 
+    @property
+    def goal_owner(self) -> str | None:
+        """The object or fixture the goal belongs to (the goal itself, or the owner of a goal
+        site such as `basket_1_contain_region`); None for an arena region."""
+        if self.goal in self.infos:
+            return self.goal
+        for inst, info in self.infos.items():
+            if self.goal in (f"{inst}_{s}" for s in info.sites):
+                return inst
+        return None
+
     def body_id(self, name: str) -> int:
         return self.model.body(name).id
 

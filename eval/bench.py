@@ -179,7 +179,7 @@ def _add_privileged(obs: list[dict], rng) -> None:
     task 0's geometry, the hand at its home pose, targets scattered on the floor."""
     import numpy as np
 
-    from corrector.policy.scripted import privileged_obs
+    from corrector.policy.privileged import privileged_obs
     from envs_mjx import scene, suites
     from envs_mjx.env import Env, Privileged
 

@@ -20,14 +20,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval import grid
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--suite", default="libero_object")
-    ap.add_argument("--seeds", type=int, default=50, help="episodes per task and condition (seeds 0..N-1)")
-    ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
-    ap.add_argument("--condition", default="clean", help="clean, action_noise, target_shift, goal_shift, "
-                                                          "combined, a comma-separated list, or all")
+    grid.add_arguments(ap)
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
     args = ap.parse_args(argv)
 
@@ -35,14 +33,11 @@ def main(argv=None):
     from envs_mjx.env import Env
 
     try:
-        suite = suites.get_suite(args.suite)
-        tasks = suites.parse_task_list(args.suite, args.tasks)
-        conditions = perturb.parse_conditions(args.condition)
-        if args.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        g = grid.parse(args)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    suite, tasks, conditions = g.suite, g.tasks, g.conditions
     steps = args.max_steps or suite.max_steps
     result = {"suite": args.suite, "conditions": conditions, "seeds": args.seeds, "max_steps": steps,
               "device": str(jax.devices()[0]), "tasks": {}}
@@ -52,9 +47,9 @@ def main(argv=None):
         t0 = time.time()
         env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * n_cond)
         perturb.Perturber(env).check(conditions)
-        # World w runs seed w % n_seed under condition w // n_seed.
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.tile(jnp.arange(n_seed), n_cond))
-        cond = jnp.repeat(jnp.array([perturb.condition_index(c) for c in conditions]), n_seed)
+        seeds, conds = g.worlds()
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds))
+        cond = jnp.array([perturb.condition_index(c) for c in conds])
         ok, when, _, ev = expert.rollout(env, keys, steps, conditions=cond)
         ok, when = np.asarray(ok).reshape(n_cond, n_seed), np.asarray(when).reshape(n_cond, n_seed)
         tgt, goal = np.asarray(ev.target).reshape(n_cond, n_seed), np.asarray(ev.goal).reshape(n_cond, n_seed)

@@ -17,15 +17,13 @@ import sys
 import time
 
 import jax
-import numpy as np
+
+from eval import grid
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--suite", default="libero_object")
-    ap.add_argument("--seeds", type=int, default=50, help="episodes per task and condition (seeds 0..N-1)")
-    ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
-    ap.add_argument("--condition", default="clean", help="a condition, a comma-separated list, or all")
+    grid.add_arguments(ap)
     ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
     ap.add_argument("--config", default="no_assist", choices=("no_assist", "rule_prompt"),
                     help="rule_prompt: the privileged teacher drives the gate and prompt recovery")
@@ -33,19 +31,16 @@ def main(argv=None):
 
     from corrector import loop, teacher
     from corrector.policy import registry
-    from envs_mjx import perturb, scene, suites
+    from envs_mjx import scene, suites
     from envs_mjx.env import Env
 
     try:
-        suite = suites.get_suite(args.suite)
-        tasks = suites.parse_task_list(args.suite, args.tasks)
-        conditions = perturb.parse_conditions(args.condition)
-        if args.seeds < 1:
-            raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
+        g = grid.parse(args)
         policy = registry.from_spec(args.policy)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    suite, tasks, conditions = g.suite, g.tasks, g.conditions
     cfg = loop.LoopConfig(max_steps=suite.max_steps)
     result = {"suite": args.suite, "policy": args.policy, "config": args.config, "conditions": conditions, "seeds": args.seeds,
               "max_steps": suite.max_steps, "device": str(jax.devices()[0]), "tasks": {}}
@@ -54,8 +49,7 @@ def main(argv=None):
     for i in tasks:
         t0 = time.time()
         env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * len(conditions))
-        seeds = np.tile(np.arange(n_seed), len(conditions))
-        conds = [c for c in conditions for _ in range(n_seed)]
+        seeds, conds = g.worlds()
         monitor = teacher.RuleMonitor(env) if args.config == "rule_prompt" else None
         records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor)
         summary = loop.summarize(records)

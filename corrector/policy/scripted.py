@@ -16,8 +16,7 @@ It reads its instruction: a prompt carrying `Immediate recovery: <directive>` (s
 `corrector.prompts`) makes it re-perceive and re-enter the stage the directive names. A plain
 instruction again (recovery over) leaves it where it is.
 
-Inputs are openpi observations plus `privileged/*` keys (`PRIVILEGED_KEYS`, built by
-`privileged_obs`): in-process the loop adds them; over the wire the server's metadata declares
+Inputs are openpi observations plus `privileged/*` keys (`corrector.policy.privileged`): in-process the loop adds them; over the wire the server's metadata declares
 `needs_privileged` and the client adds them (a real openpi server never receives them). Memory
 (stage, latched positions, the predicted course of the last chunk) is kept per episode, keyed by
 `privileged/episode`; `privileged/t` tells it how many actions of its last chunk ran.
@@ -33,15 +32,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from corrector import prompts
-from corrector.policy import registry, stack_replies
+from corrector.policy import privileged, registry, stack_replies
 from corrector.stages import Stage
 from envs_mjx import expert, robot, rotations
 from envs_mjx.env import Privileged
 from envs_mjx.expert import ExpertConfig, ExpertState, Phase
 
-# Per-observation privileged keys: the target's pose, the goal, the hand; the task's geometry.
-PRIVILEGED_KEYS = ("target_pos", "target_quat", "goal_pos", "eef_pos", "eef_mat", "eef_vel", "fingers")
-TASK_KEYS = ("half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "robot_xy", "surface_z")
 FINGER_SPEED = 0.005  # m per step: a full 0.04 m finger swing takes 8 control steps
 MEMORY_CAP = 200_000  # episodes remembered (oldest forgotten first)
 
@@ -59,38 +55,6 @@ class ScriptedConfig:
     retry: bool = False
     track_ratio: float = 0.87  # fraction of a commanded displacement its motion model assumes (measured)
     expert: ExpertConfig = ExpertConfig()
-
-
-def privileged_obs(env, priv: Privileged) -> list[dict]:
-    """Batch `Privileged` (N worlds) -> N dicts of `privileged/*` keys (without episode and t)."""
-    k = expert._consts(env)
-    a = {
-        "target_pos": np.asarray(priv.obj_pos[:, k.target], np.float32),
-        "target_quat": np.asarray(priv.obj_quat[:, k.target], np.float32),
-        "goal_pos": np.asarray(priv.goal_pos, np.float32),
-        "eef_pos": np.asarray(priv.eef_pos, np.float32),
-        "eef_mat": np.asarray(priv.eef_mat, np.float32),
-        "eef_vel": np.asarray(priv.eef_vel, np.float32),
-        "fingers": np.asarray(priv.fingers, np.float32),
-    }
-    task = {
-        "half": np.asarray(k.half, np.float32), "grasp_rim": k.grasp == "rim", "goal_is_site": k.goal_is_site,
-        "goal_half_z": float(k.goal_half_z),
-        "rim_dir": np.asarray(k.rim_dir if k.rim_dir is not None else (np.nan, np.nan), np.float32),
-        "robot_xy": np.asarray(k.robot_xy, np.float32), "surface_z": float(k.surface_z),
-    }
-    task = {f"privileged/task/{n}": v for n, v in task.items()}
-    return [{**{f"privileged/{n}": v[i] for n, v in a.items()}, **task} for i in range(a["eef_pos"].shape[0])]
-
-
-def _task_consts(obs: dict) -> expert._TaskConsts:
-    g = lambda n: obs[f"privileged/task/{n}"]  # noqa: E731
-    rim = np.asarray(g("rim_dir"), np.float64)
-    return expert._TaskConsts(
-        target=0, half=tuple(float(v) for v in g("half")), grasp="rim" if bool(g("grasp_rim")) else "body",
-        goal_is_site=bool(g("goal_is_site")), goal_half_z=float(g("goal_half_z")),
-        rim_dir=None if np.isnan(rim).any() else tuple(rim), robot_xy=tuple(float(v) for v in g("robot_xy")),
-        surface_z=float(g("surface_z")))
 
 
 @dataclasses.dataclass
@@ -125,14 +89,14 @@ class ScriptedPolicy:
     def infer_batch(self, obs_list: list[dict]) -> np.ndarray:
         self.last_errors = {}
         for i, o in enumerate(obs_list):
-            missing = [f"privileged/{n}" for n in (*PRIVILEGED_KEYS, "episode", "t") if f"privileged/{n}" not in o]
+            missing = [f"privileged/{n}" for n in (*privileged.PRIVILEGED_KEYS, "episode", "t") if f"privileged/{n}" not in o]
             if missing:
                 raise ValueError(f"observation {i} lacks {missing}: the scripted policy needs privileged state "
                                  "(the loop adds it in-process; over the wire the client does, because the "
                                  "server's metadata says needs_privileged)")
-        consts = _task_consts(obs_list[0])
+        consts = privileged.task_consts(obs_list[0])
         for i, o in enumerate(obs_list[1:], 1):
-            if _task_consts(o) != consts:
+            if privileged.task_consts(o) != consts:
                 raise ValueError(f"observation {i} is from another task than observation 0; send one task per batch")
         mems = [self._recall(o) for o in obs_list]
         belief, es = self._belief(obs_list, mems)
