@@ -1,0 +1,103 @@
+"""Monitors by configuration name, and one batch that mixes configurations world by world.
+
+    monitor = PerWorld({"rule_prompt": RuleMonitor(env), "learned_prompt": learned}, configs)
+    loop.run_episodes(env, policy, seeds, conditions, cfg, monitor=monitor)
+
+`configs` (N,) names each world's configuration. Every inner monitor sees the whole batch (MJX
+batches over worlds, so a monitor costs the same for one world as for all) but only its own worlds'
+triggers pass; `no_assist` worlds (no monitor) never trigger, so their records are those of a
+`monitor=None` run. `reset` and `on_step` are forwarded with whatever extra arguments the loop passes
+(e.g. `executed`), to each inner monitor that accepts them.
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+
+from corrector.stages import Stage
+
+CONFIGS = ("no_assist", "rule_prompt", "learned_prompt")  # the paper's three, in its row order
+NEEDS_VERIFIER = ("learned_prompt",)
+
+
+def check_configs(names) -> list[str]:
+    """Validated configuration names (ValueError naming the unknown ones and the known)."""
+    names = list(names)
+    bad = [c for c in names if c not in CONFIGS]
+    if bad or not names:
+        raise ValueError(f"unknown configuration(s) {', '.join(map(repr, bad)) or '(none given)'}; "
+                         f"choose from {', '.join(CONFIGS)}")
+    return names
+
+
+def build(config: str, env, verifier: str | None = None):
+    """The monitor of one configuration over `env`'s batch: None for no_assist."""
+    check_configs([config])
+    if config == "no_assist":
+        return None
+    if config == "rule_prompt":
+        from corrector import teacher
+
+        return teacher.RuleMonitor(env)
+    if verifier is None:
+        raise ValueError("learned_prompt needs a verifier checkpoint; pass --verifier PATH")
+    from corrector import learned  # imported only here: it pulls in the verifier's model code
+
+    return learned.LearnedMonitor.load(verifier, env)
+
+
+class PerWorld:
+    """A loop monitor that runs one monitor per configuration, each masked to its own worlds.
+
+    Args:
+        monitors: configuration name -> monitor (None or absent for no_assist).
+        configs: (N,) configuration name of each world.
+    """
+
+    def __init__(self, monitors: dict, configs):
+        configs = np.asarray(configs)
+        self.parts = [(m, configs == name) for name, m in monitors.items() if m is not None and (configs == name).any()]
+
+    def reset(self, env, state) -> None:
+        for m, _ in self.parts:
+            if hasattr(m, "reset"):
+                m.reset(env, state)
+
+    def on_step(self, env, state, *args, **kwargs) -> None:
+        for m, _ in self.parts:
+            fn = getattr(m, "on_step", None)
+            if fn is not None:
+                _call_accepting(fn, env, state, *args, **kwargs)
+
+    def __call__(self, env, state, t):
+        n = env.nworld
+        trig = np.zeros(n, bool)
+        route = np.full(n, int(Stage.UNKNOWN_FAILURE), np.int32)
+        ctx: list = [None] * n
+        for m, mask in self.parts:
+            tr, ro, cx = m(env, state, t)
+            tr, ro = np.asarray(tr, bool), np.asarray(ro)
+            trig |= tr & mask
+            route = np.where(mask, ro, route)
+            if cx is not None:
+                for i in np.nonzero(mask)[0]:
+                    ctx[i] = cx[i]
+        return trig, route, ctx
+
+
+def _call_accepting(fn, *args, **kwargs):
+    """fn(*args, **kwargs), dropping trailing positional and keyword extras fn does not take (a
+    monitor written before the loop passed `executed` keeps working)."""
+    try:
+        sig = inspect.signature(fn)
+    except (TypeError, ValueError):
+        return fn(*args, **kwargs)
+    params = sig.parameters.values()
+    if not any(p.kind is p.VAR_KEYWORD for p in params):
+        kwargs = {k: v for k, v in kwargs.items() if k in sig.parameters}
+    if not any(p.kind is p.VAR_POSITIONAL for p in params):
+        positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name not in kwargs]
+        args = args[:len(positional)]
+    return fn(*args, **kwargs)

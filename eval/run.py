@@ -1,0 +1,392 @@
+"""The paper's closed-loop evaluation: suites x tasks x configurations x conditions x seeds, into a
+resumable results store.
+
+    python -m eval.run                                   # the small default grid, a few minutes on a CPU
+    python -m eval.run --suites libero_object,libero_spatial --configs no_assist,rule_prompt,learned_prompt \\
+        --conditions clean,action_noise,target_shift,goal_shift,combined --episodes-per-condition 1000 \\
+        --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N]
+    python -m eval.report results/NAME                   # tables, figures, videos from the store
+
+Defaults (the README's quick start): LIBERO-Object task 0, `no_assist,rule_prompt`, `clean,combined`,
+2 episodes per condition, the embedded stand-in VLA (`scripted`), out `results/default`.
+
+Grid. `--episodes-per-condition E` episodes of each (suite, configuration, condition) are spread
+evenly over the selected tasks of the suite: seeds 0..E/T-1 of each of its T tasks (1000 over 10
+tasks = seeds 0..99 per task). A count that T does not divide is refused (the table would weight the
+tasks unequally). Every configuration and condition of a (task, seed) starts from the same initial
+state with the same shift schedule (both functions of the seed alone, `envs_mjx.perturb`).
+
+Batches. One task at a time (MJX batches worlds of one model); its (condition, seed, configuration)
+worlds in that order, so the configurations of a seed sit side by side, cut into batches of at most
+`--max-worlds` (default 4096 on a GPU, 8 on a CPU) of near-equal size, the last padded with copies
+of its first world whose records are dropped. One `loop.run_episodes` call per batch, with a
+`corrector.monitors.PerWorld` monitor that masks each configuration's triggers to its own worlds.
+Each world's episode id (`episode_id`, the store's `episode`) is a function of (task, configuration,
+condition, seed), so a policy with per-episode randomness (the stand-in's `notice_prob`) repeats
+itself in any batch layout; the loop requires distinct ids in a batch, so configurations of one seed
+draw differently.
+
+Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
+(`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
+already stored, so a killed run resumes losing at most the batch in flight; rerunning a finished
+command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
+policy, verifier and its hash, episodes per condition) must match the command's; the grid itself
+(suites, tasks, configurations, conditions) may grow between runs.
+
+Every input is checked before anything is built (exit 2, the message says what to change): unknown
+suite, task, condition or configuration, learned_prompt without an existing `--verifier`, a policy
+server that does not answer within `PROBE_TIMEOUT_S`, a results folder of another protocol. A tqdm
+bar shows episodes done, rate and ETA over the whole grid; a success table (suite x configuration x
+condition) and one JSON line are printed last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from corrector import monitors
+from eval import store as store_mod
+
+DEFAULTS = {"suites": "libero_object", "tasks": "0", "configs": "no_assist,rule_prompt",
+            "conditions": "clean,combined", "episodes": 2, "policy": "scripted", "out": "results/default"}
+GPU_MAX_WORLDS = 4096  # 112 px renders of 4096 worlds fit one H100 with the policy's batch (docs/BENCHMARKS.md)
+CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
+PROBE_TIMEOUT_S = 3.0  # s to wait for a policy server before refusing to start
+SEED_SPAN = 100_000  # seeds per (task, configuration, condition) that episode ids can tell apart
+PAD_EPISODE = 2_000_000_000  # episode ids of padding worlds (above every real id)
+ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
+
+_ENVS: collections.OrderedDict = collections.OrderedDict()  # (suite, task, nworld) -> (Env, {config: monitor})
+
+
+class ConfigError(ValueError):
+    """A bad command line or results folder: reported as `error: ...`, exit code 2."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """The grid of one command. `tasks[suite]` are its task indices; seeds 0..seeds_per_task[suite]-1."""
+
+    suites: tuple[str, ...]
+    tasks: dict
+    configs: tuple[str, ...]
+    conditions: tuple[str, ...]
+    episodes_per_condition: int
+
+    def seeds_per_task(self, suite: str) -> int:
+        return self.episodes_per_condition // len(self.tasks[suite])
+
+    def keys(self, suite: str, task: int) -> list[tuple[str, str, int]]:
+        """(config, condition, seed) of one task in batch order: condition, seed, then configuration."""
+        return [(cfg, cond, seed) for cond in self.conditions for seed in range(self.seeds_per_task(suite))
+                for cfg in self.configs]
+
+    def total(self) -> int:
+        return sum(len(self.tasks[s]) * self.seeds_per_task(s) for s in self.suites) * len(self.configs) * len(self.conditions)
+
+
+def episode_id(task: int, config: str, condition: str, seed: int) -> int:
+    """The episode id a policy sees (and the store's `episode`): distinct over a suite's grid."""
+    from envs_mjx import perturb
+
+    return ((task * len(monitors.CONFIGS) + monitors.CONFIGS.index(config)) * len(perturb.CONDITIONS)
+            + perturb.condition_index(condition)) * SEED_SPAN + seed
+
+
+def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, episodes: int) -> Plan:
+    """Validated grid; ConfigError says what was wrong."""
+    from envs_mjx import perturb
+    from envs_mjx import suites as suites_mod
+
+    try:
+        names = [s.strip() for s in suites.split(",") if s.strip()]
+        if not names:
+            raise ValueError("no suite given; pass e.g. --suites libero_object")
+        task_lists = {s: suites_mod.parse_task_list(s, tasks) for s in names}  # validates the suite too
+        conds = perturb.parse_conditions(conditions)
+        cfgs = monitors.check_configs([c.strip() for c in configs.split(",") if c.strip()])
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+    if episodes < 1:
+        raise ConfigError(f"--episodes-per-condition must be >= 1, got {episodes}")
+    for s, ts in task_lists.items():
+        if episodes % len(ts):
+            lo, hi = episodes // len(ts) * len(ts), -(-episodes // len(ts)) * len(ts)
+            raise ConfigError(f"--episodes-per-condition {episodes} does not spread evenly over the {len(ts)} "
+                              f"selected tasks of {s}; pass a multiple of {len(ts)} (e.g. {lo or hi} or {hi})")
+        if episodes // len(ts) > SEED_SPAN:
+            raise ConfigError(f"at most {SEED_SPAN} seeds per task; {episodes // len(ts)} requested for {s}")
+    for dup, what in ((names, "suite"), (conds, "condition"), (cfgs, "configuration")):
+        if len(set(dup)) != len(dup):
+            raise ConfigError(f"a {what} is listed twice in {dup}")
+    return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes)
+
+
+def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict | None) -> dict:
+    """The settings a results folder is bound to (`loop.max_steps` None: each suite's own cap)."""
+    from corrector import gate, teacher
+
+    out = {"loop": dataclasses.asdict(loop_cfg), "perturb": dataclasses.asdict(perturb_cfg),
+           "gate": dataclasses.asdict(gate.GateConfig()), "teacher": dataclasses.asdict(teacher.TeacherConfig()),
+           "policy": policy, "episodes_per_condition": episodes}
+    if verifier is not None:
+        out["verifier"] = verifier
+    return out
+
+
+def loop_config(proto: dict, suite: str):
+    """The `LoopConfig` of a stored protocol for one suite."""
+    from corrector import loop
+    from envs_mjx import suites
+
+    fields = dict(proto["loop"])
+    fields["max_steps"] = fields["max_steps"] or suites.get_suite(suite).max_steps
+    return loop.LoopConfig(**fields)
+
+
+def perturb_config(proto: dict):
+    """The `PerturbConfig` of a stored protocol (JSON lists back to tuples)."""
+    from envs_mjx import perturb
+
+    return perturb.PerturbConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in proto["perturb"].items()})
+
+
+def checkpoint_hash(path: str) -> str:
+    """sha256 over a checkpoint file, or over a directory's files (relative paths and bytes, sorted)."""
+    h = hashlib.sha256()
+    files = [path] if os.path.isfile(path) else sorted(
+        os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs)
+    for f in files:
+        h.update(os.path.relpath(f, path).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def check_verifier(configs, path: str | None) -> dict | None:
+    """{"path", "sha256"} when a configuration needs the verifier; ConfigError if it is missing."""
+    if not any(c in monitors.NEEDS_VERIFIER for c in configs):
+        return None
+    if path is None:
+        raise ConfigError("learned_prompt needs the verifier checkpoint: pass --verifier PATH "
+                          "(train one with python -m train.verifier), or drop learned_prompt from --configs")
+    if not os.path.exists(path):
+        raise ConfigError(f"verifier checkpoint {path} does not exist; pass the checkpoint train.verifier wrote")
+    try:
+        import corrector.learned  # noqa: F401  (fail here, before any env is built)
+    except ImportError as e:
+        raise ConfigError(f"learned_prompt needs corrector.learned, which failed to import ({e})") from None
+    return {"path": os.path.abspath(path), "sha256": checkpoint_hash(path)}
+
+
+def connect_policy(spec: str):
+    """The policy of `--policy`; a ws:// server must answer within PROBE_TIMEOUT_S (ConfigError if not)."""
+    from corrector.policy import PolicyError, registry
+
+    try:
+        if spec.startswith("ws://"):
+            from corrector.policy.client import WebsocketPolicy
+
+            WebsocketPolicy.from_uri(spec, connections=1, connect_timeout=PROBE_TIMEOUT_S).close()
+        return registry.from_spec(spec)
+    except (ValueError, PolicyError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def get_env(suite: str, task: int, nworld: int):
+    """The compiled `Env` of (suite, task, nworld), cached (the last ENV_CACHE_SIZE)."""
+    return _cached(suite, task, nworld)[0]
+
+
+def _cached(suite: str, task: int, nworld: int):
+    key = (suite, task, nworld)
+    if key not in _ENVS:
+        from envs_mjx import scene, suites
+        from envs_mjx.env import Env
+
+        while len(_ENVS) >= ENV_CACHE_SIZE:
+            _ENVS.popitem(last=False)
+        _ENVS[key] = (Env(scene.build_scene(suites.load(suite, task)), nworld=nworld), {})
+    _ENVS.move_to_end(key)
+    return _ENVS[key]
+
+
+def task_monitor(env, config: str, verifier: str | None):
+    """The monitor of `config` for `env`, built once per env (its jitted functions are reused)."""
+    for e, mons in _ENVS.values():
+        if e is env:
+            if config not in mons:
+                mons[config] = monitors.build(config, env, verifier)
+            return mons[config]
+    return monitors.build(config, env, verifier)
+
+
+def batches(todo: list, max_worlds: int) -> tuple[int, list[list]]:
+    """(worlds per batch, near-equal batches of at most max_worlds keys)."""
+    n = math.ceil(len(todo) / max_worlds)
+    size = math.ceil(len(todo) / n)
+    return size, [todo[i:i + size] for i in range(0, len(todo), size)]
+
+
+def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
+              progress=None) -> list[dict]:
+    """Run (config, condition, seed) `keys` (at most env.nworld) in one loop call; padding worlds
+    repeat the first key under no_assist. -> one `EpisodeRecord.as_dict()` per key, with "config"
+    and "episode" added."""
+    from corrector import loop
+
+    pad = env.nworld - len(keys)
+    if pad < 0:
+        raise ValueError(f"{len(keys)} episodes for an env of {env.nworld} worlds")
+    configs = [k[0] for k in keys] + ["no_assist"] * pad
+    conds = [k[1] for k in keys] + [keys[0][1]] * pad
+    seeds = np.array([k[2] for k in keys] + [keys[0][2]] * pad)
+    ids = [episode_id(task, *k) for k in keys] + [PAD_EPISODE + j for j in range(pad)]
+    mons = {c: task_monitor(env, c, verifier) for c in set(configs)}
+    monitor = monitors.PerWorld(mons, configs) if any(m is not None for m in mons.values()) else None
+    records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
+                                perturb_cfg=perturb_cfg, progress=progress)
+    return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]
+
+
+def success_table(records: list[dict], plan: Plan) -> str:
+    """Text table: success % per suite x configuration (rows) and condition (columns)."""
+    cells = collections.defaultdict(list)
+    for r in records:
+        cells[(r["suite"], r["config"], r["condition"])].append(r["success"])
+    head = f"{'suite':<16}{'config':<16}" + "".join(f"{c:>14}" for c in plan.conditions)
+    lines = [head]
+    for s in plan.suites:
+        for cfg in plan.configs:
+            vals = [cells.get((s, cfg, c)) for c in plan.conditions]
+            lines.append(f"{s:<16}{cfg:<16}" + "".join(
+                (f"{100 * np.mean(v):.1f}% ({len(v)})" if v else "-").rjust(14) for v in vals))
+    return "\n".join(lines)
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--suites", default=DEFAULTS["suites"], help="comma-separated: libero_object, libero_spatial")
+    ap.add_argument("--tasks", default=DEFAULTS["tasks"], help="comma-separated task indices of every suite, or all")
+    ap.add_argument("--configs", default=DEFAULTS["configs"], help=f"comma-separated: {', '.join(monitors.CONFIGS)}")
+    ap.add_argument("--conditions", default=DEFAULTS["conditions"],
+                    help="clean, action_noise, target_shift, goal_shift, combined (comma-separated) or all")
+    ap.add_argument("--episodes-per-condition", type=int, default=DEFAULTS["episodes"],
+                    help="per suite, configuration and condition, spread evenly over the tasks")
+    ap.add_argument("--verifier", default=None, help="learned verifier checkpoint (needed by learned_prompt)")
+    ap.add_argument("--policy", default=DEFAULTS["policy"], help="embedded policy name or ws://host:port")
+    ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
+    ap.add_argument("--max-worlds", type=int, default=None,
+                    help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)")
+    ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
+    ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
+    # --devices (spreading a grid's tasks over several GPUs) is a later issue: each (suite, task)
+    # below is an independent work unit with its own batches, so a device pool would take them here.
+
+
+def main(argv=None, after_batch=None) -> int:
+    """`after_batch(n_batches_committed)` is called after each commit (tests simulate a kill there)."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_arguments(ap)
+    args = ap.parse_args(argv)
+    try:
+        return _run(args, after_batch)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args, after_batch) -> int:
+    import jax
+    from tqdm import tqdm
+
+    from corrector import loop
+    from envs_mjx import perturb
+
+    plan = make_plan(args.suites, None if args.tasks == "all" else args.tasks, args.configs, args.conditions,
+                     args.episodes_per_condition)
+    max_worlds = args.max_worlds or (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS)
+    if max_worlds < 1:
+        raise ConfigError(f"--max-worlds must be >= 1, got {max_worlds}")
+    overrides = {k: v for k, v in (("max_steps", args.max_steps), ("recovery_budget", args.recovery_budget))
+                 if v is not None}
+    if any(v < 1 for v in overrides.values()):
+        raise ConfigError(f"--max-steps and --recovery-budget must be >= 1, got {overrides}")
+    loop_cfg = dataclasses.replace(loop.LoopConfig(max_steps=None), **overrides)
+    verifier = check_verifier(plan.configs, args.verifier)
+    proto = protocol(loop_cfg, perturb.PerturbConfig(), args.policy, plan.episodes_per_condition, verifier)
+    policy = connect_policy(args.policy)
+    try:
+        store = store_mod.Store.open(args.out, proto)
+    except store_mod.ProtocolMismatch as e:
+        raise ConfigError(str(e)) from None
+    proto = store.protocol()
+    device = str(jax.devices()[0])
+    ckpt = verifier["path"] if verifier else None
+    t0, ran, committed = time.time(), 0, 0
+    with store:
+        done = {s: store.done_keys(s) for s in plan.suites}
+        bar = tqdm(total=plan.total(), initial=sum(len(done[s] & _grid_keys(plan, s)) for s in plan.suites),
+                   unit="ep", desc="eval.run", dynamic_ncols=True)
+        for suite in plan.suites:
+            cfg, pcfg = loop_config(proto, suite), perturb_config(proto)
+            for task in plan.tasks[suite]:
+                todo = [k for k in plan.keys(suite, task) if (suite, task, *k) not in done[suite]]
+                if not todo:
+                    continue
+                size, chunks = batches(todo, max_worlds)
+                env = get_env(suite, task, size)
+                for keys in chunks:
+                    tb, shown = time.time(), [0]
+
+                    def progress(finished, n, real=len(keys), shown=shown):
+                        step = min(finished, real) - shown[0]
+                        if step > 0:
+                            bar.update(step)
+                            shown[0] += step
+
+                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress)
+                    wall = time.time() - tb
+                    store.insert([store_mod.row(suite, task, r["config"], r["episode"], r, wall, env.nworld, device)
+                                  for r in recs])
+                    bar.update(len(keys) - shown[0])
+                    ran += len(keys)
+                    committed += 1
+                    if after_batch is not None:
+                        after_batch(committed)
+        bar.close()
+        records = [r for s in plan.suites for r in store.records(suite=s) if _key(r) in _grid_keys(plan, s)]
+    print(success_table(records, plan))
+    cells = collections.defaultdict(list)
+    for r in records:
+        cells[(r["suite"], r["config"], r["condition"])].append(r["success"])
+    success = {s: {c: {k: float(np.mean(cells[(s, c, k)])) for k in plan.conditions if cells[(s, c, k)]}
+                   for c in plan.configs} for s in plan.suites}
+    print(json.dumps({"out": args.out, "suites": list(plan.suites), "configs": list(plan.configs),
+                      "conditions": list(plan.conditions), "episodes_per_condition": plan.episodes_per_condition,
+                      "episodes": len(records), "episodes_run": ran, "seconds": round(time.time() - t0, 1),
+                      "device": device, "success": success}))
+    return 0
+
+
+def _grid_keys(plan: Plan, suite: str) -> set:
+    """The store's done keys (suite, task, config, condition, seed) of the plan's grid in one suite."""
+    return {(suite, t, *k) for t in plan.tasks[suite] for k in plan.keys(suite, t)}
+
+
+def _key(r: dict) -> tuple:
+    return tuple(r[c] for c in store_mod.DONE_KEY)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""The results store of `eval.run`: one SQLite file, `results.sqlite`, in the results folder.
+
+Why SQLite: it is in the standard library (no new dependency), one file a researcher can copy, and
+transactional: one batch's records go in with one transaction, so a killed run leaves either all of
+a batch or none of it, never half a record, and a rerun resumes from what is committed. It is
+queryable as it is (`sqlite3 results/NAME/results.sqlite "select config, avg(success) from episodes
+group by config"`, or `pandas.read_sql("select * from episodes", sqlite3.connect(path))`).
+
+Tables:
+
+    episodes  one row per episode, PRIMARY KEY (suite, task, config, condition, seed, episode);
+              success, steps, policy_error, n_triggers, recovery_actions, perturbation and triggers
+              (JSON text: `EpisodeRecord.perturbation` / `.triggers`), and how it ran: batch_wall_s
+              (seconds of the batch it ran in), batch_worlds, device, finished_at (UTC ISO time)
+    meta      key -> JSON value: the protocol (loop, perturbation, gate and teacher settings, policy,
+              verifier checkpoint and its hash, episodes per condition, schema version)
+
+    store = Store.open("results/NAME", protocol)   # creates, or checks the protocol matches
+    store.done_keys("libero_object", 0)            # {(suite, task, config, condition, seed), ...}
+    store.insert(rows)                             # one transaction
+    store.records(config="rule_prompt")            # [dict], JSON columns decoded
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import sqlite3
+
+FILENAME = "results.sqlite"
+SCHEMA_VERSION = 1
+KEY = ("suite", "task", "config", "condition", "seed", "episode")
+DONE_KEY = KEY[:-1]  # `episode` is a function of the others (eval.run.episode_id)
+JSON_COLUMNS = ("perturbation", "triggers")
+RUN_COLUMNS = ("batch_wall_s", "batch_worlds", "device", "finished_at")  # how it ran, not what happened
+COLUMNS = KEY + ("success", "steps", "policy_error", "n_triggers", "recovery_actions") + JSON_COLUMNS + RUN_COLUMNS
+LOCK_TIMEOUT_S = 30.0  # wait this long for another process's write transaction
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS episodes (
+    suite TEXT NOT NULL, task INTEGER NOT NULL, config TEXT NOT NULL, condition TEXT NOT NULL,
+    seed INTEGER NOT NULL, episode INTEGER NOT NULL,
+    success INTEGER NOT NULL, steps INTEGER NOT NULL, policy_error TEXT,
+    n_triggers INTEGER NOT NULL, recovery_actions INTEGER NOT NULL,
+    perturbation TEXT NOT NULL, triggers TEXT NOT NULL,
+    batch_wall_s REAL, batch_worlds INTEGER, device TEXT, finished_at TEXT,
+    PRIMARY KEY (suite, task, config, condition, seed, episode));
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+class ProtocolMismatch(ValueError):
+    """The folder holds results made under other settings."""
+
+
+class Store:
+    """An open results folder. Use `Store.open`; `close` (or `with`) when done."""
+
+    def __init__(self, folder: str, conn: sqlite3.Connection):
+        self.folder, self.path, self.conn = folder, os.path.join(folder, FILENAME), conn
+
+    @classmethod
+    def open(cls, folder: str, protocol: dict | None = None) -> Store:
+        """Open (and with `protocol`, create) the store in `folder`.
+
+        With `protocol`, a new store records it; an existing one must agree on every key both have
+        (ProtocolMismatch names the keys that differ), and keys it lacks are added (e.g. the verifier
+        once learned_prompt joins a run). Without `protocol` the store must exist (for reading).
+        """
+        path = os.path.join(folder, FILENAME)
+        if protocol is None and not os.path.exists(path):
+            raise FileNotFoundError(f"no {FILENAME} in {folder}; write one with python -m eval.run --out {folder}")
+        os.makedirs(folder, exist_ok=True)
+        conn = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S)
+        with conn:
+            conn.executescript(_SCHEMA)
+        store = cls(folder, conn)
+        if protocol is not None:
+            try:
+                store._agree(protocol)
+            except BaseException:
+                conn.close()
+                raise
+        return store
+
+    def _agree(self, protocol: dict) -> None:
+        want = {"schema_version": SCHEMA_VERSION, **protocol}
+        have = self.protocol()
+        diff = [k for k in want if k in have and _canonical(have[k]) != _canonical(want[k])]
+        if diff:
+            lines = "\n".join(f"  {name}: stored {a}, requested {b}" for k in diff for name, a, b in _differences(k, have[k], want[k]))
+            raise ProtocolMismatch(
+                f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
+                f"use a new --out folder, or rerun with the stored settings to resume")
+        new = {k: v for k, v in want.items() if k not in have}
+        with self.conn:
+            self.conn.executemany("INSERT INTO meta (key, value) VALUES (?, ?)",
+                                  [(k, _canonical(v)) for k, v in new.items()])
+
+    def protocol(self) -> dict:
+        return {k: json.loads(v) for k, v in self.conn.execute("SELECT key, value FROM meta")}
+
+    def done_keys(self, suite: str | None = None, task: int | None = None) -> set[tuple]:
+        """{(suite, task, config, condition, seed)} of the stored episodes (of one suite / task)."""
+        where, args = _where(suite=suite, task=task)
+        return set(self.conn.execute(f"SELECT {', '.join(DONE_KEY)} FROM episodes{where}", args))
+
+    def insert(self, rows: list[dict]) -> None:
+        """All rows (see `row`) in one transaction: all are stored or, on any error, none."""
+        with self.conn:
+            self.conn.executemany(f"INSERT INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
+                                  [tuple(r[c] for c in COLUMNS) for r in rows])
+
+    def records(self, **filters) -> list[dict]:
+        """Rows as dicts (success as bool, JSON columns decoded), in key order; filters are column=value."""
+        where, args = _where(**filters)
+        cur = self.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes{where} ORDER BY {', '.join(KEY)}", args)
+        out = []
+        for values in cur:
+            r = dict(zip(COLUMNS, values))
+            r["success"] = bool(r["success"])
+            for c in JSON_COLUMNS:
+                r[c] = json.loads(r[c])
+            out.append(r)
+        return out
+
+    def close(self) -> None:
+        self.conn.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def row(suite: str, task: int, config: str, episode: int, record: dict, wall_s: float | None = None,
+        worlds: int | None = None, device: str | None = None) -> dict:
+    """One `episodes` row from an `EpisodeRecord.as_dict()`."""
+    return {"suite": suite, "task": int(task), "config": config, "condition": record["condition"],
+            "seed": int(record["seed"]), "episode": int(episode), "success": int(bool(record["success"])),
+            "steps": int(record["steps"]), "policy_error": record["policy_error"],
+            "n_triggers": len(record["triggers"]), "recovery_actions": int(record["recovery_actions"]),
+            "perturbation": json.dumps(record["perturbation"], sort_keys=True),
+            "triggers": json.dumps(record["triggers"], sort_keys=True),
+            "batch_wall_s": wall_s, "batch_worlds": worlds, "device": device,
+            "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def _canonical(value) -> str:
+    """JSON text with sorted keys (tuples and lists alike), for comparing settings."""
+    return json.dumps(value, sort_keys=True)
+
+
+def _differences(name: str, have, want) -> list[tuple[str, str, str]]:
+    """[(dotted key, stored, requested)] of the leaves that differ."""
+    if isinstance(have, dict) and isinstance(want, dict):
+        return [d for k in sorted(set(have) | set(want)) for d in _differences(f"{name}.{k}", have.get(k), want.get(k))]
+    return [(name, _canonical(have), _canonical(want))] if _canonical(have) != _canonical(want) else []
+
+
+def _where(**filters) -> tuple[str, list]:
+    items = [(k, v) for k, v in filters.items() if v is not None]
+    bad = [k for k, _ in items if k not in COLUMNS]
+    if bad:
+        raise ValueError(f"unknown column(s) {bad}; columns are {', '.join(COLUMNS)}")
+    if not items:
+        return "", []
+    return " WHERE " + " AND ".join(f"{k} = ?" for k, _ in items), [v for _, v in items]
