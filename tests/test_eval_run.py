@@ -1,0 +1,185 @@
+"""eval.run on CPU: a small grid killed after its first batch and resumed gives the records of an
+uninterrupted run; the same grid over a loopback websocket gives the same records; a no_assist
+world in a mixed batch equals the same episode in a no_assist-only batch; bad inputs exit 2 before
+any env is built; the per-world monitor masks and forwards."""
+
+import json
+import socket
+import types
+
+import numpy as np
+import pytest
+
+from corrector import monitors
+from eval import run, store
+
+# 1 task x 2 configs x 2 conditions x 2 seeds = 8 episodes in 2 batches of 4 worlds. 20 steps are
+# enough for the target shift (steps 5..20) and a Rule + Prompt trigger; recovery is cut to 10.
+GRID = ["--suites", "libero_object", "--tasks", "0", "--configs", "no_assist,rule_prompt",
+        "--conditions", "clean,combined", "--episodes-per-condition", "2", "--max-steps", "20",
+        "--recovery-budget", "10", "--max-worlds", "4"]
+
+
+class Killed(Exception):
+    pass
+
+
+def what_happened(folder) -> list[dict]:
+    """The stored records without how they ran (wall time, batch size, device, time of day)."""
+    with store.Store.open(str(folder)) as s:
+        return [{k: v for k, v in r.items() if k not in store.RUN_COLUMNS} for r in s.records()]
+
+
+def last_json(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full")
+    assert run.main(GRID + ["--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(full_run):
+    return what_happened(full_run)
+
+
+def test_the_grid_is_stored_once_per_key(uninterrupted):
+    keys = {(r["config"], r["condition"], r["seed"]) for r in uninterrupted}
+    assert len(uninterrupted) == 8 and len(keys) == 8
+    by = {(r["config"], r["condition"], r["seed"]): r for r in uninterrupted}
+    for seed in (0, 1):  # configurations of a seed share the perturbation schedule
+        assert by[("no_assist", "combined", seed)]["perturbation"] == by[("rule_prompt", "combined", seed)]["perturbation"]
+        assert by[("no_assist", "combined", seed)]["perturbation"]["target_shift"]["outcome"] == "applied"
+    assert all(r["n_triggers"] == 0 for r in uninterrupted if r["config"] == "no_assist")
+    assert any(r["n_triggers"] > 0 and r["recovery_actions"] > 0 for r in uninterrupted if r["config"] == "rule_prompt")
+    assert all(r["n_triggers"] == len(r["triggers"]) for r in uninterrupted)
+    assert by[("rule_prompt", "clean", 1)]["episode"] == run.episode_id(0, "rule_prompt", "clean", 1)
+
+
+def test_a_killed_run_resumes_to_the_same_records(tmp_path, uninterrupted, capsys):
+    out = str(tmp_path / "killed")
+
+    def kill(committed):
+        raise Killed(committed)
+
+    with pytest.raises(Killed):
+        run.main(GRID + ["--out", out], after_batch=kill)
+    assert len(what_happened(out)) == 4  # the first batch, committed whole
+    capsys.readouterr()
+    assert run.main(GRID + ["--out", out]) == 0
+    assert last_json(capsys)["episodes_run"] == 4
+    assert what_happened(out) == uninterrupted
+    assert run.main(GRID + ["--out", out]) == 0  # nothing left to do
+    summary = last_json(capsys)
+    assert summary["episodes_run"] == 0 and summary["episodes"] == 8
+
+
+def test_a_no_assist_world_in_a_mixed_batch_equals_it_alone(full_run, uninterrupted):
+    """The same episodes without any monitor, at other world positions, with a padding world."""
+    from corrector.policy.scripted import ScriptedPolicy
+
+    with store.Store.open(str(full_run)) as s:
+        proto = s.protocol()
+    env = run.get_env("libero_object", 0, 4)
+    keys = [("no_assist", "combined", 1), ("no_assist", "clean", 0), ("no_assist", "combined", 0)]
+    alone = run.run_batch(env, ScriptedPolicy(), 0, keys, run.loop_config(proto, "libero_object"),
+                          run.perturb_config(proto))
+    mixed = {(r["config"], r["condition"], r["seed"]): r for r in uninterrupted}
+    for k, r in zip(keys, alone):
+        m = mixed[k]
+        assert (r["success"], r["steps"], r["perturbation"], r["triggers"], r["recovery_actions"], r["episode"]) == \
+            (m["success"], m["steps"], m["perturbation"], m["triggers"], m["recovery_actions"], m["episode"])
+
+
+def test_the_grid_over_a_loopback_websocket_gives_the_same_records(tmp_path, uninterrupted):
+    from corrector.policy.scripted import ScriptedPolicy
+    from corrector.policy.server import serve
+
+    out = str(tmp_path / "ws")
+    with serve(ScriptedPolicy(), "127.0.0.1", 0) as server:
+        assert run.main(GRID + ["--out", out, "--policy", f"ws://127.0.0.1:{server.port}"]) == 0
+    assert what_happened(out) == uninterrupted
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--suites", "libero_nope"], "unknown suite 'libero_nope'"),
+    (["--conditions", "clean,earthquake"], "unknown perturbation condition 'earthquake'"),
+    (["--configs", "no_assist,magic"], "unknown configuration(s) 'magic'"),
+    (["--configs", "learned_prompt"], "pass --verifier PATH"),
+    (["--configs", "learned_prompt", "--verifier", "/nonexistent/ckpt"], "/nonexistent/ckpt does not exist"),
+    (["--tasks", "0,1", "--episodes-per-condition", "3"], "pass a multiple of 2"),
+    (["--tasks", "12"], "libero_object has tasks 0..9"),
+])
+def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
+    _no_envs(monkeypatch)
+    out = tmp_path / "never"
+    assert run.main(["--out", str(out)] + extra) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err, err
+    assert not out.exists()
+
+
+def test_an_unreachable_policy_server_exits_2(tmp_path, monkeypatch, capsys):
+    _no_envs(monkeypatch)
+    monkeypatch.setattr(run, "PROBE_TIMEOUT_S", 0.3)
+    with socket.socket() as s:  # a loopback port that was free a moment ago and is closed now
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    assert run.main(["--out", str(tmp_path / "never"), "--policy", f"ws://127.0.0.1:{port}"]) == 2
+    err = capsys.readouterr().err
+    assert f"could not connect to ws://127.0.0.1:{port}" in err and "is the server running?" in err
+
+
+def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monkeypatch, capsys):
+    _no_envs(monkeypatch)
+    out = str(tmp_path / "other")
+    from corrector import loop
+    from envs_mjx import perturb
+
+    with store.Store.open(out, run.protocol(loop.LoopConfig(max_steps=30), perturb.PerturbConfig(), "scripted", 2, None)):
+        pass
+    assert run.main(["--out", out, "--max-steps", "20", "--episodes-per-condition", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "another protocol" in err and "loop.max_steps: stored 30, requested 20" in err and "new --out" in err
+
+
+def test_per_world_monitor_masks_triggers_and_forwards_extra_arguments():
+    seen = []
+
+    class Old:  # a monitor written before the loop passed `executed`
+        def reset(self, env, state):
+            seen.append(("reset", state))
+
+        def on_step(self, env, state, success):
+            seen.append(("old", success))
+
+        def __call__(self, env, state, t):
+            return np.ones(env.nworld, bool), np.full(env.nworld, 2), [f"old{i}" for i in range(env.nworld)]
+
+    class New:
+        def on_step(self, env, state, success, executed):
+            seen.append(("new", success, executed))
+
+        def __call__(self, env, state, t):
+            return np.ones(env.nworld, bool), np.full(env.nworld, 3), None
+
+    env = types.SimpleNamespace(nworld=4)
+    mon = monitors.PerWorld({"no_assist": None, "rule_prompt": Old(), "learned_prompt": New()},
+                            ["no_assist", "rule_prompt", "learned_prompt", "rule_prompt"])
+    mon.reset(env, "s0")
+    mon.on_step(env, "s1", "ok", "act")
+    trig, route, ctx = mon(env, "s1", 2)
+    assert seen == [("reset", "s0"), ("old", "ok"), ("new", "ok", "act")]
+    assert trig.tolist() == [False, True, True, True]
+    assert route[1:].tolist() == [2, 3, 2]
+    assert ctx == [None, "old1", None, "old3"]
+
+
+def _no_envs(monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("an env was built before the input was validated")
+
+    monkeypatch.setattr(run, "_cached", refuse)
