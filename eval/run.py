@@ -240,10 +240,12 @@ def batches(todo: list, max_worlds: int) -> tuple[int, list[list]]:
 
 
 def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
-              progress=None) -> list[dict]:
+              progress=None, observers=(), monitors_by_config: dict | None = None) -> list[dict]:
     """Run (config, condition, seed) `keys` (at most env.nworld) in one loop call; padding worlds
     repeat the first key under no_assist. -> one `EpisodeRecord.as_dict()` per key, with "config"
-    and "episode" added."""
+    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`); a
+    monitor's own loop observer (`monitor.observer`, e.g. the learned
+    verifier's executed-action feed) joins `observers`."""
     from corrector import loop
 
     pad = env.nworld - len(keys)
@@ -253,10 +255,11 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     conds = [k[1] for k in keys] + [keys[0][1]] * pad
     seeds = np.array([k[2] for k in keys] + [keys[0][2]] * pad)
     ids = [episode_id(task, *k) for k in keys] + [PAD_EPISODE + j for j in range(pad)]
-    mons = {c: task_monitor(env, c, verifier) for c in set(configs)}
+    mons = {c: (monitors_by_config or {}).get(c) or task_monitor(env, c, verifier) for c in set(configs)}
     monitor = monitors.PerWorld(mons, configs) if any(m is not None for m in mons.values()) else None
+    observers = [m.observer for m in mons.values() if getattr(m, "observer", None) is not None] + list(observers)
     records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
-                                perturb_cfg=perturb_cfg, progress=progress)
+                                perturb_cfg=perturb_cfg, progress=progress, observers=observers)
     return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]
 
 

@@ -1,0 +1,466 @@
+"""Tables, figures and videos from an `eval.run` results folder.
+
+    python -m eval.report results/NAME                       # -> results/NAME/report/
+    python -m eval.report results/NAME --out docs/results/NAME \\
+        --video libero_object:0:rule_prompt:combined:3 [--video ...] [--policy ws://host:port]
+
+Writes:
+
+    report.md            every table below, with the figure linked
+    robustness.csv       per suite and over all suites ("all"): config x condition -> episodes,
+                         successes, success %, change against No Assistance (points), Wilson 95% interval
+    gate.csv             gate diagnostics per suite / all, config and condition (configs with a monitor)
+    overall.png          success per configuration grouped by condition (+ average), Wilson error bars
+    video_<suite>_<task>_<config>_<condition>_<seed>.gif   one per --video
+
+Robustness table (the paper's layout): rows No Assistance / Rule + Prompt / Learned Binary + Prompt
+(those in the store), columns clean, action noise, target shift, goal shift, combined, average;
+cells success % with the absolute change against No Assistance in points, "(+12.0)". Average is the
+mean of the condition columns; its interval is Wilson's on the pooled counts. "all" pools the
+episodes of every suite.
+
+Gate diagnostics, per configuration and condition, each episode paired with the No Assistance
+episode of the same (suite, task, condition, seed) when the store has it:
+
+- trigger precision: true triggers / triggers of paired episodes, where a trigger is *true* when its
+  paired No Assistance episode failed (the episode needed help; which step fired is not judged);
+- recovery success: episodes with >= 1 trigger that succeeded / episodes with >= 1 trigger;
+- interventions per episode and recovery actions per episode (means over all episodes);
+- false triggers: triggers on episodes No Assistance solved, per solved episode, and the share of
+  solved episodes with any; rescued / broken: episodes No Assistance failed that succeed / solved
+  that fail.
+
+Videos re-simulate the episode from its seed under the folder's protocol (the same episode id, so
+the stand-in policy draws the same), both 112 px views side by side (agent view, wrist), every
+`FRAME_EVERY` env steps, and for a configuration with a monitor a strip under the frames: its risk
+(learned verifier) or alarm (rule teacher) over time with the gate threshold, the stage it sees as
+a colour band, and ticks at triggers. On the same backend the replay reproduces the stored record
+(checked; a mismatch is reported, e.g. across GPU runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import json
+import math
+import os
+import sys
+
+import numpy as np
+
+from eval import store as store_mod
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+CONFIG_LABELS = {"no_assist": "No Assistance", "rule_prompt": "Rule + Prompt", "learned_prompt": "Learned Binary + Prompt"}
+CONDITION_LABELS = {"clean": "Clean", "action_noise": "Action noise", "target_shift": "Target shift",
+                    "goal_shift": "Goal shift", "combined": "Combined"}
+ALL = "all"  # the scope that pools every suite
+FRAME_EVERY = 2  # env steps between video frames (the verifier's sampling stride)
+FRAME_MS = 100  # GIF frame duration: 2 steps at 20 Hz, real time
+VIDEO_SCALE = 2  # 112 px views are shown at 224 px
+STRIP_HEIGHT = 56  # px of the risk / stage strip
+STAGE_COLOURS = [(66, 133, 244), (0, 172, 193), (251, 188, 4), (52, 168, 83), (171, 71, 188), (120, 120, 120),
+                 (234, 67, 53)]  # by Stage value: APPROACH .. PLACE, SUCCESS, UNKNOWN_FAILURE
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion, (lo, hi) in [0, 1]; (nan, nan) for n = 0."""
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _order(present, order) -> list:
+    return [x for x in order if x in present] + sorted(x for x in present if x not in order)
+
+
+def robustness(records: list[dict]) -> dict:
+    """{scope: {"configs": [...], "conditions": [...], "cells": {(config, condition | "average"): cell}}}
+    for every suite and ALL. A cell: episodes, successes, success (%), delta (points against
+    No Assistance, None without it), lo, hi (Wilson 95%, %)."""
+    scopes = collections.defaultdict(list)
+    for r in records:
+        scopes[r["suite"]].append(r)
+        scopes[ALL].append(r)
+    out = {}
+    for scope, recs in scopes.items():
+        configs = _order({r["config"] for r in recs}, CONFIG_LABELS)
+        conditions = _order({r["condition"] for r in recs}, CONDITION_LABELS)
+        counts = collections.Counter()
+        for r in recs:
+            counts[(r["config"], r["condition"], "n")] += 1
+            counts[(r["config"], r["condition"], "k")] += int(r["success"])
+        cells = {}
+        for cfg in configs:
+            for cond in conditions:
+                n, k = counts[(cfg, cond, "n")], counts[(cfg, cond, "k")]
+                cells[(cfg, cond)] = _cell(k, n, 100 * k / n if n else math.nan)
+            rates = [cells[(cfg, c)]["success"] for c in conditions]
+            k = sum(cells[(cfg, c)]["successes"] for c in conditions)
+            n = sum(cells[(cfg, c)]["episodes"] for c in conditions)
+            cells[(cfg, "average")] = _cell(k, n, float(np.nanmean(rates)) if n else math.nan)
+        for (cfg, cond), cell in cells.items():
+            base = cells.get(("no_assist", cond))
+            cell["delta"] = None if base is None or cfg == "no_assist" else cell["success"] - base["success"]
+        out[scope] = {"configs": configs, "conditions": conditions, "cells": cells}
+    return out
+
+
+def _cell(k: int, n: int, success: float) -> dict:
+    lo, hi = wilson(k, n)
+    return {"episodes": n, "successes": k, "success": success, "lo": 100 * lo, "hi": 100 * hi}
+
+
+def gate_diagnostics(records: list[dict]) -> list[dict]:
+    """Rows per scope (suite, ALL), configuration with a monitor, and condition; see the module doc."""
+    base = {(r["suite"], r["task"], r["condition"], r["seed"]): r["success"] for r in records if r["config"] == "no_assist"}
+    groups = collections.defaultdict(list)
+    for r in records:
+        if r["config"] != "no_assist":
+            for scope in (r["suite"], ALL):
+                groups[(scope, r["config"], r["condition"])].append(r)
+    rows = []
+    scopes = _order({k[0] for k in groups}, [ALL])
+    for scope in scopes:
+        for cfg in _order({k[1] for k in groups if k[0] == scope}, CONFIG_LABELS):
+            for cond in _order({k[2] for k in groups if k[:2] == (scope, cfg)}, CONDITION_LABELS):
+                rows.append({"scope": scope, "config": cfg, "condition": cond,
+                             **_diagnose(groups[(scope, cfg, cond)], base)})
+    return rows
+
+
+def _diagnose(recs: list[dict], base: dict) -> dict:
+    paired = [(r, base[(r["suite"], r["task"], r["condition"], r["seed"])]) for r in recs
+              if (r["suite"], r["task"], r["condition"], r["seed"]) in base]
+    triggered = [r for r in recs if r["n_triggers"] > 0]
+    paired_triggers = sum(r["n_triggers"] for r, _ in paired)
+    true_triggers = sum(r["n_triggers"] for r, solved in paired if not solved)
+    solved = [r for r, ok in paired if ok]
+    return {
+        "episodes": len(recs), "paired": len(paired), "triggers": sum(r["n_triggers"] for r in recs),
+        "trigger_precision": _ratio(true_triggers, paired_triggers),
+        "triggered_episodes": len(triggered),
+        "recovery_success": _ratio(sum(r["success"] for r in triggered), len(triggered)),
+        "interventions_per_episode": _ratio(sum(r["n_triggers"] for r in recs), len(recs)),
+        "recovery_actions_per_episode": _ratio(sum(r["recovery_actions"] for r in recs), len(recs)),
+        "no_assist_solved": len(solved),
+        "false_triggers": sum(r["n_triggers"] for r in solved),
+        "false_triggers_per_solved": _ratio(sum(r["n_triggers"] for r in solved), len(solved)),
+        "solved_with_false_trigger": _ratio(sum(r["n_triggers"] > 0 for r in solved), len(solved)),
+        "rescued": sum(r["success"] and not ok for r, ok in paired),
+        "broken": sum(ok and not r["success"] for r, ok in paired),
+    }
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b else None
+
+
+# --- writing -------------------------------------------------------------------------------------
+def robustness_markdown(table: dict, scope: str) -> str:
+    """The paper's table for one scope: success % (change against No Assistance)."""
+    t = table[scope]
+    cols = t["conditions"] + ["average"]
+    lines = ["| configuration | " + " | ".join(CONDITION_LABELS.get(c, c.capitalize()) for c in cols) + " |",
+             "| --- |" + " ---: |" * len(cols)]
+    for cfg in t["configs"]:
+        cells = []
+        for c in cols:
+            cell = t["cells"][(cfg, c)]
+            text = _pct(cell["success"])
+            if cell["delta"] is not None and not math.isnan(cell["delta"]):
+                text += f" ({cell['delta']:+.1f})"
+            cells.append(text)
+        lines.append(f"| {CONFIG_LABELS.get(cfg, cfg)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def wilson_markdown(table: dict, scope: str) -> str:
+    """Success % [Wilson 95% interval] (episodes) for one scope."""
+    t = table[scope]
+    cols = t["conditions"] + ["average"]
+    lines = ["| configuration | " + " | ".join(CONDITION_LABELS.get(c, c.capitalize()) for c in cols) + " |",
+             "| --- |" + " ---: |" * len(cols)]
+    for cfg in t["configs"]:
+        cells = [t["cells"][(cfg, c)] for c in cols]
+        lines.append(f"| {CONFIG_LABELS.get(cfg, cfg)} | " + " | ".join(
+            f"{_pct(x['success'])} [{_pct(x['lo'])}, {_pct(x['hi'])}] ({x['episodes']})" for x in cells) + " |")
+    return "\n".join(lines)
+
+
+GATE_COLUMNS = [("trigger_precision", "trigger precision", "%"), ("recovery_success", "recovery success", "%"),
+                ("interventions_per_episode", "interventions / ep", "f"),
+                ("recovery_actions_per_episode", "recovery actions / ep", "f"),
+                ("false_triggers_per_solved", "false triggers / NA-solved ep", "f"),
+                ("solved_with_false_trigger", "NA-solved eps with a false trigger", "%"),
+                ("rescued", "rescued", "d"), ("broken", "broken", "d"), ("episodes", "episodes", "d")]
+
+
+def gate_markdown(rows: list[dict], scope: str) -> str:
+    lines = ["| configuration | condition | " + " | ".join(h for _, h, _ in GATE_COLUMNS) + " |",
+             "| --- | --- |" + " ---: |" * len(GATE_COLUMNS)]
+    for r in rows:
+        if r["scope"] != scope:
+            continue
+        vals = []
+        for key, _, kind in GATE_COLUMNS:
+            v = r[key]
+            vals.append("-" if v is None else _pct(100 * v) if kind == "%" else f"{v:.2f}" if kind == "f" else str(v))
+        lines.append(f"| {CONFIG_LABELS.get(r['config'], r['config'])} | "
+                     f"{CONDITION_LABELS.get(r['condition'], r['condition'])} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def _pct(x: float) -> str:
+    return "-" if x is None or math.isnan(x) else f"{x:.1f}"
+
+
+def write_csvs(table: dict, rows: list[dict], out: str) -> list[str]:
+    paths = [os.path.join(out, "robustness.csv"), os.path.join(out, "gate.csv")]
+    with open(paths[0], "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scope", "config", "condition", "episodes", "successes", "success_pct", "delta_vs_no_assist_pts",
+                    "wilson95_lo_pct", "wilson95_hi_pct"])
+        for scope, t in table.items():
+            for cfg in t["configs"]:
+                for cond in t["conditions"] + ["average"]:
+                    c = t["cells"][(cfg, cond)]
+                    w.writerow([scope, cfg, cond, c["episodes"], c["successes"], _num(c["success"]), _num(c["delta"]),
+                                _num(c["lo"]), _num(c["hi"])])
+    with open(paths[1], "w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows({k: _num(v) if isinstance(v, float) else v for k, v in r.items()} for r in rows)
+    return paths
+
+
+def _num(x):
+    return "" if x is None or (isinstance(x, float) and math.isnan(x)) else round(x, 4) if isinstance(x, float) else x
+
+
+def bar_chart(table: dict, scope: str, path: str) -> str:
+    """Success % per configuration, grouped by condition (+ average), Wilson 95% error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = table[scope]
+    cols = t["conditions"] + ["average"]
+    width = 0.8 / len(t["configs"])
+    fig, ax = plt.subplots(figsize=(1.6 * len(cols) + 2, 3.6), dpi=120)
+    x = np.arange(len(cols))
+    for j, cfg in enumerate(t["configs"]):
+        cells = [t["cells"][(cfg, c)] for c in cols]
+        y = np.array([c["success"] for c in cells])
+        err = np.array([[c["success"] - c["lo"] for c in cells], [c["hi"] - c["success"] for c in cells]])
+        bars = ax.bar(x + (j - (len(t["configs"]) - 1) / 2) * width, y, width, yerr=np.nan_to_num(err), capsize=2,
+                      label=CONFIG_LABELS.get(cfg, cfg))
+        ax.bar_label(bars, fmt="%.0f", fontsize=7, padding=2)
+    ax.set_xticks(x, [CONDITION_LABELS.get(c, c.capitalize()) for c in cols])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 110)
+    ax.set_title(f"Success by condition ({scope})" if scope != ALL else "Overall performance")
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# --- videos --------------------------------------------------------------------------------------
+class Filmstrip:
+    """Loop observer: world 0's views every FRAME_EVERY env steps, and its monitor's risk / stage
+    after every step (RuleMonitor: `out.risk` / `out.stage`; LearnedMonitor: `risk` / `stage_probs`)."""
+
+    def __init__(self, monitor=None):
+        self.monitor = monitor
+
+    def reset(self, env, state) -> None:
+        self.frames, self.risk, self.stage, self.t = [], [], [], 0
+
+    def on_step(self, env, state, executed, success, active) -> None:
+        if not bool(np.asarray(active)[0]):
+            return
+        self.t += 1
+        risk, stage = monitor_reading(self.monitor)
+        self.risk.append(risk)
+        self.stage.append(stage)
+        if self.t % FRAME_EVERY == 0:
+            obs = env.observe(state, images="verifier")
+            self.frames.append((self.t, np.asarray(obs["agentview"][0]), np.asarray(obs["wrist"][0])))
+
+
+def monitor_reading(monitor) -> tuple[float, int]:
+    """(risk or alarm, stage) of world 0 as the monitor last saw it; (nan, -1) when it shows none."""
+    from corrector.stages import PREDICTED
+
+    if monitor is None:
+        return math.nan, -1
+    probs = getattr(monitor, "stage_probs", None)
+    if probs is not None and getattr(monitor, "risk", None) is not None:
+        return float(np.asarray(monitor.risk)[0]), int(PREDICTED[int(np.argmax(np.asarray(probs)[0]))])
+    out = getattr(monitor, "out", None)
+    if out is not None:
+        return float(np.asarray(out.risk)[0]), int(np.asarray(out.stage)[0])
+    return math.nan, -1
+
+
+def render_gif(strip: Filmstrip, record: dict, title: str, tau: float, recovery_budget: int, path: str) -> str:
+    """Frames side by side (agent view | wrist) with, when there is a monitor, the risk / stage strip;
+    the caption names the directive's stage while a recovery prompt is in force."""
+    from PIL import Image, ImageDraw
+
+    from corrector.stages import Stage
+
+    side = 112 * VIDEO_SCALE
+    has_strip = strip.monitor is not None
+    height = side + 14 + (STRIP_HEIGHT if has_strip else 0)
+    total = max(len(strip.risk), 1)
+    triggers = record["triggers"]
+    trig_steps = [t["step"] for t in triggers]
+    images = []
+    for t, agent, wrist in strip.frames:
+        im = Image.new("RGB", (2 * side, height), (255, 255, 255))
+        im.paste(Image.fromarray(agent).resize((side, side), Image.NEAREST), (0, 0))
+        im.paste(Image.fromarray(wrist).resize((side, side), Image.NEAREST), (side, 0))
+        d = ImageDraw.Draw(im)
+        live = [g["stage"] for g in triggers if g["step"] <= t < g["step"] + recovery_budget]
+        d.text((4, side + 1), f"{title}  step {t}" + (f"  recovery: {live[-1]}" if live else ""), fill=(0, 0, 0))
+        if has_strip:
+            top, w = side + 14, 2 * side
+            band = STRIP_HEIGHT // 4
+            plot = STRIP_HEIGHT - band - 2
+            sx = lambda s: int((s - 1) / total * (w - 1))  # noqa: E731  (step -> x)
+            sy = lambda p: top + int((1 - p) * (plot - 1))  # noqa: E731  (risk -> y)
+            d.line([(0, sy(tau)), (w, sy(tau))], fill=(190, 190, 190))
+            pts = [(sx(s + 1), sy(p)) for s, p in enumerate(strip.risk[:t]) if not math.isnan(p)]
+            if len(pts) > 1:
+                d.line(pts, fill=(220, 30, 30), width=2)
+            for s, st in enumerate(strip.stage[:t]):
+                if st >= 0:
+                    d.rectangle([sx(s + 1), top + plot + 2, max(sx(s + 2), sx(s + 1)), top + STRIP_HEIGHT],
+                                fill=STAGE_COLOURS[st])
+            for s in trig_steps:
+                if s <= t:
+                    d.line([(sx(s), top), (sx(s), top + plot)], fill=(0, 0, 0), width=2)
+            stage = strip.stage[t - 1] if t - 1 < len(strip.stage) else -1
+            d.text((w - 120, top), f"risk {strip.risk[t - 1]:.2f}  {Stage(stage).name if stage >= 0 else ''}",
+                   fill=(0, 0, 0))
+        images.append(im)
+    if not images:
+        raise ValueError(f"{title}: the episode ended before its first frame (step {FRAME_EVERY})")
+    images[0].save(path, save_all=True, append_images=images[1:], duration=FRAME_MS, loop=0, optimize=True)
+    return path
+
+
+def parse_video(spec: str) -> tuple[str, int, str, str, int]:
+    """'libero_object:0:rule_prompt:combined:3' -> (suite, task, config, condition, seed)."""
+    parts = spec.split(":")
+    try:
+        suite, task, config, condition, seed = parts
+        return suite, int(task), config, condition, int(seed)
+    except ValueError:
+        raise ValueError(f"--video takes suite:task:config:condition:seed like libero_object:0:rule_prompt:combined:3; "
+                         f"got {spec!r}") from None
+
+
+def video(folder: str, spec: str, out: str, policy=None, env=None) -> dict:
+    """Re-simulate one stored episode and write its GIF. -> {"path", "matches_store", "record"}."""
+    from eval import run
+
+    suite, task, config, condition, seed = parse_video(spec)
+    with store_mod.Store.open(folder) as s:
+        proto = s.protocol()
+        stored = s.records(suite=suite, task=task, config=config, condition=condition, seed=seed)
+    if not stored:
+        raise ValueError(f"{folder} has no episode {spec}; pick one its store holds (see gate.csv / robustness.csv)")
+    verifier = proto.get("verifier", {}).get("path") if config == "learned_prompt" else None
+    policy = policy or run.connect_policy(proto["policy"])
+    env = env or run.get_env(suite, task, 1)
+    monitor = run.task_monitor(env, config, verifier)
+    strip = Filmstrip(monitor)
+    cfg = run.loop_config(proto, suite)
+    rec = run.run_batch(env, policy, task, [(config, condition, seed)], cfg, run.perturb_config(proto), verifier,
+                        observers=[strip], monitors_by_config={config: monitor})[0]
+    keys = ("success", "steps", "perturbation", "triggers", "recovery_actions", "policy_error")
+    matches = all(rec[k] == stored[0][k] for k in keys)
+    path = os.path.join(out, f"video_{suite}_{task}_{config}_{condition}_{seed}.gif")
+    title = f"{CONFIG_LABELS.get(config, config)} | {condition} | seed {seed}"
+    render_gif(strip, rec, title, proto["gate"]["tau"], cfg.recovery_budget, path)
+    return {"path": path, "matches_store": matches, "record": rec}
+
+
+def write_report(folder: str, out: str | None = None) -> dict:
+    """All tables and the figure of a results folder. -> {"out", "files", "episodes"}."""
+    out = out or os.path.join(folder, "report")
+    with store_mod.Store.open(folder) as s:
+        records, proto = s.records(), s.protocol()
+    if not records:
+        raise ValueError(f"{folder} holds no episodes yet; run python -m eval.run --out {folder}")
+    os.makedirs(out, exist_ok=True)
+    table, rows = robustness(records), gate_diagnostics(records)
+    files = write_csvs(table, rows, out)
+    files.append(bar_chart(table, ALL, os.path.join(out, "overall.png")))
+    suites = sorted(set(table) - {ALL})
+    scopes = suites + [ALL] if len(suites) > 1 else suites  # one suite: "all" would repeat it
+    md = [f"# Results: {folder}", "",
+          f"{len(records)} episodes; policy `{proto.get('policy')}`; {proto.get('episodes_per_condition')} "
+          f"episodes per condition; devices {', '.join(sorted({r['device'] or '?' for r in records}))}.", "",
+          "![overall](overall.png)", ""]
+    for scope in scopes:
+        name = "All suites" if scope == ALL else scope
+        md += [f"## {name}: success % (change against No Assistance, points)", "", robustness_markdown(table, scope), "",
+               f"### {name}: success % [Wilson 95%] (episodes)", "", wilson_markdown(table, scope), ""]
+        if any(r["scope"] == scope for r in rows):
+            md += [f"### {name}: gate diagnostics", "", gate_markdown(rows, scope), ""]
+    md += ["A trigger is true when the No Assistance episode of the same suite, task, condition and seed failed. "
+           "Recovery success: triggered episodes that succeeded. NA-solved: episodes No Assistance solved.", ""]
+    path = os.path.join(out, "report.md")
+    with open(path, "w") as f:
+        f.write("\n".join(md))
+    files.insert(0, path)
+    return {"out": out, "files": files, "episodes": len(records)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("folder", help="an eval.run results folder")
+    ap.add_argument("--out", default=None, help="default: FOLDER/report")
+    ap.add_argument("--video", action="append", default=[], help="suite:task:config:condition:seed (repeatable)")
+    ap.add_argument("--policy", default=None, help="policy for the videos (default: the folder's)")
+    args = ap.parse_args(argv)
+    try:
+        for spec in args.video:
+            parse_video(spec)
+        result = write_report(args.folder, args.out)
+        policy = None
+        if args.video:
+            from eval import run
+
+            with store_mod.Store.open(args.folder) as s:
+                policy = run.connect_policy(args.policy or s.protocol()["policy"])
+        videos = [video(args.folder, spec, result["out"], policy) for spec in args.video]
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    for v in videos:
+        if not v["matches_store"]:
+            print(f"warning: the replay of {v['path']} differs from the stored record (another backend or GPU "
+                  "non-determinism); the video shows the replay", file=sys.stderr)
+    result["files"] += [v["path"] for v in videos]
+    result["videos"] = [{"path": v["path"], "matches_store": v["matches_store"]} for v in videos]
+    for f in result["files"]:
+        print(f)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

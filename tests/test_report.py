@@ -1,0 +1,135 @@
+"""eval.report: Wilson intervals against known values; the robustness table and the gate
+diagnostics of a hand-built store; the figure; a re-simulated video that reproduces its record."""
+
+import csv
+import json
+import os
+
+import pytest
+
+from eval import report, store
+
+# (suite, config, condition) -> per seed (success, triggers); no_assist seeds pair with the others.
+HAND = {
+    ("libero_object", "no_assist", "clean"): [(True, 0), (True, 0), (False, 0), (False, 0)],
+    ("libero_object", "rule_prompt", "clean"): [(True, 1), (True, 0), (True, 2), (False, 1)],
+    ("libero_object", "no_assist", "combined"): [(False, 0)] * 4,
+    ("libero_object", "rule_prompt", "combined"): [(True, 1), (False, 0), (False, 0), (False, 0)],
+    ("libero_spatial", "no_assist", "clean"): [(True, 0), (True, 0)],
+    ("libero_spatial", "rule_prompt", "clean"): [(True, 0), (False, 1)],
+}
+RECOVERY_ACTIONS_PER_TRIGGER = 7
+
+
+def hand_records():
+    out = []
+    for (suite, cfg, cond), eps in HAND.items():
+        for seed, (ok, n) in enumerate(eps):
+            rec = {"seed": seed, "condition": cond, "success": ok, "steps": 50, "perturbation": {},
+                   "triggers": [{"step": 10 * (j + 1), "stage": "GRASP"} for j in range(n)],
+                   "recovery_actions": RECOVERY_ACTIONS_PER_TRIGGER * n, "policy_error": None}
+            out.append(store.row(suite, 0, cfg, seed, rec, 1.0, 8, "cpu:0"))
+    return out
+
+
+@pytest.fixture
+def hand_store(tmp_path):
+    folder = str(tmp_path / "hand")
+    with store.Store.open(folder, {"policy": "scripted", "episodes_per_condition": 4, "gate": {"tau": 0.4}}) as s:
+        s.insert(hand_records())
+    return folder
+
+
+def test_wilson_interval_known_values():
+    assert report.wilson(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    assert report.wilson(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
+    assert report.wilson(10, 10) == pytest.approx((0.722467, 1.0), abs=1e-6)
+    assert report.wilson(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-6)
+    lo, hi = report.wilson(0, 0)
+    assert lo != lo and hi != hi  # nan: no episodes, no interval
+
+
+def test_robustness_table_of_known_records(hand_store):
+    with store.Store.open(hand_store) as s:
+        table = report.robustness(s.records())
+    obj = table["libero_object"]["cells"]
+    assert obj[("no_assist", "clean")]["success"] == 50.0 and obj[("rule_prompt", "clean")]["success"] == 75.0
+    assert obj[("rule_prompt", "clean")]["delta"] == 25.0 and obj[("no_assist", "clean")]["delta"] is None
+    assert obj[("rule_prompt", "average")]["success"] == 50.0 and obj[("rule_prompt", "average")]["delta"] == 25.0
+    assert (obj[("rule_prompt", "clean")]["lo"], obj[("rule_prompt", "clean")]["hi"]) == pytest.approx(
+        [100 * x for x in report.wilson(3, 4)])
+    everything = table[report.ALL]["cells"]
+    assert everything[("no_assist", "clean")]["episodes"] == 6
+    assert everything[("rule_prompt", "clean")]["success"] == pytest.approx(400 / 6)
+    assert everything[("rule_prompt", "clean")]["delta"] == pytest.approx(0.0)
+    md = report.robustness_markdown(table, "libero_object")
+    assert "| Rule + Prompt | 75.0 (+25.0) | 25.0 (+25.0) | 50.0 (+25.0) |" in md
+    assert "| No Assistance | 50.0 | 0.0 | 25.0 |" in md
+    assert md.splitlines()[0] == "| configuration | Clean | Combined | Average |"
+
+
+def test_gate_diagnostics_of_known_records(hand_store):
+    with store.Store.open(hand_store) as s:
+        rows = report.gate_diagnostics(s.records())
+    by = {(r["scope"], r["config"], r["condition"]): r for r in rows}
+    clean = by[("libero_object", "rule_prompt", "clean")]
+    # triggers 1, 0, 2, 1 on seeds whose No Assistance episode succeeded, succeeded, failed, failed
+    assert clean["trigger_precision"] == 0.75
+    assert clean["recovery_success"] == pytest.approx(2 / 3)  # seeds 0, 2, 3 triggered; 0 and 2 succeeded
+    assert clean["interventions_per_episode"] == 1.0
+    assert clean["recovery_actions_per_episode"] == RECOVERY_ACTIONS_PER_TRIGGER
+    assert clean["false_triggers"] == 1 and clean["false_triggers_per_solved"] == 0.5
+    assert clean["solved_with_false_trigger"] == 0.5
+    assert (clean["rescued"], clean["broken"]) == (1, 0)
+    spatial = by[("libero_spatial", "rule_prompt", "clean")]
+    assert spatial["trigger_precision"] == 0.0 and (spatial["rescued"], spatial["broken"]) == (0, 1)
+    pooled = by[(report.ALL, "rule_prompt", "clean")]
+    assert pooled["episodes"] == 6 and pooled["trigger_precision"] == 0.6 and pooled["false_triggers"] == 2
+    assert not any(r["config"] == "no_assist" for r in rows)
+
+
+def test_report_writes_tables_and_the_figure(hand_store, capsys):
+    assert report.main([hand_store]) == 0
+    out = os.path.join(hand_store, "report")
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["episodes"] == 20 and summary["out"] == out
+    with open(os.path.join(out, "overall.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    with open(os.path.join(out, "robustness.csv")) as f:
+        rows = list(csv.DictReader(f))
+    combined = [r for r in rows if (r["scope"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "combined")]
+    assert combined[0]["success_pct"] == "25.0" and combined[0]["delta_vs_no_assist_pts"] == "25.0"
+    md = open(os.path.join(out, "report.md")).read()
+    assert "## All suites" in md and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
+
+
+def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
+    assert report.main([str(tmp_path / "nothing")]) == 2
+    assert "python -m eval.run --out" in capsys.readouterr().err
+
+
+def test_video_replays_the_stored_episode(tmp_path):
+    """One Rule + Prompt episode run and stored, then re-simulated into a GIF with its alarm strip."""
+    from PIL import Image
+
+    from corrector import loop
+    from corrector.policy.scripted import ScriptedPolicy
+    from envs_mjx import perturb
+    from eval import run
+
+    folder = str(tmp_path / "one")
+    loop_cfg = loop.LoopConfig(max_steps=20, recovery_budget=10)
+    proto = run.protocol(loop_cfg, perturb.PerturbConfig(), "scripted", 1, None)
+    env = run.get_env("libero_object", 0, 4)  # eval.run's tests compiled it; padding fills the other worlds
+    key = ("rule_prompt", "combined", 1)
+    rec = run.run_batch(env, ScriptedPolicy(), 0, [key], loop_cfg, perturb.PerturbConfig())[0]
+    assert rec["triggers"], "this seed's target shift should make the teacher fire"
+    with store.Store.open(folder, proto) as s:
+        s.insert([store.row("libero_object", 0, "rule_prompt", rec["episode"], rec)])
+    v = report.video(folder, "libero_object:0:rule_prompt:combined:1", str(tmp_path), ScriptedPolicy(), env)
+    assert v["matches_store"]
+    gif = Image.open(v["path"])
+    assert gif.n_frames == rec["steps"] // report.FRAME_EVERY
+    assert gif.size == (2 * 112 * report.VIDEO_SCALE, 112 * report.VIDEO_SCALE + 14 + report.STRIP_HEIGHT)
+    with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
+        report.parse_video("libero_object:0:rule_prompt")
