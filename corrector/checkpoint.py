@@ -6,7 +6,7 @@
     <dir>/state/          Orbax StandardCheckpointer of `nnx.state(model)` (weights + normalisation)
 
     save(dir, model, "gru", {"threshold": 0.41, "gate": {...}})
-    model, meta = load(dir)
+    model, meta = load(dir)              # dir: the checkpoint, or the run folder above it
 """
 
 from __future__ import annotations
@@ -47,8 +47,16 @@ def save(directory: str, model, name: str, meta: dict | None = None) -> str:
     return directory
 
 
+def resolve(directory: str) -> str:
+    """A checkpoint folder, or a `train.verifier` run folder holding one in `checkpoint/`."""
+    inner = os.path.join(directory, "checkpoint")
+    if not os.path.exists(os.path.join(directory, META)) and os.path.exists(os.path.join(inner, META)):
+        return inner
+    return directory
+
+
 def read_meta(directory: str) -> dict:
-    path = os.path.join(directory, META)
+    path = os.path.join(resolve(directory), META)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no verifier checkpoint at {directory!r} ({path} does not exist); train one with "
                                 f"`python -m train.verifier --data DIR --out RUN` and pass RUN/checkpoint")
@@ -60,7 +68,7 @@ def load(directory: str):
     """-> (model with the saved weights and normalisation, meta dict from verifier.json)."""
     import orbax.checkpoint as ocp
 
-    directory = os.path.abspath(directory)
+    directory = os.path.abspath(resolve(directory))
     meta = read_meta(directory)
     state_dir = os.path.join(directory, STATE)
     if not os.path.isdir(state_dir):

@@ -1,0 +1,173 @@
+"""train.dataset and train.verifier on a tiny synthetic collection in train.collect's HDF5 layout."""
+
+import json
+import os
+import types
+
+import numpy as np
+import pytest
+
+from corrector import loop
+from train import collect, dataset
+from train import verifier as tv
+
+T = 40  # samples per episode (80 env steps)
+
+
+def fake_collection(folder, episodes=30, seed=0, shard_size=10):
+    """Episodes where the agent view turns red in the 10 env steps up to a teacher failure event (half
+    of them have one) and the wrist view's brightness encodes the stage: a separable signal."""
+    rng = np.random.default_rng(seed)
+    os.makedirs(folder, exist_ok=True)
+    manifest = {"args": {"suite": "fake", "sample_every": collect.SAMPLE_EVERY}, "shards": {}}
+    for e0 in range(0, episodes, shard_size):
+        eps = list(range(e0, min(e0 + shard_size, episodes)))
+        bufs, records = [], []
+        for e in eps:
+            t = collect.SAMPLE_EVERY * np.arange(1, T + 1)
+            failure = np.zeros(T, np.int8)
+            if e % 2:
+                failure[rng.integers(12, T - 2)] = 2
+            tf = t[failure != 0]
+            red = np.array([bool(len(tf)) and 0 <= tf[0] - x <= 10 for x in t])
+            stage = np.minimum(np.arange(T) // 8, 5).astype(np.int8)
+            agent = np.zeros((T, 112, 112, 3), np.uint8)
+            agent[..., 0] = np.where(red, 200, 40)[:, None, None] + rng.integers(0, 20, T)[:, None, None]
+            agent[..., 1] = 90
+            wrist = np.zeros((T, 112, 112, 3), np.uint8)
+            wrist[..., 2] = (30 + 40 * stage)[:, None, None]
+            bufs.append({"agentview_rgb": list(agent), "eye_in_hand_rgb": list(wrist),
+                         "state": list(rng.normal(0, 0.1, (T, 8)).astype(np.float32)),
+                         "actions": list(rng.uniform(-1, 1, (T, 7)).astype(np.float32)),
+                         "stage": list(stage), "failure": list(failure), "t": list(t)})
+            records.append(loop.EpisodeRecord(seed=e, condition="clean", success=not e % 2, steps=2 * T,
+                                              perturbation={}, triggers=[], recovery_actions=0))
+        name = f"shard_0_{e0}.hdf5"
+        collect.write_shard(os.path.join(folder, name), "fake", 0, "put the soup in the basket", eps, records,
+                            types.SimpleNamespace(buf=bufs), ["no_assist"] * len(eps))
+        manifest["shards"][name] = {"task": 0, "episodes": eps, "success": [r.success for r in records],
+                                    "samples": [T] * len(eps)}
+    with open(os.path.join(folder, "manifest.json"), "w") as f:
+        json.dump(manifest, f)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return fake_collection(str(tmp_path_factory.mktemp("collection")))
+
+
+def test_risk_labels_horizon_and_exclusion():
+    t = 2 * np.arange(1, 21)  # env steps 2 .. 40
+    failure = np.zeros(20, np.int8)
+    failure[14] = 3  # an event recorded at env step 30
+    lab = dataset.risk_labels(t, failure, horizon=10, exclusion=20)
+    # distance 30 - t: <= 10 -> 1 (t 20..30), 12..20 -> excluded (t 10..18), > 20 -> 0; after: no event -> 0
+    want = np.where(t < 10, 0, np.where(t < 20, -1, np.where(t <= 30, 1, 0)))
+    np.testing.assert_array_equal(lab, want)
+    np.testing.assert_array_equal(dataset.stage_targets(np.array([0, 4, 5, 6])), [0, 4, -1, -1])
+
+
+def test_windows_split_and_normalisation(data_dir):
+    eps = dataset.read_collection(data_dir)
+    assert len(eps) == 30 and eps[3].inputs.shape == (T, 123)
+    np.testing.assert_allclose(eps[0].inputs[:, 48 + 1], 90 / 255, atol=1e-6)  # agent-view green mean
+    s = dataset.make_splits(eps, dataset.WindowConfig(seed=1))
+    keys = [{e.key for e in p.episodes} for p in (s.train, s.val, s.test)]
+    assert [len(k) for k in keys] == [18, 6, 6] and not (keys[0] & keys[1] or keys[0] & keys[2] or keys[1] & keys[2])
+    p = s.train
+    # window of sample 2 of episode 1: edge-padded with sample 0, ending at sample 2
+    o = p.offsets[1]
+    np.testing.assert_array_equal(p.index[o + 2], o + np.array([0, 0, 0, 0, 0, 0, 1, 2]))
+    np.testing.assert_array_equal(p.index[o + 20], o + np.arange(13, 21))
+    np.testing.assert_allclose(s.mean, p.table.mean(0), rtol=1e-5, atol=1e-6)
+    assert (s.std >= dataset.STD_FLOOR).all() and s.std[48 + 1] == dataset.STD_FLOOR  # constant green
+
+
+def test_corrupt_and_inconsistent_shards_are_named(tmp_path):
+    d = fake_collection(str(tmp_path / "c"), episodes=4, shard_size=2)
+    bad = os.path.join(d, "shard_0_2.hdf5")
+    with open(bad, "r+b") as f:  # truncated
+        f.truncate(os.path.getsize(bad) // 3)
+    with pytest.raises(dataset.DatasetError, match="shard_0_2.hdf5.*rerun train.collect"):
+        dataset.read_collection(d)
+    os.remove(bad)
+    with pytest.raises(dataset.DatasetError, match="shard_0_2.hdf5 is listed in manifest.json but missing"):
+        dataset.read_collection(d)
+    man = json.load(open(os.path.join(d, "manifest.json")))
+    del man["shards"]["shard_0_2.hdf5"]
+    man["shards"]["shard_0_0.hdf5"]["episodes"] = [0, 1, 7]
+    json.dump(man, open(os.path.join(d, "manifest.json"), "w"))
+    with pytest.raises(dataset.DatasetError, match="shard_0_0.hdf5 holds episodes"):
+        dataset.read_collection(d)
+    man["shards"] = {}
+    json.dump(man, open(os.path.join(d, "manifest.json"), "w"))
+    with pytest.raises(dataset.DatasetError, match="no finished shards"):
+        dataset.read_collection(d)
+
+
+def test_command_line_errors(tmp_path, capsys):
+    assert tv.main(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2
+    assert "no collection folder" in capsys.readouterr().err
+    assert tv.main(["--data", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "manifest.json does not exist" in capsys.readouterr().err
+    assert tv.main(["--data", str(tmp_path), "--out", str(tmp_path / "r"), "--model", "lstm"]) == 2
+    assert "unknown verifier 'lstm'" in capsys.readouterr().err
+
+
+def test_gate_simulation_matches_corrector_gate():
+    from corrector.gate import GateConfig
+
+    risk = np.array([[0.9, 0.9, 0.9, 0.9, 0.9, 0.9, 0.1, 0.9], [0.1] * 8])
+    probs = np.full((2, 8, 5), 0.2)
+    t = 2 * np.arange(1, 9)
+    fired = tv.simulate_gate(GateConfig(tau=0.4, k=2, cooldown=2, interval=2), risk, probs, t, np.array([8, 8]))
+    # streak 2 at t 4 -> trigger; t 6, 8 cool down while the streak counts again (2 at t 8) -> t 10
+    assert fired == [[4, 10], []]
+    # interval 4: samples at t 4, 8, 12, 16 only; the length cuts the first episode after t 8
+    fired = tv.simulate_gate(GateConfig(tau=0.4, k=2, cooldown=0, interval=4), risk, probs, t, np.array([4, 8]))
+    assert fired == [[8], []]
+    s = tv.trigger_scores([[4, 60], []], [np.array([20]), np.array([30])], tolerance=20)
+    assert s["trigger_precision"] == 0.5 and s["event_recall"] == 0.5 and s["triggers"] == 2 and s["events"] == 2
+
+
+def test_train_separable_signal_and_load(data_dir, tmp_path, capsys):
+    out = str(tmp_path / "run")
+    rc = tv.main(["--data", data_dir, "--out", out, "--epochs", "6", "--latency-calls", "50"], progress=False)
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    assert m["test"]["auroc"] > 0.95 and m["test"]["auprc"] > 0.8, m["test"]
+    assert m["test"]["stage_accuracy"] > 0.9
+    assert summary["test"]["auroc"] == m["test"]["auroc"]
+    assert set(m["gate"]["gate"]) == {"tau", "k", "cooldown", "interval"}
+    assert m["latency"]["p50_ms"] > 0 and m["latency"]["calls"] == 50
+    md = open(os.path.join(out, "metrics.md")).read()
+    assert "| Windows (paper protocol) |" in md and "AUPRC" in md
+    # The checkpoint rebuilds the model with identical outputs and carries threshold and gate.
+    from corrector import checkpoint
+
+    model, meta = checkpoint.load(out)  # the run folder resolves to its checkpoint/
+    assert meta["threshold"] == m["threshold"] and meta["gate"] == m["gate"]["gate"]
+    eps = dataset.read_collection(data_dir)
+    data = dataset.make_splits(eps, dataset.WindowConfig())
+    risk, _ = tv.predict_windows(model, data.test)
+    lab = data.test.risk >= 0
+    from corrector import metrics
+
+    assert metrics.roc_auc(data.test.risk[lab], risk[lab]) == m["test"]["auroc"]
+
+
+def test_ablations_write_the_papers_table(data_dir, tmp_path, capsys):
+    out = str(tmp_path / "abl")
+    assert tv.main(["--data", data_dir, "--out", out, "--epochs", "2", "--latency-calls", "20", "--ablations"],
+                   progress=False) == 0
+    table = json.load(open(os.path.join(out, "ablation.json")))["rows"]
+    assert list(table) == ["single_frame", "agent_view_only", "vision_only", "state_action_only", "full"]
+    # the signal is in the agent view; state and action are noise
+    assert table["agent_view_only"]["auroc"] > 0.95 and table["state_action_only"]["auroc"] < 0.8
+    lines = open(os.path.join(out, "ablation.md")).read().splitlines()
+    rows = [ln.split(" | ")[0].strip("| ") for ln in lines if ln.startswith("| ") and "---" not in ln][1:]
+    assert rows == ["Single frame", "Agent view only", "Vision only", "State-action only", "Temporal + fusion"]
+    for m in table:
+        assert os.path.exists(os.path.join(out, m, "checkpoint", "verifier.json"))
