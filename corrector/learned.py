@@ -51,24 +51,34 @@ def random_inputs(batch: int, seed: int = 0) -> Inputs:
     return Inputs(**{k: jnp.asarray(rng.standard_normal((batch, d)), jnp.float32) for k, d in FIELDS.items()})
 
 
-def step_latency(model, batch: int = 1, calls: int = 1000, warmup: int = 50) -> dict:
+def step_latency(model, batch: int = 1, calls: int = 1000, warmup: int = 50, from_images: bool = False) -> dict:
     """Wall time of one online step (compiled, result on the host) over `calls` calls after
-    `warmup`: {"p50_ms", "p95_ms", "mean_ms", "batch", "calls", "device"}."""
+    `warmup`: {"p50_ms", "p95_ms", "mean_ms", "batch", "calls", "from_images", "device"}.
+    from_images: each call also featurizes two (batch, 112, 112, 3) uint8 views (what the monitor does
+    per call besides rendering); otherwise the step starts from features."""
     init, step = online_step(model)
     x = random_inputs(batch)
+    rng = np.random.default_rng(1)
+    views = [jnp.asarray(rng.integers(0, 256, (batch, 112, 112, 3), dtype=np.uint8)) for _ in range(2)]
+
+    def call(carry):
+        xi = observation_inputs(*views, x.state, x.action) if from_images else x
+        return step(carry, xi)
+
     carry = init(x)
     for _ in range(warmup):
-        carry, risk, probs = step(carry, x)
-    jax.block_until_ready((carry, risk, probs))
+        out = call(carry)
+        carry = out[0]
+    jax.block_until_ready(out)
     lat = np.empty(calls)
     for i in range(calls):
         t0 = time.perf_counter()
-        carry, risk, probs = step(carry, x)
-        jax.block_until_ready((carry, risk, probs))
+        out = jax.block_until_ready(call(carry))
         lat[i] = time.perf_counter() - t0
+        carry = out[0]
     ms = 1000 * lat
     return {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95)), "mean_ms": float(ms.mean()),
-            "batch": batch, "calls": calls, "device": jax.devices()[0].device_kind}
+            "batch": batch, "calls": calls, "from_images": from_images, "device": jax.devices()[0].device_kind}
 
 
 class LearnedMonitor:

@@ -4,6 +4,7 @@
     python -m eval.bench controller --suite libero_object --worlds 16 --steps 40
     python -m eval.bench policy --transport inprocess --batch 1024 --iters 20 [--policy noop]
     python -m eval.bench policy --transport websocket --batch 64 --connections 8 [--policy noop]
+    python -m eval.bench verifier [--batch 1] [--calls 1000] [--model gru] [--checkpoint runs/object]
 
 `env`: batched env steps per second with random LIBERO actions. --render policy adds both policy
 cameras at 256x256 every 5 steps (the replan interval); --render schedule adds, on top, both
@@ -12,6 +13,11 @@ verifier cameras at 112x112 every 2 steps (the paper's schedule). Prints one JSO
 `policy`: frozen-policy transport, `infer_batch` over B openpi LIBERO observations (two 224x224x3
 images, state (8,), prompt), in-process or through our websocket server on 127.0.0.1 (run in this
 process, so client and server share the CPU). Prints requests/s, p50/p95 batch latency, JSON last.
+
+`verifier`: one online step of the Learned Verifier (carry in, risk and stage probabilities on the
+host) for B environments, p50/p95 over --calls calls after a warm-up; from features, and from the
+two 112x112 uint8 views (featurizer included). B = 1 is the single-environment figure; --batch 4096
+the GPU one. Weights do not change the cost, so a fresh --model serves unless --checkpoint is given.
 """
 
 from __future__ import annotations
@@ -198,6 +204,19 @@ def _add_privileged(obs: list[dict], rng) -> None:
         o["privileged/episode"], o["privileged/t"] = np.int64(i), np.int32(0)
 
 
+def bench_verifier(model: str, checkpoint: str | None, batch: int, calls: int) -> dict:
+    from corrector import learned, verifiers
+    from corrector import checkpoint as ckpt
+
+    m = ckpt.load(checkpoint)[0] if checkpoint else verifiers.make(model)
+    feats = learned.step_latency(m, batch=batch, calls=calls)
+    images = learned.step_latency(m, batch=batch, calls=calls, from_images=True)
+    return {"bench": "verifier", "model": checkpoint or model, "batch": batch, "calls": calls,
+            "step_p50_ms": feats["p50_ms"], "step_p95_ms": feats["p95_ms"],
+            "with_features_p50_ms": images["p50_ms"], "with_features_p95_ms": images["p95_ms"],
+            "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="what", required=True)
@@ -218,7 +237,25 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--connections", type=int, default=8, help="websocket connections in flight")
+    v = sub.add_parser("verifier", help="latency of one online Learned Verifier step")
+    v.add_argument("--model", default="gru", help="registered verifier variant (fresh weights)")
+    v.add_argument("--checkpoint", default=None, help="a train.verifier checkpoint or run folder instead")
+    v.add_argument("--batch", type=int, default=1, help="environments per step (4096 for the GPU figure)")
+    v.add_argument("--calls", type=int, default=1000)
     args = ap.parse_args(argv)
+    if args.what == "verifier":
+        if args.batch < 1 or args.calls < 1:
+            ap.error("--batch and --calls must be >= 1")
+        try:
+            r = bench_verifier(args.model, args.checkpoint, args.batch, args.calls)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"verifier {r['model']}, batch {r['batch']}: step p50 {r['step_p50_ms']:.3f} ms, p95 {r['step_p95_ms']:.3f} ms; "
+              f"with featurizer p50 {r['with_features_p50_ms']:.3f} ms, p95 {r['with_features_p95_ms']:.3f} ms "
+              f"({r['calls']} calls on {r['device_kind']})")
+        print(json.dumps(r))
+        return 0
     if args.what == "policy":
         r = bench_policy(args.policy, args.transport, args.batch, args.iters, args.connections)
         c = r["connections"]
