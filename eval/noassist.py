@@ -7,6 +7,8 @@
 The embedded stand-in VLA (`scripted`) runs in-process by default; `--policy ws://host:port` uses
 any OpenPI server. All conditions of a task share one batch (seeds x conditions worlds), so they
 share initial states and shift schedules. Prints one line per task and condition, then one JSON line.
+`python -m eval.run` is the paper's grid (all configurations in one batch, a resumable store); this
+command is the quick per-task look.
 """
 
 from __future__ import annotations
@@ -29,10 +31,9 @@ def main(argv=None):
                     help="rule_prompt: the privileged teacher drives the gate and prompt recovery")
     args = ap.parse_args(argv)
 
-    from corrector import loop, teacher
+    from corrector import loop, monitors
     from corrector.policy import registry
-    from envs_mjx import scene, suites
-    from envs_mjx.env import Env
+    from eval import run
 
     try:
         g = grid.parse(args)
@@ -48,9 +49,9 @@ def main(argv=None):
     n_seed = args.seeds
     for i in tasks:
         t0 = time.time()
-        env = Env(scene.build_scene(suites.load(args.suite, i)), nworld=n_seed * len(conditions))
+        env = run.get_env(args.suite, i, n_seed * len(conditions))
         seeds, conds = g.worlds()
-        monitor = teacher.RuleMonitor(env) if args.config == "rule_prompt" else None
+        monitor = monitors.build(args.config, env)
         records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor)
         summary = loop.summarize(records)
         entry = {"name": suite.tasks[i], "seconds": round(time.time() - t0, 1), "conditions": summary}

@@ -163,33 +163,26 @@ def _ratio(a: float, b: float) -> float | None:
 
 # --- writing -------------------------------------------------------------------------------------
 def robustness_markdown(table: dict, scope: str) -> str:
-    """The paper's table for one scope: success % (change against No Assistance)."""
-    t = table[scope]
-    cols = t["conditions"] + ["average"]
-    lines = ["| configuration | " + " | ".join(CONDITION_LABELS.get(c, c.capitalize()) for c in cols) + " |",
-             "| --- |" + " ---: |" * len(cols)]
-    for cfg in t["configs"]:
-        cells = []
-        for c in cols:
-            cell = t["cells"][(cfg, c)]
-            text = _pct(cell["success"])
-            if cell["delta"] is not None and not math.isnan(cell["delta"]):
-                text += f" ({cell['delta']:+.1f})"
-            cells.append(text)
-        lines.append(f"| {CONFIG_LABELS.get(cfg, cfg)} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    """The paper's table for one scope: success % (change against No Assistance, points)."""
+    def fmt(cell):
+        delta = cell["delta"]
+        return _pct(cell["success"]) + ("" if delta is None or math.isnan(delta) else f" ({delta:+.1f})")
+
+    return _config_table(table[scope], fmt)
 
 
 def wilson_markdown(table: dict, scope: str) -> str:
     """Success % [Wilson 95% interval] (episodes) for one scope."""
-    t = table[scope]
+    return _config_table(table[scope], lambda x: f"{_pct(x['success'])} [{_pct(x['lo'])}, {_pct(x['hi'])}] ({x['episodes']})")
+
+
+def _config_table(t: dict, fmt) -> str:
+    """Markdown: a row per configuration, a column per condition + average, cells `fmt(cell)`."""
     cols = t["conditions"] + ["average"]
     lines = ["| configuration | " + " | ".join(CONDITION_LABELS.get(c, c.capitalize()) for c in cols) + " |",
              "| --- |" + " ---: |" * len(cols)]
     for cfg in t["configs"]:
-        cells = [t["cells"][(cfg, c)] for c in cols]
-        lines.append(f"| {CONFIG_LABELS.get(cfg, cfg)} | " + " | ".join(
-            f"{_pct(x['success'])} [{_pct(x['lo'])}, {_pct(x['hi'])}] ({x['episodes']})" for x in cells) + " |")
+        lines.append(f"| {CONFIG_LABELS.get(cfg, cfg)} | " + " | ".join(fmt(t["cells"][(cfg, c)]) for c in cols) + " |")
     return "\n".join(lines)
 
 
