@@ -48,8 +48,7 @@ class TCNVerifier(nnx.Module):
         """(B, T + window - 1, width) -> (B, T, hidden)."""
         kernel = self.kernel[...] * jnp.asarray(self.taps)[:, None, None]
         y = jax.lax.conv_general_dilated(e_padded, kernel, (1,), "VALID", dimension_numbers=("NWC", "WIO", "NWC"))
-        h = jax.nn.relu(y + self.bias[...])
-        return jax.nn.relu(self.mix(h))
+        return jax.nn.relu(self.mix(jax.nn.relu(y + self.bias[...])))
 
     def __call__(self, x: Inputs):
         e = self.encoder(x)  # (B, T, width)

@@ -34,9 +34,10 @@ MASKED = {"single_frame": (), "agent_view_only": ("wrist", "state", "action"), "
           "state_action_only": ("agent", "wrist"), "full": ()}
 
 
+@pytest.mark.parametrize("name", ["gru", "tcn"])
 @pytest.mark.parametrize("mask", list(MASKS))
-def test_masks_zero_exactly_their_inputs(mask):
-    m = model("gru", mask)
+def test_masks_zero_exactly_their_inputs(name, mask):
+    m = model(name, mask)
     x = inputs()
     z = np.asarray(m.encoder.normalized(x))
     enc = m.encoder
