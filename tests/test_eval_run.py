@@ -104,6 +104,31 @@ def test_the_grid_over_a_loopback_websocket_gives_the_same_records(tmp_path, uni
     assert what_happened(out) == uninterrupted
 
 
+def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
+    """A checkpoint whose risk is always high fires at the 4th monitor call (step 8) of its worlds;
+    the no_assist worlds of the same batch never see a trigger."""
+    pytest.importorskip("corrector.learned")
+    import jax
+    import jax.numpy as jnp
+
+    from corrector import checkpoint, verifiers
+    from corrector.stages import Stage
+
+    m = verifiers.make("gru")
+    m.heads.risk.bias[...] = jnp.full(1, 10.0)
+    m.heads.stage.bias[...] = 20.0 * jax.nn.one_hot(int(Stage.ALIGN), 5)
+    ckpt = checkpoint.save(str(tmp_path / "ck"), m, "gru", {"sample_every": 2, "gate": {"interval": 2}})
+    out = str(tmp_path / "learned")
+    args = ["--configs", "no_assist,learned_prompt", "--conditions", "clean", "--episodes-per-condition", "2",
+            "--max-steps", "12", "--recovery-budget", "5", "--max-worlds", "4", "--verifier", ckpt, "--out", out]
+    assert run.main(args) == 0
+    recs = what_happened(out)
+    assert [(r["config"], r["triggers"]) for r in recs] == [("learned_prompt", [{"stage": "ALIGN", "step": 8}])] * 2 + \
+        [("no_assist", [])] * 2
+    with store.Store.open(out) as s:
+        assert s.protocol()["verifier"]["sha256"] == run.checkpoint_hash(ckpt)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--suites", "libero_nope"], "unknown suite 'libero_nope'"),
     (["--conditions", "clean,earthquake"], "unknown perturbation condition 'earthquake'"),
