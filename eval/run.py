@@ -59,7 +59,8 @@ from eval import store as store_mod
 
 DEFAULTS = {"suites": "libero_object", "tasks": "0", "configs": "no_assist,rule_prompt",
             "conditions": "clean,combined", "episodes": 2, "policy": "scripted", "out": "results/default"}
-GPU_MAX_WORLDS = 4096  # 112 px renders of 4096 worlds fit one H100 with the policy's batch (docs/BENCHMARKS.md)
+GPU_MAX_WORLDS = 4096  # a whole task of the full protocol (3 x 5 x 100 = 1500 worlds) fits one batch; env
+# throughput with rendering was measured up to 8192 worlds on one H200 (docs/BENCHMARKS.md)
 CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
 PROBE_TIMEOUT_S = 3.0  # s to wait for a policy server before refusing to start
 SEED_SPAN = 100_000  # seeds per (task, configuration, condition) that episode ids can tell apart
@@ -126,7 +127,8 @@ def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, epi
                               f"selected tasks of {s}; pass a multiple of {len(ts)} (e.g. {lo or hi} or {hi})")
         if episodes // len(ts) > SEED_SPAN:
             raise ConfigError(f"at most {SEED_SPAN} seeds per task; {episodes // len(ts)} requested for {s}")
-    for dup, what in ((names, "suite"), (conds, "condition"), (cfgs, "configuration")):
+    for dup, what in ((names, "suite"), (conds, "condition"), (cfgs, "configuration"),
+                      *((ts, f"task of {s}") for s, ts in task_lists.items())):
         if len(set(dup)) != len(dup):
             raise ConfigError(f"a {what} is listed twice in {dup}")
     return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes)
@@ -265,9 +267,7 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
 
 def success_table(records: list[dict], plan: Plan) -> str:
     """Text table: success % per suite x configuration (rows) and condition (columns)."""
-    cells = collections.defaultdict(list)
-    for r in records:
-        cells[(r["suite"], r["config"], r["condition"])].append(r["success"])
+    cells = _success_cells(records)
     head = f"{'suite':<16}{'config':<16}" + "".join(f"{c:>14}" for c in plan.conditions)
     lines = [head]
     for s in plan.suites:
@@ -311,14 +311,15 @@ def main(argv=None, after_batch=None) -> int:
 
 def _run(args, after_batch) -> int:
     import jax
-    from tqdm import tqdm
 
     from corrector import loop
     from envs_mjx import perturb
 
     plan = make_plan(args.suites, None if args.tasks == "all" else args.tasks, args.configs, args.conditions,
                      args.episodes_per_condition)
-    max_worlds = args.max_worlds or (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS)
+    max_worlds = args.max_worlds
+    if max_worlds is None:
+        max_worlds = GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS
     if max_worlds < 1:
         raise ConfigError(f"--max-worlds must be >= 1, got {max_worlds}")
     overrides = {k: v for k, v in (("max_steps", args.max_steps), ("recovery_budget", args.recovery_budget))
@@ -330,17 +331,28 @@ def _run(args, after_batch) -> int:
     proto = protocol(loop_cfg, perturb.PerturbConfig(), args.policy, plan.episodes_per_condition, verifier)
     policy = connect_policy(args.policy)
     try:
-        store = store_mod.Store.open(args.out, proto)
-    except store_mod.ProtocolMismatch as e:
-        raise ConfigError(str(e)) from None
+        try:
+            store = store_mod.Store.open(args.out, proto)
+        except store_mod.ProtocolMismatch as e:
+            raise ConfigError(str(e)) from None
+        return _run_grid(args, plan, store, policy, verifier, max_worlds, after_batch)
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()
+
+
+def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_batch) -> int:
+    import jax
+    from tqdm import tqdm
+
     proto = store.protocol()
     device = str(jax.devices()[0])
     ckpt = verifier["path"] if verifier else None
     t0, ran, committed = time.time(), 0, 0
-    with store:
+    grid = {s: _grid_keys(plan, s) for s in plan.suites}
+    with store, tqdm(total=plan.total(), unit="ep", desc="eval.run", dynamic_ncols=True) as bar:
         done = {s: store.done_keys(s) for s in plan.suites}
-        bar = tqdm(total=plan.total(), initial=sum(len(done[s] & _grid_keys(plan, s)) for s in plan.suites),
-                   unit="ep", desc="eval.run", dynamic_ncols=True)
+        bar.update(sum(len(done[s] & grid[s]) for s in plan.suites))
         for suite in plan.suites:
             cfg, pcfg = loop_config(proto, suite), perturb_config(proto)
             for task in plan.tasks[suite]:
@@ -367,19 +379,24 @@ def _run(args, after_batch) -> int:
                     committed += 1
                     if after_batch is not None:
                         after_batch(committed)
-        bar.close()
-        records = [r for s in plan.suites for r in store.records(suite=s) if _key(r) in _grid_keys(plan, s)]
+        records = [r for s in plan.suites for r in store.records(suite=s) if _key(r) in grid[s]]
     print(success_table(records, plan))
-    cells = collections.defaultdict(list)
-    for r in records:
-        cells[(r["suite"], r["config"], r["condition"])].append(r["success"])
-    success = {s: {c: {k: float(np.mean(cells[(s, c, k)])) for k in plan.conditions if cells[(s, c, k)]}
+    cells = _success_cells(records)
+    success = {s: {c: {k: float(np.mean(cells[(s, c, k)])) for k in plan.conditions if (s, c, k) in cells}
                    for c in plan.configs} for s in plan.suites}
     print(json.dumps({"out": args.out, "suites": list(plan.suites), "configs": list(plan.configs),
                       "conditions": list(plan.conditions), "episodes_per_condition": plan.episodes_per_condition,
                       "episodes": len(records), "episodes_run": ran, "seconds": round(time.time() - t0, 1),
                       "device": device, "success": success}))
     return 0
+
+
+def _success_cells(records: list[dict]) -> dict:
+    """(suite, config, condition) -> [success, ...]."""
+    cells = collections.defaultdict(list)
+    for r in records:
+        cells[(r["suite"], r["config"], r["condition"])].append(r["success"])
+    return dict(cells)
 
 
 def _grid_keys(plan: Plan, suite: str) -> set:

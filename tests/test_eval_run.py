@@ -1,7 +1,8 @@
 """eval.run on CPU: a small grid killed after its first batch and resumed gives the records of an
 uninterrupted run; the same grid over a loopback websocket gives the same records; a no_assist
 world in a mixed batch equals the same episode in a no_assist-only batch; bad inputs exit 2 before
-any env is built; the per-world monitor masks and forwards."""
+any env is built; the per-world monitor masks and forwards; eval.report's video of a stored episode
+reproduces it."""
 
 import json
 import socket
@@ -127,6 +128,25 @@ def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
         [("no_assist", [])] * 2
     with store.Store.open(out) as s:
         assert s.protocol()["verifier"]["sha256"] == run.checkpoint_hash(ckpt)
+
+
+def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path):
+    """eval.report re-simulates a Rule + Prompt episode of the run into a GIF with its alarm strip."""
+    from PIL import Image
+
+    from corrector.policy.scripted import ScriptedPolicy
+    from eval import report
+
+    stored = next(r for r in uninterrupted if (r["config"], r["condition"], r["seed"]) == ("rule_prompt", "combined", 1))
+    assert stored["triggers"], "this seed's target shift should make the teacher fire"
+    env = run.get_env("libero_object", 0, 4)  # the run's env; padding fills the other worlds
+    v = report.video(str(full_run), "libero_object:0:rule_prompt:combined:1", str(tmp_path), ScriptedPolicy(), env)
+    assert v["matches_store"]
+    gif = Image.open(v["path"])
+    assert gif.n_frames == stored["steps"] // report.FRAME_EVERY
+    assert gif.size == (2 * 112 * report.VIDEO_SCALE, 112 * report.VIDEO_SCALE + 14 + report.STRIP_HEIGHT)
+    with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
+        report.parse_video("libero_object:0:rule_prompt")
 
 
 @pytest.mark.parametrize("extra, message", [

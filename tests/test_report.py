@@ -1,5 +1,5 @@
 """eval.report: Wilson intervals against known values; the robustness table and the gate
-diagnostics of a hand-built store; the figure; a re-simulated video that reproduces its record."""
+diagnostics of a hand-built store; the figure. (The video of a stored episode: tests/test_eval_run.py.)"""
 
 import csv
 import json
@@ -106,30 +106,3 @@ def test_report_writes_tables_and_the_figure(hand_store, capsys):
 def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "python -m eval.run --out" in capsys.readouterr().err
-
-
-def test_video_replays_the_stored_episode(tmp_path):
-    """One Rule + Prompt episode run and stored, then re-simulated into a GIF with its alarm strip."""
-    from PIL import Image
-
-    from corrector import loop
-    from corrector.policy.scripted import ScriptedPolicy
-    from envs_mjx import perturb
-    from eval import run
-
-    folder = str(tmp_path / "one")
-    loop_cfg = loop.LoopConfig(max_steps=20, recovery_budget=10)
-    proto = run.protocol(loop_cfg, perturb.PerturbConfig(), "scripted", 1, None)
-    env = run.get_env("libero_object", 0, 4)  # eval.run's tests compiled it; padding fills the other worlds
-    key = ("rule_prompt", "combined", 1)
-    rec = run.run_batch(env, ScriptedPolicy(), 0, [key], loop_cfg, perturb.PerturbConfig())[0]
-    assert rec["triggers"], "this seed's target shift should make the teacher fire"
-    with store.Store.open(folder, proto) as s:
-        s.insert([store.row("libero_object", 0, "rule_prompt", rec["episode"], rec)])
-    v = report.video(folder, "libero_object:0:rule_prompt:combined:1", str(tmp_path), ScriptedPolicy(), env)
-    assert v["matches_store"]
-    gif = Image.open(v["path"])
-    assert gif.n_frames == rec["steps"] // report.FRAME_EVERY
-    assert gif.size == (2 * 112 * report.VIDEO_SCALE, 112 * report.VIDEO_SCALE + 14 + report.STRIP_HEIGHT)
-    with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
-        report.parse_video("libero_object:0:rule_prompt")
