@@ -5,6 +5,7 @@ resumable results store.
     python -m eval.run --suites libero_object,libero_spatial --configs no_assist,rule_prompt,learned_prompt \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --episodes-per-condition 1000 \\
         --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N]
+    python -m eval.run --max-steps 20 --recovery-budget 10 --out results/smoke   # a shortened protocol
     python -m eval.report results/NAME                   # tables, figures, videos from the store
 
 Defaults (the README's quick start): LIBERO-Object task 0, `no_assist,rule_prompt`, `clean,combined`,
@@ -26,12 +27,15 @@ condition, seed), so a policy with per-episode randomness (the stand-in's `notic
 itself in any batch layout; the loop requires distinct ids in a batch, so configurations of one seed
 draw differently.
 
+`--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
+change the protocol and so belong to the results folder.
+
 Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
 (`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
 already stored, so a killed run resumes losing at most the batch in flight; rerunning a finished
 command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
-policy, verifier and its hash, episodes per condition) must match the command's; the grid itself
-(suites, tasks, configurations, conditions) may grow between runs.
+policy, verifier and its hash, episodes per condition, --tasks) must match the command's; suites,
+configurations and conditions may be added by later runs. One writer per folder at a time.
 
 Every input is checked before anything is built (exit 2, the message says what to change): unknown
 suite, task, condition or configuration, learned_prompt without an existing `--verifier`, a policy
@@ -134,13 +138,15 @@ def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, epi
     return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes)
 
 
-def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict | None) -> dict:
-    """The settings a results folder is bound to (`loop.max_steps` None: each suite's own cap)."""
+def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict | None, tasks: str = "all") -> dict:
+    """The settings a results folder is bound to. `loop.max_steps` None: each suite's own cap; `gate`
+    is Rule + Prompt's (Learned + Prompt's comes with its checkpoint, which `verifier.sha256` pins);
+    `tasks` (the --tasks text) because it decides how many seeds each task gets."""
     from corrector import gate, teacher
 
     out = {"loop": dataclasses.asdict(loop_cfg), "perturb": dataclasses.asdict(perturb_cfg),
            "gate": dataclasses.asdict(gate.GateConfig()), "teacher": dataclasses.asdict(teacher.TeacherConfig()),
-           "policy": policy, "episodes_per_condition": episodes}
+           "policy": policy, "episodes_per_condition": episodes, "tasks": tasks}
     if verifier is not None:
         out["verifier"] = verifier
     return out
@@ -328,7 +334,8 @@ def _run(args, after_batch) -> int:
         raise ConfigError(f"--max-steps and --recovery-budget must be >= 1, got {overrides}")
     loop_cfg = dataclasses.replace(loop.LoopConfig(max_steps=None), **overrides)
     verifier = check_verifier(plan.configs, args.verifier)
-    proto = protocol(loop_cfg, perturb.PerturbConfig(), args.policy, plan.episodes_per_condition, verifier)
+    proto = protocol(loop_cfg, perturb.PerturbConfig(), args.policy, plan.episodes_per_condition, verifier,
+                     args.tasks.replace(" ", ""))
     policy = connect_policy(args.policy)
     try:
         try:

@@ -184,11 +184,12 @@ def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monk
     from corrector import loop
     from envs_mjx import perturb
 
-    with store.Store.open(out, run.protocol(loop.LoopConfig(max_steps=30), perturb.PerturbConfig(), "scripted", 2, None)):
+    with store.Store.open(out, run.protocol(loop.LoopConfig(max_steps=30), perturb.PerturbConfig(), "scripted", 2, None, "0")):
         pass
     assert run.main(["--out", out, "--max-steps", "20", "--episodes-per-condition", "2"]) == 2
     err = capsys.readouterr().err
     assert "another protocol" in err and "loop.max_steps: stored 30, requested 20" in err and "new --out" in err
+    assert "tasks" not in err.replace("--tasks", "")  # only what differs is named
 
 
 def test_per_world_monitor_masks_triggers_and_forwards_extra_arguments():
