@@ -131,43 +131,55 @@ def test_gate_simulation_matches_corrector_gate():
     assert s["trigger_precision"] == 0.5 and s["event_recall"] == 0.5 and s["triggers"] == 2 and s["events"] == 2
 
 
-def test_train_separable_signal_and_load(data_dir, tmp_path, capsys):
-    out = str(tmp_path / "run")
-    rc = tv.main(["--data", data_dir, "--out", out, "--epochs", "6", "--latency-calls", "50"], progress=False)
+@pytest.fixture(scope="module")
+def ablation_run(data_dir, tmp_path_factory):
+    """One `--ablations` run (all five input configurations, 3 epochs), shared by the tests below."""
+    out = str(tmp_path_factory.mktemp("runs") / "abl")
+    rc = tv.main(["--data", data_dir, "--out", out, "--epochs", "3", "--latency-calls", "20", "--ablations"],
+                 progress=False)
     assert rc == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    return out
+
+
+def test_train_separable_signal_and_load(data_dir, ablation_run):
+    out = os.path.join(ablation_run, "full")
     m = json.load(open(os.path.join(out, "metrics.json")))
     assert m["test"]["auroc"] > 0.95 and m["test"]["auprc"] > 0.8, m["test"]
     assert m["test"]["stage_accuracy"] > 0.9
-    assert summary["test"]["auroc"] == m["test"]["auroc"]
+    assert m["test_streaming"]["auroc"] > 0.95
     assert set(m["gate"]["gate"]) == {"tau", "k", "cooldown", "interval"}
-    assert m["latency"]["p50_ms"] > 0 and m["latency"]["calls"] == 50
+    assert m["latency"]["p50_ms"] > 0 and m["latency"]["calls"] == 20
+    assert len(json.load(open(os.path.join(out, "train_log.json")))) == 3
     md = open(os.path.join(out, "metrics.md")).read()
     assert "| Windows (paper protocol) |" in md and "AUPRC" in md
     # The checkpoint rebuilds the model with identical outputs and carries threshold and gate.
-    from corrector import checkpoint
+    from corrector import checkpoint, metrics
 
     model, meta = checkpoint.load(out)  # the run folder resolves to its checkpoint/
     assert meta["threshold"] == m["threshold"] and meta["gate"] == m["gate"]["gate"]
-    eps = dataset.read_collection(data_dir)
-    data = dataset.make_splits(eps, dataset.WindowConfig())
+    data = dataset.make_splits(dataset.read_collection(data_dir), dataset.WindowConfig())
     risk, _ = tv.predict_windows(model, data.test)
     lab = data.test.risk >= 0
-    from corrector import metrics
-
     assert metrics.roc_auc(data.test.risk[lab], risk[lab]) == m["test"]["auroc"]
 
 
-def test_ablations_write_the_papers_table(data_dir, tmp_path, capsys):
-    out = str(tmp_path / "abl")
-    assert tv.main(["--data", data_dir, "--out", out, "--epochs", "2", "--latency-calls", "20", "--ablations"],
-                   progress=False) == 0
-    table = json.load(open(os.path.join(out, "ablation.json")))["rows"]
+def test_ablations_write_the_papers_table(ablation_run):
+    table = json.load(open(os.path.join(ablation_run, "ablation.json")))["rows"]
     assert list(table) == ["single_frame", "agent_view_only", "vision_only", "state_action_only", "full"]
     # the signal is in the agent view; state and action are noise
     assert table["agent_view_only"]["auroc"] > 0.95 and table["state_action_only"]["auroc"] < 0.8
-    lines = open(os.path.join(out, "ablation.md")).read().splitlines()
+    lines = open(os.path.join(ablation_run, "ablation.md")).read().splitlines()
     rows = [ln.split(" | ")[0].strip("| ") for ln in lines if ln.startswith("| ") and "---" not in ln][1:]
     assert rows == ["Single frame", "Agent view only", "Vision only", "State-action only", "Temporal + fusion"]
     for m in table:
-        assert os.path.exists(os.path.join(out, m, "checkpoint", "verifier.json"))
+        assert os.path.exists(os.path.join(ablation_run, m, "checkpoint", "verifier.json"))
+
+
+def test_single_run_prints_its_summary(data_dir, tmp_path, capsys):
+    out = str(tmp_path / "one")
+    assert tv.main(["--data", data_dir, "--out", out, "--epochs", "1", "--latency-calls", "5", "--model", "tcn",
+                    "--mask", "vision_only"], progress=False) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    assert summary["test"] == m["test"] and summary["checkpoint"].endswith("checkpoint")
+    assert m["model"] == "tcn" and m["mask"] == "vision_only"

@@ -35,8 +35,16 @@ import os
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+from flax import nnx
+from tqdm import tqdm
 
+from corrector import checkpoint, gate, learned, metrics, verifiers
+from corrector.gate import GateConfig
+from corrector.verifier import MASK_TITLES, MASKS, Inputs, mask_named, probabilities
 from train.dataset import SAMPLE_EVERY, DatasetError, Part, Splits, WindowConfig, make_splits, read_collection
 
 EVAL_BATCH = 1024  # windows per evaluation call (fixed, so it compiles once)
@@ -70,19 +78,15 @@ class GateGrid:
     tolerance: int = 20  # env steps: a trigger this close to a failure event is correct
 
     def configs(self):
-        from corrector.gate import GateConfig
-
         for tau, k, c, i in itertools.product(self.tau, self.k, self.cooldown, self.interval):
             yield GateConfig(tau=tau, k=k, cooldown=c, interval=i)
 
 
 # ---- model steps ---------------------------------------------------------------------------------
 
-def window_loss(model, x, risk, stage, stage_weight):
-    """Windows x (B, W, ...), risk (B,) 1/0/-1, stage (B,) 0..4/-1 -> (loss, (risk BCE, stage CE))."""
-    import jax.numpy as jnp
-    import optax
-
+def window_loss(model, x: Inputs, risk, stage, stage_weight):
+    """Windows x (B, W, ...), risk (B,) 1/0/-1, stage (B,) 0..4/-1 -> (loss, (risk BCE, stage CE)),
+    both on each window's last sample and averaged over the windows that carry the label."""
     risk_logit, stage_logits = model(x)
     r, s = risk_logit[:, -1], stage_logits[:, -1]
     rm, sm = (risk >= 0).astype(jnp.float32), (stage >= 0).astype(jnp.float32)
@@ -93,49 +97,31 @@ def window_loss(model, x, risk, stage, stage_weight):
     return risk_loss + stage_weight * stage_loss, (risk_loss, stage_loss)
 
 
-def _jitted():
-    """The jitted steps (built on first use so importing this module stays light)."""
-    from flax import nnx
-
-    from corrector.verifier import Inputs, probabilities
-
-    @nnx.jit
-    def train_step(model, optimizer, table, index, risk, stage, stage_weight):
-        grad_fn = nnx.value_and_grad(lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight),
-                                     has_aux=True)
-        (loss, parts), grads = grad_fn(model)
-        optimizer.update(model, grads)
-        return loss, parts
-
-    @nnx.jit
-    def eval_windows(model, table, index):
-        """-> risk probability (B,), stage probabilities (B, 5) at each window's last sample."""
-        r, s = model(Inputs.split(table[index]))
-        return probabilities(r[:, -1], s[:, -1])
-
-    @nnx.jit
-    def eval_sequences(model, seq):
-        """(E, T, 123) whole episodes -> risk (E, T), stage probabilities (E, T, 5), as streamed online."""
-        return probabilities(*model(Inputs.split(seq)))
-
-    return train_step, eval_windows, eval_sequences
+@nnx.jit
+def train_step(model, optimizer, table, index, risk, stage, stage_weight):
+    """One AdamW step on the windows `index` (B, W) (rows of `table` (N, 123))."""
+    grad_fn = nnx.value_and_grad(lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight),
+                                 has_aux=True)
+    (loss, parts), grads = grad_fn(model)
+    optimizer.update(model, grads)
+    return loss, parts
 
 
-_STEPS = None
+@nnx.jit
+def eval_windows(model, table, index):
+    """-> risk probability (B,), stage probabilities (B, 5) at each window's last sample."""
+    r, s = model(Inputs.split(table[index]))
+    return probabilities(r[:, -1], s[:, -1])
 
 
-def steps():
-    global _STEPS
-    if _STEPS is None:
-        _STEPS = _jitted()
-    return _STEPS
+@nnx.jit
+def eval_sequences(model, seq):
+    """(E, T, 123) whole episodes -> risk (E, T), stage probabilities (E, T, 5), as streamed online."""
+    return probabilities(*model(Inputs.split(seq)))
 
 
 def predict_windows(model, part: Part) -> tuple[np.ndarray, np.ndarray]:
     """-> risk probability (N,), stage probabilities (N, 5) for every window of `part`."""
-    import jax.numpy as jnp
-
-    _, eval_windows, _ = steps()
     table = jnp.asarray(part.table)
     n = len(part.index)
     risk, stage = np.zeros(n, np.float32), np.zeros((n, 5), np.float32)
@@ -150,9 +136,6 @@ def predict_windows(model, part: Part) -> tuple[np.ndarray, np.ndarray]:
 def predict_streaming(model, part: Part):
     """Per-sample outputs of the verifier run online over whole episodes, in `part`'s row order:
     risk (N,), stage probabilities (N, 5); and per episode the padded (E, T) risk / (E, T, 5) stage."""
-    import jax.numpy as jnp
-
-    _, _, eval_sequences = steps()
     seq, lengths = part.sequences()
     r, s = eval_sequences(model, jnp.asarray(seq))
     r, s = np.asarray(r), np.asarray(s)
@@ -162,13 +145,11 @@ def predict_streaming(model, part: Part):
 
 # ---- the gate, offline ---------------------------------------------------------------------------
 
-def simulate_gate(cfg, risk: np.ndarray, stage_probs: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> list[list[int]]:
+def simulate_gate(cfg: GateConfig, risk: np.ndarray, stage_probs: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> list[list[int]]:
     """`corrector.gate` over E episodes at once, as the loop drives it: risk (E, T), stage_probs
     (E, T, 5), t (T,) env step of each sample (one clock for all, as train.collect records them),
     lengths (E,). The gate sees sample j where t[j] % interval == 0; triggers past an episode's end
     are dropped. -> per episode the env steps at which it triggered."""
-    from corrector import gate
-
     state = gate.init(risk.shape[0])
     fired: list[list[int]] = [[] for _ in range(risk.shape[0])]
     for j in np.nonzero(t % cfg.interval == 0)[0]:
@@ -208,8 +189,6 @@ def _episode_arrays(part: Part):
 def choose_gate(risk, stage_probs, part: Part, grid: GateGrid = GateGrid()) -> dict:
     """Best grid point on `part` (validation): {"gate": GateConfig fields, "validation": its scores,
     "default": the default gate's scores}."""
-    from corrector.gate import GateConfig
-
     t, lengths, events = _episode_arrays(part)
     default = GateConfig()
     best, best_key, default_scores = None, None, None
@@ -227,8 +206,6 @@ def choose_gate(risk, stage_probs, part: Part, grid: GateGrid = GateGrid()) -> d
 
 
 def gate_scores(gate_fields: dict, risk, stage_probs, part: Part, tolerance: int) -> dict:
-    from corrector.gate import GateConfig
-
     t, lengths, events = _episode_arrays(part)
     return trigger_scores(simulate_gate(GateConfig(**gate_fields), risk, stage_probs, t, lengths), events, tolerance)
 
@@ -237,20 +214,11 @@ def gate_scores(gate_fields: dict, risk, stage_probs, part: Part, tolerance: int
 
 def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: bool = True) -> dict:
     """Trains one configuration into `out`; returns its metrics dict (also written there)."""
-    import jax
-    import jax.numpy as jnp
-    import optax
-    from flax import nnx
-    from tqdm import tqdm
-
-    from corrector import checkpoint, learned, metrics, verifiers
-
     os.makedirs(out, exist_ok=True)
     t0 = time.time()
     model = verifiers.make(cfg.model, seed=cfg.seed, mask=mask, window=cfg.window)
     model.encoder.set_normalization(data.mean, data.std)
     optimizer = nnx.Optimizer(model, optax.adamw(cfg.lr, weight_decay=cfg.weight_decay), wrt=nnx.Param)
-    train_step, _, _ = steps()
     tr = data.train
     use = np.nonzero((tr.risk >= 0) | (tr.stage >= 0))[0]
     table = jnp.asarray(tr.table)
@@ -291,13 +259,9 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
 
     # Test.
     te = data.test
-    risk, stage = predict_windows(model, te)
-    lab, slab = te.risk >= 0, te.stage >= 0
-    test = metrics.binary_report(te.risk[lab], risk[lab], threshold)
-    test["stage_accuracy"] = float((stage[slab].argmax(-1) == te.stage[slab]).mean()) if slab.any() else float("nan")
+    test = _report(te, *predict_windows(model, te), threshold)
     s_risk, s_stage, e_r, e_s = predict_streaming(model, te)
-    streaming = metrics.binary_report(te.risk[lab], s_risk[lab], threshold)
-    streaming["stage_accuracy"] = float((s_stage[slab].argmax(-1) == te.stage[slab]).mean()) if slab.any() else float("nan")
+    streaming = _report(te, s_risk, s_stage, threshold)
     test_gate = gate_scores(chosen["gate"], e_r, e_s, te, chosen["tolerance"])
     latency = learned.step_latency(model, batch=1, calls=cfg.latency_calls)
 
@@ -321,6 +285,14 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     return result
 
 
+def _report(part: Part, risk, stage_probs, threshold: float) -> dict:
+    """Detection metrics over the labelled windows at `threshold`, plus stage accuracy."""
+    lab, slab = part.risk >= 0, part.stage >= 0
+    out = metrics.binary_report(part.risk[lab], risk[lab], threshold)
+    out["stage_accuracy"] = float((stage_probs[slab].argmax(-1) == part.stage[slab]).mean()) if slab.any() else math.nan
+    return out
+
+
 def _window_counts(p: Part) -> dict:
     return {"positive": int((p.risk == 1).sum()), "negative": int((p.risk == 0).sum()),
             "excluded": int((p.risk < 0).sum()), "with_stage": int((p.stage >= 0).sum())}
@@ -328,8 +300,6 @@ def _window_counts(p: Part) -> dict:
 
 def _evaluate_windows(model, part: Part) -> dict:
     """Validation loss (risk BCE + stage CE, as trained, stage weight 1) and AUPRC over its windows."""
-    from corrector import metrics
-
     risk, stage = predict_windows(model, part)
     lab, slab = part.risk >= 0, part.stage >= 0
     eps = 1e-7  # keeps log() finite for saturated probabilities
@@ -357,8 +327,6 @@ def _row(title: str, m: dict, bold_f1: bool = False) -> str:
 
 
 def metrics_markdown(r: dict) -> str:
-    from corrector.verifier import MASK_TITLES
-
     g, lat, t = r["gate"], r["latency"], r["test"]
     ep = r["episodes"]
     gv, gt = g["validation"], r["test_gate"]
@@ -382,8 +350,6 @@ def metrics_markdown(r: dict) -> str:
 
 
 def ablation_markdown(rows: dict) -> str:
-    from corrector.verifier import MASK_TITLES
-
     best = max(r["test"]["f1"] for r in rows.values())
     model = next(iter(rows.values()))["model"]
     return (f"# Ablation: verifier `{model}` inputs (test windows; best F1 in bold)\n\n" + HEADER.format("Configuration")
@@ -407,9 +373,6 @@ def parse_args(argv) -> TrainConfig:
 
 def check(cfg: TrainConfig) -> None:
     """Raises ValueError for arguments that cannot work, before any data is read."""
-    from corrector import verifiers
-    from corrector.verifier import mask_named
-
     verifiers.get(cfg.model)
     mask_named(cfg.mask)
     if cfg.epochs < 1 or cfg.batch < 1 or cfg.lr <= 0 or cfg.weight_decay < 0 or cfg.latency_calls < 1:
@@ -429,8 +392,6 @@ def main(argv=None, progress: bool = True) -> int:
     except (ValueError, FileNotFoundError) as e:  # DatasetError is a ValueError
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from corrector.verifier import MASKS
-
     os.makedirs(cfg.out, exist_ok=True)
     if cfg.ablations:
         rows = {m: train_one(cfg, data, os.path.join(cfg.out, m), m, progress) for m in MASKS}
