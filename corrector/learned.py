@@ -106,9 +106,8 @@ class LearnedMonitor:
         return cls(model, meta, env, gate_cfg)
 
     def reset(self, env, state) -> None:
-        self.carry, self.last_t = None, None
+        self.carry = self.last_t = self.executed = self.risk = self.stage_probs = None
         self.gate = gate.init(env.nworld)
-        self.executed = None
 
     def on_step(self, env, state, success, executed=None) -> None:
         if executed is not None:

@@ -32,8 +32,8 @@ import os
 import numpy as np
 
 from corrector.stages import NUM_PREDICTED
+from train.collect import SAMPLE_EVERY  # env steps between samples (checked against each manifest)
 
-SAMPLE_EVERY = 2  # env steps between samples; train.collect.SAMPLE_EVERY (checked against the manifest)
 FEATURIZE_CHUNK = 64  # frames per featurizer call; one fixed shape, so it compiles once
 STD_FLOOR = 1e-3  # normalisation std floor: a constant input (e.g. a colour that never changes) has std 0
 
