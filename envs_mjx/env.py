@@ -35,6 +35,10 @@ from envs_mjx.scene import Scene
 SETTLE_STEPS = 10  # control steps with the gripper open after placement (openpi's num_steps_wait)
 PLACE_CANDIDATES = 64  # rejection-sampling candidates per object
 DROP_CLEARANCE = 0.002  # m, objects start this far above their support and settle
+# m: an object inside a drawer rests this far toward the drawer's open end from the drawer's
+# centre, so its far side clears the cabinet front and it lifts straight out (centred, a bowl's
+# far rim sits under the carcass top).
+DRAWER_OPEN_END = 0.025
 GRIP_RATE = 0.25  # gripper command change per control step (robosuite: 0.01 per 2 ms substep x 25)
 NACON_PER_WORLD = 128 # contact slots per world (MJX-Warp sizes this across all worlds)
 NJMAX = 512  # constraint rows per world
@@ -373,8 +377,9 @@ class _Tables:
                     if step.kind == "site":  # LIBERO samples within +-size/2 of the site
                         off = jax.random.uniform(kp, (2,), minval=-half[:2] / 2, maxval=half[:2] / 2)
                         pos = centre + jnp.array([off[0], off[1], half[2] + z_half + DROP_CLEARANCE])
-                    else:  # inside: centred, resting on the site's floor
+                    else:  # inside: centred (toward the open end of a drawer), resting on the site's floor
                         pos = centre + jnp.array([0.0, 0.0, -half[2] + z_half + DROP_CLEARANCE])
+                        pos = pos + self._opening(step.ref, pose) * DRAWER_OPEN_END
             pose[step.name] = (pos, yaw)
             quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
             if info.movable:
@@ -385,6 +390,16 @@ class _Tables:
                 mocap_pos = mocap_pos.at[i].set(pos)
                 mocap_quat = mocap_quat.at[i].set(quat)
         return qpos, mocap_pos, mocap_quat
+
+    def _opening(self, site, pose) -> jax.Array:
+        """(3,) world unit vector a site's drawer opens toward (zeros for a site on no slide joint)."""
+        owner, _, _, jadr, axis = self.site_local[site]
+        if jadr < 0 or not np.any(axis):
+            return jnp.zeros(3)
+        _, yaw = pose[owner]
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return -(rz @ jnp.asarray(axis, jnp.float32))  # drawers open toward -axis (objects.CABINET_DRAWER_RANGE)
 
     def _site_world(self, site, pose, joints):
         owner, local, half, jadr, axis = self.site_local[site]

@@ -7,7 +7,7 @@ It reads ground truth (`Env.privileged`) every step, so it follows a moved targe
 
 A grasp that closes on nothing, or an object that leaves the hand while carried, sends the phase
 back to APPROACH. Body grasps close across the object's narrow horizontal axis; rim grasps (bowls)
-pinch the wall nearest the robot (or, for a bowl in a drawer, the wall that sticks out of it).
+pinch the wall nearest the robot (or, for a bowl in a drawer, the side wall facing the robot).
 """
 
 from __future__ import annotations
@@ -57,7 +57,9 @@ class ExpertConfig:
     rest_speed: float = 0.01  # m/s
     rim_inset: float = 0.004  # m inside the outer wall for rim grasps
     rim_below_top: float = 0.012  # m below the rim top for the pad centre
-    # The two self-corrections. The stand-in VLA (corrector.policy.scripted) turns both off.
+    # Closed-loop habits of the privileged expert. The stand-in VLA (corrector.policy.scripted)
+    # turns them off: it believes the object sits in the hand as grasped, and never self-corrects.
+    track_held: bool = True  # aim the place at the carried object's current offset in the hand
     check_grasp: bool = True  # an empty grasp sends it back to APPROACH
     retry: bool = True  # an object lost while carried sends it back to APPROACH
 
@@ -97,10 +99,15 @@ def _consts(env: Env) -> _TaskConsts:
     for step in sc.plan:
         if step.name == sc.target and step.kind == "inside":
             owner, _, _, jadr, axis = env._tables.site_local[step.ref]
-            yaw = float(np.mean([p.yaw for p in sc.plan if p.name == owner][0]))
+            place = [p for p in sc.plan if p.name == owner][0]
+            yaw = float(np.mean(place.yaw))
             c, s = np.cos(yaw), np.sin(yaw)
             out = -np.array([[c, -s], [s, c]]) @ axis[:2]  # drawers open toward -axis
-            rim_dir = tuple(out / np.linalg.norm(out))
+            # Pinch the side wall, not the one toward the opening: the outer finger would land on
+            # the drawer's front panel. Of the two sides, the one facing the robot.
+            side = np.array([-out[1], out[0]]) / np.linalg.norm(out)
+            to_robot = np.asarray(sc.layout.robot_base[:2]) - (np.add(place.lo, place.hi) / 2)[:2]
+            rim_dir = tuple(side if side @ to_robot >= 0 else -side)
     return _TaskConsts(sc.movable.index(sc.target), info.half_extents, info.grasp, goal_is_site, goal_half_z,
                        rim_dir, tuple(sc.layout.robot_base[:2]), sc.layout.surface_z)
 
@@ -171,7 +178,11 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     # Carry above the goal, above the surface, and at least `hover` above where the object was
     # picked (out of a drawer, off the cabinet top).
     carry_z = jnp.maximum(carry_z, jnp.maximum(k.surface_z + 2 * hz, s.grasp_z) + cfg.hover)
-    place_xy = goal[:2] - s.offset[:2]
+    # Where to put the hand so the object lands on the goal: from the object's offset in the hand
+    # as it is now (a carried object swings and slips a little), or as it was at the grasp.
+    holding_now = (s.phase >= Phase.LIFT) & (s.phase <= Phase.LOWER)
+    held_xy = jnp.where(cfg.track_held & holding_now, (obj - eef)[:2], s.offset[:2])
+    place_xy = goal[:2] - held_xy
     place_z = goal_floor + cfg.place_clearance - below
 
     phase, timer = s.phase, s.timer

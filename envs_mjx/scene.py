@@ -61,7 +61,7 @@ class Placement:
     """One init predicate, resolved to what reset samples.
 
     kind: "region" (uniform xy in an arena region, on the surface), "site" (uniform in a site's
-      footprint, on its top face), "stack" (on another object's top), "inside" (centred in a site,
+      footprint, on its top face), "stack" (on another object's top), "inside" (centred in a site, toward the open end if it is a drawer,
       resting on its floor), "joint" (a drawer joint sampled in [lo, hi]).
     """
 
