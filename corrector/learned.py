@@ -1,14 +1,14 @@
 """Learned + Prompt: the trained verifier drives the gate (the `learned_prompt` configuration).
 
     mon = LearnedMonitor.load("runs/object/checkpoint", env)        # gate params chosen on validation
-    loop.run_episodes(env, policy, seeds, conds, monitor=mon, observers=[mon.observer])
+    loop.run_episodes(env, policy, seeds, conds, monitor=mon)
 
 A loop monitor like `teacher.RuleMonitor`. Every call (every 2 env steps, the stride the verifier
 was trained at) it renders the 112 px verifier views, featurizes them, runs one online step of the
 verifier per world (the carry is per world, so no window is recomputed) and feeds risk and stage
 probabilities to `corrector.gate`, which is updated every `gate_cfg.interval` env steps. The step
-needs the action executed in the last env step: `on_step(env, state, success, executed)` takes it
-when the loop passes it; until then `mon.observer`, a loop observer, hands it over.
+needs the action executed in the last env step, which the loop hands to `on_step(env, state,
+success, executed)`.
 
 `online_step(model)` is the compiled single-sample step used here, by `train.verifier`'s latency
 figure and by `eval.bench verifier`.
@@ -94,7 +94,6 @@ class LearnedMonitor:
         self.uses_actions = model.encoder.mask.state_action
         self.init, self.step = online_step(model)
         self.object, self.goal = prompts.context_names(env.scene)
-        self.observer = _ExecutedActions(self)
         self.carry = self.gate = self.executed = self.last_t = None
         self.risk = self.stage_probs = None  # the latest verifier outputs (N,), (N, 5), for logging
 
@@ -121,8 +120,8 @@ class LearnedMonitor:
         self.last_t = t
         if self.executed is None:
             if self.uses_actions:
-                raise RuntimeError("LearnedMonitor has no executed actions: pass `observers=[monitor.observer]` to "
-                                   "loop.run_episodes (or a loop that calls on_step(env, state, success, executed))")
+                raise RuntimeError("LearnedMonitor has no executed actions: drive it with corrector.loop.run_episodes "
+                                   "(or call on_step(env, state, success, executed) after every env step)")
             self.executed = jnp.zeros((env.nworld, FIELDS["action"]), jnp.float32)
         obs = env.observe(state, images="verifier")
         x = observation_inputs(obs["agentview"], obs["wrist"], obs["state"], jnp.asarray(self.executed))
@@ -138,15 +137,3 @@ class LearnedMonitor:
                for i in range(env.nworld)]
         return trig, route, ctx
 
-
-class _ExecutedActions:
-    """Loop observer handing the executed actions (N, 7) of every env step to its monitor."""
-
-    def __init__(self, monitor: LearnedMonitor):
-        self.monitor = monitor
-
-    def reset(self, env, state) -> None:
-        pass
-
-    def on_step(self, env, state, executed, success, active) -> None:
-        self.monitor.executed = executed

@@ -23,6 +23,7 @@ loop with `monitor=None`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, Protocol
 
 import jax
@@ -47,8 +48,9 @@ class LoopConfig:
 
 
 class Monitor(Protocol):
-    """Decides interventions. `reset(env, state)` once, `on_step(env, state, success)` after every
-    env step (optional), and the call every `monitor_every` env steps for the whole batch."""
+    """Decides interventions. `reset(env, state)` once, `on_step(env, state, success, executed)`
+    after every env step (optional; executed (N, 7): the actions applied, after noise), and the call
+    every `monitor_every` env steps for the whole batch."""
 
     def __call__(self, env: Env, state, t: int) -> tuple[np.ndarray, np.ndarray, list]:
         """-> (trigger (N,) bool, routed stage (N,) int `Stage`, context: N `RecoveryRecord`s or None)."""
@@ -88,11 +90,15 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     if len(conditions) != n:
         raise ValueError(f"{len(conditions)} conditions for {n} worlds; pass one per world")
     cond_idx = np.array([perturb.condition_index(c) for c in conditions], np.int32)
+    # Shared by every configuration of a (seed, condition), so a stochastic policy draws alike in
+    # all of them until their courses part (a paired comparison).
+    scenario = seeds.astype(np.int64) * len(perturb.CONDITIONS) + cond_idx
     ids = np.asarray(episode_ids if episode_ids is not None else np.arange(n), np.int64)
     if len(np.unique(ids)) != n:
         raise ValueError("episode_ids must be distinct within a batch (stateful policies key their memory on them)")
     pert = perturb.Perturber(env, perturb_cfg)
     pert.check(set(conditions))
+    step = _step_fn(env, perturb_cfg)
     instruction = env.scene.task.language
     meta = getattr(policy, "metadata", {}) or {}
     wants_priv = bool(meta.get("needs_privileged", False))
@@ -107,11 +113,6 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     on_step = getattr(monitor, "on_step", None)
     for ob in observers:
         ob.reset(env, state)
-
-    @jax.jit
-    def step(state, events, actions):
-        state, events, executed = pert.step(state, sched, events, actions)
-        return state, events, env.success(state), executed
 
     hold = np.tile(np.array([0, 0, 0, 0, 0, 0, -1.0], np.float32), (n, 1))
     queue = np.zeros((n, 1, 7), np.float32)
@@ -133,7 +134,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
         need = active & (left <= 0)
         if need.any():
             idx = np.nonzero(need)[0]
-            obs = _observations(env, state, idx, record_prompt, ids, steps, wants_priv, wants_images)
+            obs = _observations(env, state, idx, record_prompt, ids, scenario, steps, wants_priv, wants_images)
             chunks = policy.infer_batch(obs)
             bad = ~np.isfinite(chunks).all(axis=(1, 2))
             h = chunks.shape[1]
@@ -149,9 +150,9 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 active[i] = False
         actions = np.where(active[:, None], queue[np.arange(n), np.minimum(pos, queue.shape[1] - 1)], hold)
         was_active = active.copy()
-        state, events, ok_dev, executed = step(state, events, jnp.asarray(actions))
+        state, events, ok_dev, executed = step(state, sched, events, jnp.asarray(actions))
         if on_step is not None:
-            on_step(env, state, ok_dev)
+            on_step(env, state, ok_dev, executed)
         for ob in observers:
             ob.on_step(env, state, executed, ok_dev, was_active)
         ok = np.asarray(ok_dev)
@@ -189,7 +190,21 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                           policy_error=errors[i]) for i in range(n)]
 
 
-def _observations(env, state, idx, prompt, ids, steps, wants_priv, wants_images) -> list[dict]:
+@functools.lru_cache(maxsize=8)
+def _step_fn(env: Env, perturb_cfg: perturb.PerturbConfig):
+    """One jitted control step (perturbation protocol, physics, goal test) per env and protocol,
+    compiled once and reused by every batch of that env."""
+    pert = perturb.Perturber(env, perturb_cfg)
+
+    @jax.jit
+    def step(state, sched, events, actions):
+        state, events, executed = pert.step(state, sched, events, actions)
+        return state, events, env.success(state), executed
+
+    return step
+
+
+def _observations(env, state, idx, prompt, ids, scenario, steps, wants_priv, wants_images) -> list[dict]:
     """openpi LIBERO observations for worlds `idx` (plus privileged keys / images on request)."""
     obs = env.observe(state, images="policy" if wants_images else None)
     st = np.asarray(obs["state"], np.float32)
@@ -203,6 +218,7 @@ def _observations(env, state, idx, prompt, ids, steps, wants_priv, wants_images)
         for o, p, i in zip(out, priv, idx):
             o.update(p)
             o["privileged/episode"] = np.int64(ids[i])
+            o["privileged/scenario"] = np.int64(scenario[i])
             o["privileged/t"] = np.int32(steps[i])
     return out
 

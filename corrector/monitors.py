@@ -6,13 +6,10 @@
 `configs` (N,) names each world's configuration. Every inner monitor sees the whole batch (MJX
 batches over worlds, so a monitor costs the same for one world as for all) but only its own worlds'
 triggers pass; `no_assist` worlds (no monitor) never trigger, so their records are those of a
-`monitor=None` run. `reset` and `on_step` are forwarded with whatever extra arguments the loop passes
-(e.g. `executed`), to each inner monitor that accepts them.
+`monitor=None` run. `reset` and `on_step` are forwarded to each inner monitor.
 """
 
 from __future__ import annotations
-
-import inspect
 
 import numpy as np
 
@@ -65,11 +62,10 @@ class PerWorld:
             if hasattr(m, "reset"):
                 m.reset(env, state)
 
-    def on_step(self, env, state, *args, **kwargs) -> None:
+    def on_step(self, env, state, success, executed=None) -> None:
         for m, _ in self.parts:
-            fn = getattr(m, "on_step", None)
-            if fn is not None:
-                _call_accepting(fn, env, state, *args, **kwargs)
+            if hasattr(m, "on_step"):
+                m.on_step(env, state, success, executed)
 
     def __call__(self, env, state, t):
         n = env.nworld
@@ -86,18 +82,3 @@ class PerWorld:
                     ctx[i] = cx[i]
         return trig, route, ctx
 
-
-def _call_accepting(fn, *args, **kwargs):
-    """fn(*args, **kwargs), dropping trailing positional and keyword extras fn does not take (a
-    monitor written before the loop passed `executed` keeps working)."""
-    try:
-        sig = inspect.signature(fn)
-    except (TypeError, ValueError):
-        return fn(*args, **kwargs)
-    params = sig.parameters.values()
-    if not any(p.kind is p.VAR_KEYWORD for p in params):
-        kwargs = {k: v for k, v in kwargs.items() if k in sig.parameters}
-    if not any(p.kind is p.VAR_POSITIONAL for p in params):
-        positional = [p for p in params if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name not in kwargs]
-        args = args[:len(positional)]
-    return fn(*args, **kwargs)

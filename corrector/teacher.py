@@ -201,7 +201,7 @@ class RuleMonitor:
         self.gate = gate.init(env.nworld)
         self.failures = np.zeros(env.nworld, np.int32)
 
-    def on_step(self, env, state, success) -> None:
+    def on_step(self, env, state, success, executed=None) -> None:
         self.state, self.out = self.teacher.step(self.state, env.privileged(state), success)
         f = np.asarray(self.out.failure)
         self.failures = np.where(f != Failure.NONE, f, self.failures)

@@ -23,9 +23,9 @@ worlds in that order, so the configurations of a seed sit side by side, cut into
 of its first world whose records are dropped. One `loop.run_episodes` call per batch, with a
 `corrector.monitors.PerWorld` monitor that masks each configuration's triggers to its own worlds.
 Each world's episode id (`episode_id`, the store's `episode`) is a function of (task, configuration,
-condition, seed), so a policy with per-episode randomness (the stand-in's `notice_prob`) repeats
-itself in any batch layout; the loop requires distinct ids in a batch, so configurations of one seed
-draw differently.
+condition, seed), so an episode is the same in any batch layout. The stand-in's chance draws
+(`notice_prob`) are keyed by the loop's scenario id (seed, condition) instead, so all configurations
+of a seed draw alike until a trigger parts their courses: the comparison is paired.
 
 `--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
 change the protocol and so belong to the results folder.
@@ -251,9 +251,7 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
               progress=None, observers=(), monitors_by_config: dict | None = None) -> list[dict]:
     """Run (config, condition, seed) `keys` (at most env.nworld) in one loop call; padding worlds
     repeat the first key under no_assist. -> one `EpisodeRecord.as_dict()` per key, with "config"
-    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`); a
-    monitor's own loop observer (`monitor.observer`, e.g. the learned
-    verifier's executed-action feed) joins `observers`."""
+    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`)."""
     from corrector import loop
 
     pad = env.nworld - len(keys)
@@ -265,7 +263,6 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     ids = [episode_id(task, *k) for k in keys] + [PAD_EPISODE + j for j in range(pad)]
     mons = {c: (monitors_by_config or {}).get(c) or task_monitor(env, c, verifier) for c in set(configs)}
     monitor = monitors.PerWorld(mons, configs) if any(m is not None for m in mons.values()) else None
-    observers = [m.observer for m in mons.values() if getattr(m, "observer", None) is not None] + list(observers)
     records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
                                 perturb_cfg=perturb_cfg, progress=progress, observers=observers)
     return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]

@@ -137,10 +137,12 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     from corrector.policy.scripted import ScriptedPolicy
     from eval import report
 
-    stored = next(r for r in uninterrupted if (r["config"], r["condition"], r["seed"]) == ("rule_prompt", "combined", 1))
-    assert stored["triggers"], "this seed's target shift should make the teacher fire"
+    fired = [r for r in uninterrupted if r["config"] == "rule_prompt" and r["triggers"]]
+    assert fired, "the combined perturbations should make the teacher fire in some Rule + Prompt episode"
+    stored = fired[0]
     env = run.get_env("libero_object", 0, 4)  # the run's env; padding fills the other worlds
-    v = report.video(str(full_run), "libero_object:0:rule_prompt:combined:1", str(tmp_path), ScriptedPolicy(), env)
+    v = report.video(str(full_run), f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
+                     str(tmp_path), ScriptedPolicy(), env)
     assert v["matches_store"]
     gif = Image.open(v["path"])
     assert gif.n_frames == stored["steps"] // report.FRAME_EVERY
@@ -192,36 +194,36 @@ def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monk
     assert "tasks" not in err.replace("--tasks", "")  # only what differs is named
 
 
-def test_per_world_monitor_masks_triggers_and_forwards_extra_arguments():
+def test_per_world_monitor_masks_triggers_and_forwards_on_step():
     seen = []
 
-    class Old:  # a monitor written before the loop passed `executed`
+    class Rule:
         def reset(self, env, state):
             seen.append(("reset", state))
 
-        def on_step(self, env, state, success):
-            seen.append(("old", success))
+        def on_step(self, env, state, success, executed=None):
+            seen.append(("rule", success, executed))
 
         def __call__(self, env, state, t):
-            return np.ones(env.nworld, bool), np.full(env.nworld, 2), [f"old{i}" for i in range(env.nworld)]
+            return np.ones(env.nworld, bool), np.full(env.nworld, 2), [f"rule{i}" for i in range(env.nworld)]
 
-    class New:
-        def on_step(self, env, state, success, executed):
-            seen.append(("new", success, executed))
+    class Learned:
+        def on_step(self, env, state, success, executed=None):
+            seen.append(("learned", success, executed))
 
         def __call__(self, env, state, t):
             return np.ones(env.nworld, bool), np.full(env.nworld, 3), None
 
     env = types.SimpleNamespace(nworld=4)
-    mon = monitors.PerWorld({"no_assist": None, "rule_prompt": Old(), "learned_prompt": New()},
+    mon = monitors.PerWorld({"no_assist": None, "rule_prompt": Rule(), "learned_prompt": Learned()},
                             ["no_assist", "rule_prompt", "learned_prompt", "rule_prompt"])
     mon.reset(env, "s0")
     mon.on_step(env, "s1", "ok", "act")
     trig, route, ctx = mon(env, "s1", 2)
-    assert seen == [("reset", "s0"), ("old", "ok"), ("new", "ok", "act")]
+    assert seen == [("reset", "s0"), ("rule", "ok", "act"), ("learned", "ok", "act")]
     assert trig.tolist() == [False, True, True, True]
     assert route[1:].tolist() == [2, 3, 2]
-    assert ctx == [None, "old1", None, "old3"]
+    assert ctx == [None, "rule1", None, "rule3"]
 
 
 def _no_envs(monkeypatch):

@@ -92,10 +92,10 @@ def test_stored_gate_interval_and_override():
 def test_errors_say_what_to_do(tmp_path):
     mon, env = monitor(), FakeEnv()
     mon.reset(env, None)
-    with pytest.raises(RuntimeError, match="observers=\\[monitor.observer\\]"):
+    with pytest.raises(RuntimeError, match="on_step\\(env, state, success, executed\\)"):
         mon(env, None, 2)
     mon.reset(env, None)
-    mon.observer.on_step(env, None, np.zeros((N, 7), np.float32), np.zeros(N, bool), np.ones(N, bool))
+    mon.on_step(env, None, np.zeros(N, bool), np.zeros((N, 7), np.float32))
     mon(env, None, 2)
     with pytest.raises(ValueError, match="monitor_every=2"):
         mon(env, None, 6)
@@ -114,7 +114,7 @@ def test_learned_prompt_in_the_closed_loop(object_env, tmp_path):
     path = checkpoint.save(str(tmp_path / "ck"), m, "gru", {"sample_every": 2, "gate": {"interval": 2}})
     mon = learned.LearnedMonitor.load(path, object_env)
     recs = loop.run_episodes(object_env, ScriptedPolicy(), np.array([0, 1]), ["clean", "clean"],
-                             loop.LoopConfig(max_steps=12), monitor=mon, observers=[mon.observer])
+                             loop.LoopConfig(max_steps=12), monitor=mon)
     for r in recs:
         assert r.triggers[0] == {"step": 8, "stage": "ALIGN"}
     assert mon.carry.shape == (2, 64) and np.asarray(mon.risk).min() > 0.99

@@ -4,7 +4,9 @@
         --conditions clean,action_noise,target_shift,goal_shift,combined --out data/verifier/object
     [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64]
 
-`--episodes` per task; episode e runs seed e under condition `conditions[e % len(conditions)]`.
+`--episodes` in all, spread evenly over the selected tasks (120 over LIBERO-Object's 10 tasks = 12
+per task, the paper's dataset size); a task's episode e runs seed e under condition
+`conditions[e % len(conditions)]`.
 Every `SAMPLE_EVERY` (2) env steps it stores: agent-view and wrist RGB at 112x112 uint8, the 8-D
 state, the 7-D action actually executed (after noise), the teacher's stage and any teacher failure
 event in the last 2 steps. Rollouts are No Assistance; `--mix-recovery F` runs a fraction F of
@@ -114,7 +116,7 @@ def _write_json(path: str, obj) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
-    ap.add_argument("--episodes", type=int, default=120, help="episodes per task")
+    ap.add_argument("--episodes", type=int, default=120, help="episodes in all, spread evenly over the tasks")
     ap.add_argument("--conditions", default="clean,action_noise,target_shift,goal_shift,combined")
     ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
     ap.add_argument("--out", required=True, help="output folder (created; reruns resume in it)")
@@ -126,7 +128,7 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    from corrector import loop, teacher
+    from corrector import loop, monitors, teacher
     from envs_mjx import perturb, scene, suites
     from envs_mjx.env import Env
     from corrector.policy.registry import from_spec
@@ -137,6 +139,9 @@ def main(argv=None) -> int:
         conditions = perturb.parse_conditions(args.conditions)
         if args.episodes < 1 or args.shard_size < 1:
             raise ValueError("--episodes and --shard-size must be >= 1")
+        if args.episodes % len(tasks):
+            raise ValueError(f"--episodes {args.episodes} does not spread evenly over {len(tasks)} tasks; "
+                             f"pass a multiple of {len(tasks)}")
         if not 0.0 <= args.mix_recovery <= 1.0:
             raise ValueError(f"--mix-recovery {args.mix_recovery} is not a fraction in [0, 1]")
         policy = from_spec(args.policy)
@@ -145,7 +150,7 @@ def main(argv=None) -> int:
         return 2
     os.makedirs(args.out, exist_ok=True)
     manifest_path = os.path.join(args.out, "manifest.json")
-    run_args = {"suite": args.suite, "episodes": args.episodes, "conditions": conditions, "policy": args.policy,
+    run_args = {"suite": args.suite, "tasks": tasks, "episodes": args.episodes, "conditions": conditions, "policy": args.policy,
                 "mix_recovery": args.mix_recovery, "shard_size": args.shard_size, "max_steps": args.max_steps,
                 "sample_every": SAMPLE_EVERY}
     manifest = {"args": run_args, "shards": {}}
@@ -157,8 +162,9 @@ def main(argv=None) -> int:
                   "use another --out or the same arguments to resume", file=sys.stderr)
             return 2
     cfg = loop.LoopConfig(max_steps=args.max_steps or suite.max_steps)
-    plan = [(i, e0) for i in tasks for e0 in range(0, args.episodes, args.shard_size)]
-    total = len(tasks) * args.episodes
+    per_task = args.episodes // len(tasks)
+    plan = [(i, e0) for i in tasks for e0 in range(0, per_task, args.shard_size)]
+    total = args.episodes
     done = sum(len(s["episodes"]) for s in manifest["shards"].values())
     bar = tqdm(total=total, initial=done, unit="ep", desc=args.suite)
     t0 = time.time()
@@ -166,7 +172,7 @@ def main(argv=None) -> int:
         name = f"shard_{task}_{e0}.hdf5"
         if name in manifest["shards"]:
             continue
-        episodes = list(range(e0, min(e0 + args.shard_size, args.episodes)))
+        episodes = list(range(e0, min(e0 + args.shard_size, per_task)))
         n = len(episodes)
         key = (args.suite, task, n)
         if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
@@ -177,13 +183,9 @@ def main(argv=None) -> int:
         # Rule + Prompt for a deterministic fraction of the episodes (by episode index).
         rule = np.array([(e * 0.6180339887) % 1.0 < args.mix_recovery for e in episodes])
         rec = Recorder()
-        if rule.any():
-            mon = teacher.RuleMonitor(env)
-            masked = _MaskedMonitor(mon, rule)
-        else:
-            masked = None
-        records = loop.run_episodes(env, policy, np.asarray(episodes), conds, cfg, monitor=masked, observers=[rec])
         configs = ["rule_prompt" if r else "no_assist" for r in rule]
+        masked = monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs) if rule.any() else None
+        records = loop.run_episodes(env, policy, np.asarray(episodes), conds, cfg, monitor=masked, observers=[rec])
         write_shard(os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec,
                     configs)
         manifest["shards"][name] = {"task": task, "episodes": episodes,
@@ -198,23 +200,6 @@ def main(argv=None) -> int:
                "seconds": round(time.time() - t0, 1)}
     print(json.dumps(summary))
     return 0
-
-
-class _MaskedMonitor:
-    """A monitor that only triggers in the worlds of `mask` (the Rule + Prompt share of a batch)."""
-
-    def __init__(self, inner, mask):
-        self.inner, self.mask = inner, mask
-
-    def reset(self, env, state):
-        self.inner.reset(env, state)
-
-    def on_step(self, env, state, success):
-        self.inner.on_step(env, state, success)
-
-    def __call__(self, env, state, t):
-        trig, route, ctx = self.inner(env, state, t)
-        return np.asarray(trig) & self.mask, route, ctx
 
 
 if __name__ == "__main__":

@@ -8,7 +8,7 @@ Real VLAs fail under perturbation in recognisable ways; each is a knob of `Scrip
 - `latch`: it perceives the target's position when it begins reaching for it (APPROACH) and the
   goal's when it begins carrying (MOVE), and does not notice them move in between, except that
   at each query it looks again with probability `notice_prob` (a deterministic function of the
-  episode id and step, so reruns repeat).
+  scenario or episode id and the step, so reruns repeat).
 - `check_grasp=False`: it does not check that a grasp took before lifting and carrying.
 - `retry=False`: it never goes back on its own after losing the object.
 
@@ -19,7 +19,8 @@ instruction again (recovery over) leaves it where it is.
 Inputs are openpi observations plus `privileged/*` keys (`corrector.policy.privileged`): in-process the loop adds them; over the wire the server's metadata declares
 `needs_privileged` and the client adds them (a real openpi server never receives them). Memory
 (stage, latched positions, the predicted course of the last chunk) is kept per episode, keyed by
-`privileged/episode`; `privileged/t` tells it how many actions of its last chunk ran.
+`privileged/episode`; `privileged/t` tells it how many actions of its last chunk ran; its chance
+draws are keyed by `privileged/scenario` (seed and condition) when present.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ class ScriptedPolicy:
 
     def __init__(self, cfg: ScriptedConfig = ScriptedConfig()):
         self.cfg = cfg
-        self.ecfg = dataclasses.replace(cfg.expert, check_grasp=cfg.check_grasp, retry=cfg.retry)
+        self.ecfg = dataclasses.replace(cfg.expert, check_grasp=cfg.check_grasp, retry=cfg.retry, track_held=False)
         self.metadata = {"policy": "scripted", "action_horizon": cfg.horizon, "needs_privileged": True,
                          "needs_images": False}
         self.last_errors: dict[int, str] = {}
@@ -166,7 +167,10 @@ class ScriptedPolicy:
     def _notices(self, o: dict) -> bool:
         if self.cfg.notice_prob <= 0:
             return False
-        rng = np.random.default_rng([int(o["privileged/episode"]) & 0x7FFFFFFF, int(o["privileged/t"])])
+        # Keyed by the scenario (seed, condition) where the loop gives it, so every configuration
+        # of a seed draws alike until their courses part; else by the episode.
+        key = int(o.get("privileged/scenario", o["privileged/episode"]))
+        rng = np.random.default_rng([key & 0x7FFFFFFF, int(o["privileged/t"])])
         return bool(rng.random() < self.cfg.notice_prob)
 
     def _reenter(self, st: dict, stage: Stage, o: dict) -> dict:
