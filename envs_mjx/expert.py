@@ -42,6 +42,8 @@ class ExpertConfig:
     pos_gain: float = 0.8  # fraction of the remaining error commanded per step
     carry_speed: float = 0.6  # max |action| on translation while holding an object
     lift_speed: float = 0.3  # max |action| while lifting: a fast lift makes rim grasps slip
+    descend_speed: float = 0.3  # max |action| descending onto the object: a hand drifting under
+    # action noise then nudges it instead of knocking it away, and a query can still re-centre it
     rot_gain: float = 0.8
     reach_tol: float = 0.01  # m
     descend_tol: float = 0.008  # m
@@ -215,8 +217,8 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     closed = timer >= cfg.close_steps
     empty = closed & (gap < cfg.empty_gap)
     nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
-    if cfg.check_grasp:
-        nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
+    if cfg.check_grasp:  # judged on what is seen: a planner's finger model always closes fully
+        nxt = jnp.where(sees & (phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
     else:
         nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.LIFT, nxt)
     nxt = jnp.where(sees & (phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
@@ -235,6 +237,7 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     new_timer = jnp.where(nxt == phase, timer + 1, 0)
 
     limit = jnp.where(phase == Phase.LIFT, cfg.lift_speed, jnp.where(holding, cfg.carry_speed, 1.0))
+    limit = jnp.where(phase == Phase.DESCEND, cfg.descend_speed, limit)
     dpos = jnp.clip(cfg.pos_gain * err / robot.ControllerConfig.pos_scale, -limit, limit)
     drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / robot.ControllerConfig.rot_scale, -1.0, 1.0)
     drot = jnp.where(phase >= Phase.LIFT, drot * 0.5, drot)  # keep the carried object steady

@@ -13,7 +13,10 @@ Real VLAs fail under perturbation in recognisable ways; each is a knob of `Scrip
 - `retry=False`: it never goes back on its own after losing the object.
 
 It reads its instruction: a prompt carrying `Immediate recovery: <directive>` (see
-`corrector.prompts`) makes it re-perceive and re-enter the stage the directive names. A plain
+`corrector.prompts`) makes it re-perceive and re-enter the stage the directive names, and while
+the directive stays in the prompt it is careful: it perceives target and goal at every query (no
+latching), checks that its grasp took and goes back for an object it lost (`check_grasp` and
+`retry` on), the behaviour the directive asks for. A plain
 instruction again (recovery over) leaves it where it is.
 
 Inputs are openpi observations plus `privileged/*` keys (`corrector.policy.privileged`): in-process the loop adds them; over the wire the server's metadata declares
@@ -100,8 +103,8 @@ class ScriptedPolicy:
             if privileged.task_consts(o) != consts:
                 raise ValueError(f"observation {i} is from another task than observation 0; send one task per batch")
         mems = [self._recall(o) for o in obs_list]
-        belief, es = self._belief(obs_list, mems)
-        actions, chunk = self._plan(consts)(belief, es)
+        belief, es, careful = self._belief(obs_list, mems)
+        actions, chunk = self._plan(consts)(belief, es, careful)
         actions, chunk = np.asarray(actions), jax.tree.map(np.asarray, chunk)
         for i, (o, m) in enumerate(zip(obs_list, mems)):
             m.t = int(o["privileged/t"])
@@ -130,7 +133,8 @@ class ScriptedPolicy:
 
     def _belief(self, obs_list, mems):
         """What the policy believes at query time: its own state advanced by the actions that ran,
-        the robot as observed, target and goal as latched. Applies recovery prompts."""
+        the robot as observed, target and goal as latched. Applies recovery prompts. -> (belief,
+        expert state, careful (B,) bool: a directive is in the prompt)."""
         rows = []
         for o, m in zip(obs_list, mems):
             ran = int(o["privileged/t"]) - m.t  # actions of the last chunk executed since
@@ -145,13 +149,14 @@ class ScriptedPolicy:
             m.prompt = prompt
             cur = int(STAGE_OF_PHASE[int(st["phase"])])
             begins = cur != m.stage_seen
-            look = fresh or not self.cfg.latch or self._notices(o)
+            # While a directive is in the prompt it attends: it perceives target and goal at every query.
+            look = stage is not None or not self.cfg.latch or self._notices(o)
             if look or (begins and cur == Stage.APPROACH):
                 m.target_pos, m.target_quat = o["privileged/target_pos"], o["privileged/target_quat"]
             if look or (begins and cur == Stage.MOVE):
                 m.goal_pos = o["privileged/goal_pos"]
             m.stage_seen = cur
-            rows.append((o, m, st))
+            rows.append((o, m, st, stage is not None))
         n = len(rows)
         stack = lambda key: jnp.asarray(np.stack([r[0][f"privileged/{key}"] for r in rows]))  # noqa: E731
         belief = Privileged(
@@ -162,7 +167,8 @@ class ScriptedPolicy:
             eef_pos=stack("eef_pos"), eef_mat=stack("eef_mat"), eef_vel=stack("eef_vel"), fingers=stack("fingers"),
             touching=jnp.zeros((n, 3, 3), bool))
         es = ExpertState(**{f: jnp.asarray(np.stack([r[2][f] for r in rows])) for f in ("phase", "timer", "offset", "grasp_z")})
-        return belief, es
+        careful = jnp.asarray(np.array([r[3] for r in rows]))
+        return belief, es, careful
 
     def _notices(self, o: dict) -> bool:
         if self.cfg.notice_prob <= 0:
@@ -192,6 +198,8 @@ class ScriptedPolicy:
             # query time only: a motion model running ahead of the lagging arm would close the
             # gripper before the hand is there. Within the chunk, timers still run.
             act = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, ecfg, sees), in_axes=(0, 0, None))
+            careful_cfg = dataclasses.replace(ecfg, check_grasp=True, retry=True)
+            act_careful = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, careful_cfg, sees), in_axes=(0, 0, None))
 
             def predict(p: Privileged, a):
                 """The policy's motion model: commanded displacement x track_ratio."""
@@ -203,10 +211,13 @@ class ScriptedPolicy:
                 return p.replace(eef_pos=p.eef_pos + step, eef_mat=rot @ p.eef_mat, eef_vel=step / 0.05,
                                  fingers=jnp.stack([f, -f], axis=-1))
 
-            def plan(belief, es):
+            def plan(belief, es, careful):
                 def body(carry, k):
                     p, s = carry
-                    a, s = act(p, s, k == 0)
+                    a, s1 = act(p, s, k == 0)
+                    a2, s2 = act_careful(p, s, k == 0)
+                    a = jnp.where(careful[:, None], a2, a)
+                    s = jax.tree.map(lambda u, v: jnp.where(careful.reshape((-1,) + (1,) * (u.ndim - 1)), v, u), s1, s2)
                     holding = (s.phase >= Phase.LIFT) & (s.phase <= Phase.LOWER)
                     p = predict(p, a)
                     obj = jnp.where(holding[:, None], p.eef_pos + s.offset, p.obj_pos[:, 0])
