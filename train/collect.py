@@ -38,6 +38,7 @@ import time
 import numpy as np
 
 SAMPLE_EVERY = 2  # env steps between stored samples (the verifier's window stride)
+GOLDEN = 0.6180339887  # low-discrepancy sequence for choosing the Rule + Prompt share
 _ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
 
 
@@ -180,8 +181,10 @@ def main(argv=None) -> int:
             _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=n)
         env = _ENVS[key]
         conds = [conditions[e % len(conditions)] for e in episodes]
-        # Rule + Prompt for a deterministic fraction of the episodes (by episode index).
-        rule = np.array([(e * 0.6180339887) % 1.0 < args.mix_recovery for e in episodes])
+        # Rule + Prompt for a deterministic fraction of the episodes, by the episode's index in the
+        # whole collection (by its index in the task alone, every task would pair the same
+        # conditions with recovery).
+        rule = np.array([((task * per_task + e) * GOLDEN) % 1.0 < args.mix_recovery for e in episodes])
         rec = Recorder()
         configs = ["rule_prompt" if r else "no_assist" for r in rule]
         masked = monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs) if rule.any() else None
