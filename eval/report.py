@@ -72,7 +72,8 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # min / max: at p = 0 or 1 rounding can put the bound a hair inside p
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
 
 
 def _order(present, order) -> list:
@@ -253,7 +254,7 @@ def bar_chart(table: dict, scope: str, path: str) -> str:
         cells = [t["cells"][(cfg, c)] for c in cols]
         y = np.array([c["success"] for c in cells])
         err = np.array([[c["success"] - c["lo"] for c in cells], [c["hi"] - c["success"] for c in cells]])
-        bars = ax.bar(x + (j - (len(t["configs"]) - 1) / 2) * width, y, width, yerr=np.nan_to_num(err), capsize=2,
+        bars = ax.bar(x + (j - (len(t["configs"]) - 1) / 2) * width, y, width, yerr=np.clip(np.nan_to_num(err), 0.0, None), capsize=2,
                       label=CONFIG_LABELS.get(cfg, cfg))
         ax.bar_label(bars, fmt="%.0f", fontsize=7, padding=2)
     ax.set_xticks(x, [CONDITION_LABELS.get(c, c.capitalize()) for c in cols])

@@ -47,6 +47,10 @@ def test_wilson_interval_known_values():
     assert report.wilson(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-6)
     lo, hi = report.wilson(0, 0)
     assert lo != lo and hi != hi  # nan: no episodes, no interval
+    for n in range(1, 200):  # the interval always holds the observed rate (bar-chart error bars >= 0)
+        for k in (0, n):
+            lo, hi = report.wilson(k, n)
+            assert lo <= k / n <= hi
 
 
 def test_robustness_table_of_known_records(hand_store):
