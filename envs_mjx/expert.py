@@ -182,8 +182,8 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     carry_z = jnp.maximum(carry_z, jnp.maximum(k.surface_z + 2 * hz, s.grasp_z) + cfg.hover)
     # Where to put the hand so the object lands on the goal: from the object's offset in the hand
     # as it is now (a carried object swings and slips a little), or as it was at the grasp.
-    holding_now = (s.phase >= Phase.LIFT) & (s.phase <= Phase.LOWER)
-    held_xy = jnp.where(cfg.track_held & holding_now, (obj - eef)[:2], s.offset[:2])
+    holding = (s.phase >= Phase.LIFT) & (s.phase <= Phase.LOWER)  # carrying in this step's phase
+    held_xy = jnp.where(cfg.track_held & holding, (obj - eef)[:2], s.offset[:2])
     place_xy = goal[:2] - held_xy
     place_z = goal_floor + cfg.place_clearance - below
 
@@ -225,7 +225,6 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     nxt = jnp.where(sees & (phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
     resting = (timer > cfg.settle_steps) & (jnp.abs(p.eef_vel[2]) < cfg.rest_speed)  # object sits on the goal
     nxt = jnp.where(sees & (phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
-    holding = (phase >= Phase.LIFT) & (phase <= Phase.LOWER)
     if cfg.retry:
         nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
