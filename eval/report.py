@@ -2,7 +2,7 @@
 
     python -m eval.report results/NAME                       # -> results/NAME/report/
     python -m eval.report results/NAME --out docs/results/NAME \\
-        --video libero_object:0:rule_prompt:combined:3 [--video ...] [--policy ws://host:port]
+        --video libero_object:0:rule_prompt:combined:3 [--video ...] [--policy ws://host:port] [--verifier CKPT]
 
 Writes:
 
@@ -365,8 +365,10 @@ def parse_video(spec: str) -> tuple[str, int, str, str, int]:
                          f"got {spec!r}") from None
 
 
-def video(folder: str, spec: str, out: str, policy=None, env=None) -> dict:
-    """Re-simulate one stored episode and write its GIF. -> {"path", "matches_store", "record"}."""
+def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str | None = None) -> dict:
+    """Re-simulate one stored episode and write its GIF. -> {"path", "matches_store", "record"}.
+    `verifier`: the checkpoint where it lies now (default: where the run found it); its hash must
+    be the run's."""
     from eval import run
 
     suite, task, config, condition, seed = parse_video(spec)
@@ -375,7 +377,15 @@ def video(folder: str, spec: str, out: str, policy=None, env=None) -> dict:
         stored = s.records(suite=suite, task=task, config=config, condition=condition, seed=seed)
     if not stored:
         raise ValueError(f"{folder} has no episode {spec}; pick one its store holds (see gate.csv / robustness.csv)")
-    verifier = proto.get("verifier", {}).get("path") if config == "learned_prompt" else None
+    if config == "learned_prompt":
+        verifier = verifier or proto.get("verifier_path")
+        if verifier is None or not os.path.exists(verifier):
+            raise ValueError(f"the verifier checkpoint of {folder} is not at {verifier}; pass --verifier PATH")
+        if run.checkpoint_hash(verifier) != proto["verifier"]["sha256"]:
+            raise ValueError(f"{verifier} is not the checkpoint {folder} was run with (sha256 differs); "
+                             "pass --verifier with that checkpoint")
+    else:
+        verifier = None
     policy = policy or run.connect_policy(proto["policy"])
     env = env or run.get_env(suite, task, 1)
     monitor = run.task_monitor(env, config, verifier)
@@ -429,6 +439,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="default: FOLDER/report")
     ap.add_argument("--video", action="append", default=[], help="suite:task:config:condition:seed (repeatable)")
     ap.add_argument("--policy", default=None, help="policy for the videos (default: the folder's)")
+    ap.add_argument("--verifier", default=None,
+                    help="the run's verifier checkpoint, for learned_prompt videos (default: where the run found it)")
     args = ap.parse_args(argv)
     try:
         for spec in args.video:
@@ -440,7 +452,7 @@ def main(argv=None) -> int:
 
             with store_mod.Store.open(args.folder) as s:
                 policy = run.connect_policy(args.policy or s.protocol()["policy"])
-        videos = [video(args.folder, spec, result["out"], policy) for spec in args.video]
+        videos = [video(args.folder, spec, result["out"], policy, verifier=args.verifier) for spec in args.video]
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -147,8 +147,9 @@ def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict |
     out = {"loop": dataclasses.asdict(loop_cfg), "perturb": dataclasses.asdict(perturb_cfg),
            "gate": dataclasses.asdict(gate.GateConfig()), "teacher": dataclasses.asdict(teacher.TeacherConfig()),
            "policy": policy, "episodes_per_condition": episodes, "tasks": tasks}
-    if verifier is not None:
-        out["verifier"] = verifier
+    if verifier is not None:  # the bytes are the protocol; the path is where they lay (store.INFO_KEYS)
+        out["verifier"] = {"sha256": verifier["sha256"]}
+        out["verifier_path"] = verifier["path"]
     return out
 
 

@@ -13,7 +13,8 @@ Tables:
               (JSON text: `EpisodeRecord.perturbation` / `.triggers`), and how it ran: batch_wall_s
               (seconds of the batch it ran in), batch_worlds, device, finished_at (UTC ISO time)
     meta      key -> JSON value: the protocol (loop, perturbation, gate and teacher settings, policy,
-              verifier checkpoint and its hash, episodes per condition, schema version)
+              verifier checkpoint's hash, episodes per condition, schema version; `INFO_KEYS`
+              such as the checkpoint's path are kept for the reader, not compared)
 
     store = Store.open("results/NAME", protocol)   # creates, or checks the protocol matches
     store.done_keys("libero_object", 0)            # {(suite, task, config, condition, seed), ...}
@@ -36,6 +37,10 @@ JSON_COLUMNS = ("perturbation", "triggers")
 RUN_COLUMNS = ("batch_wall_s", "batch_worlds", "device", "finished_at")  # how it ran, not what happened
 COLUMNS = KEY + ("success", "steps", "policy_error", "n_triggers", "recovery_actions") + JSON_COLUMNS + RUN_COLUMNS
 LOCK_TIMEOUT_S = 30.0  # wait this long for another process's write transaction
+# Protocol keys recorded for the reader but not compared on resume (the latest run's value is kept):
+# where the verifier checkpoint lay on the machine that ran (its bytes are pinned by verifier.sha256),
+# so a results folder copied to another machine still resumes there.
+INFO_KEYS = ("verifier_path",)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -87,15 +92,15 @@ class Store:
     def _agree(self, protocol: dict) -> None:
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
-        diff = [k for k in want if k in have and _canonical(have[k]) != _canonical(want[k])]
+        diff = [k for k in want if k in have and k not in INFO_KEYS and _canonical(have[k]) != _canonical(want[k])]
         if diff:
             lines = "\n".join(f"  {name}: stored {a}, requested {b}" for k in diff for name, a, b in _differences(k, have[k], want[k]))
             raise ProtocolMismatch(
                 f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
                 f"use a new --out folder, or rerun with the stored settings to resume")
-        new = {k: v for k, v in want.items() if k not in have}
+        new = {k: v for k, v in want.items() if k not in have or k in INFO_KEYS}
         with self.conn:
-            self.conn.executemany("INSERT INTO meta (key, value) VALUES (?, ?)",
+            self.conn.executemany("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
                                   [(k, _canonical(v)) for k, v in new.items()])
 
     def protocol(self) -> dict:

@@ -5,6 +5,7 @@ any env is built; the per-world monitor masks and forwards; eval.report's video 
 reproduces it."""
 
 import json
+import os
 import socket
 import types
 
@@ -128,6 +129,19 @@ def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
         [("no_assist", [])] * 2
     with store.Store.open(out) as s:
         assert s.protocol()["verifier"]["sha256"] == run.checkpoint_hash(ckpt)
+
+    # The checkpoint moved (another machine): the folder resumes, pinned by the bytes, not the path.
+    import shutil
+
+    moved = shutil.copytree(ckpt, str(tmp_path / "elsewhere"))
+    assert run.main(args[:-3] + [moved, "--out", out]) == 0
+    assert what_happened(out) == recs
+    with store.Store.open(out) as s:
+        assert s.protocol()["verifier_path"] == os.path.abspath(moved)
+    m.heads.risk.bias[...] = jnp.full(1, -10.0)  # other weights: refused
+    other = checkpoint.save(str(tmp_path / "other"), m, "gru", {"sample_every": 2, "gate": {"interval": 2}})
+    assert run.main(args[:-3] + [other, "--out", out]) == 2
+    assert "verifier" in capsys.readouterr().err
 
 
 def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path):
