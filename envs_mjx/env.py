@@ -9,11 +9,22 @@ Pure, jittable functions over a pytree `EnvState` holding a batch of `nworld` wo
     imgs = env.render(state, "verifier")  # {"agentview": (N, 112, 112, 3) uint8, ...}
     env.success(state)                 # (N,) bool, the BDDL goal
     env.privileged(state)              # `Privileged` for the teacher and the expert
+    data = env.forward(data)           # kinematics and contacts again after editing qpos / mocap
 
 Per-world maths (placement sampling, the controller) are written for one world and `vmap`ped;
 contacts are a global buffer in MJX-Warp (`contact__worldid`), so contact-based quantities are
 computed batch-wide by scattering into per-world tables. `HostEnv` wraps an `Env` with the
 host-side validation that jitted code cannot do (action shape, NaN/inf).
+
+Several devices: `Env(scene, nworld, devices=jax.local_devices())` splits the worlds evenly over a
+one-axis `jax.sharding.Mesh` ("worlds"). Every method that touches MJX-Warp (reset, step, success,
+privileged, rendering) runs under `jax.shard_map`: each device steps its own `nworld / D` worlds
+with its own contact buffers and its own render context (`mjx.create_render_context(devices=...)`),
+exactly as a one-device env of that many worlds would; the state is one global pytree whose
+leaves are the devices' pieces laid end to end along axis 0, so callers see `(nworld, ...)` arrays
+as before and everything jitted over them (teacher, perturbations, verifier) is partitioned by XLA.
+The warp-level leaves of `state.data` (contact buffers) are only meaningful per device: read them
+through these methods, never directly.
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from envs_mjx import images as images_mod
@@ -71,12 +83,24 @@ class Privileged:
 
 
 class Env:
-    """One task's batched environment. Holds the compiled models; all methods are jitted."""
+    """One task's batched environment. Holds the compiled models; all methods are jitted.
 
-    def __init__(self, scene: Scene, nworld: int):
+    `devices`: None (the default device) or the devices to split the `nworld` worlds over (see the
+    module docstring); `nworld` must then be a multiple of their number.
+    """
+
+    def __init__(self, scene: Scene, nworld: int, devices=None):
         if nworld < 1:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
+        devices = list(devices) if devices is not None else None
+        if devices is not None and (not devices or nworld % len(devices)):
+            raise ValueError(f"nworld {nworld} does not split evenly over {len(devices or [])} devices; "
+                             f"pass a multiple of the device count")
         self.scene, self.nworld = scene, nworld
+        self.devices = devices if devices is not None and len(devices) > 1 else None
+        # Worlds per device: what the warp-level functions below see.
+        self.local_nworld = nworld // len(self.devices) if self.devices else nworld
+        self.mesh = Mesh(np.array(self.devices), ("worlds",)) if self.devices else None
         m = scene.model
         self.mj_model = m
         # Overflow warnings are per-step host callbacks that stall the GPU; `overflow` flags in
@@ -87,16 +111,36 @@ class Env:
         self._tables = _Tables.build(scene)
         self._render_ctx: dict = {}
         self._to_openpi = jax.jit(images_mod.openpi_image)
-        self.reset = jax.jit(self._reset)
-        self.step = jax.jit(self._step)
+        self.reset = self._per_device(self._reset)
+        self.step = self._per_device(self._step)
         self._state_obs = jax.jit(self._observe)
-        self.success = jax.jit(self._success)
-        self.privileged = jax.jit(self._privileged)
+        self.success = self._per_device(self._success)
+        self.privileged = self._per_device(self._privileged)
+        self.forward = self._per_device(self._forward)
+
+    def _per_device(self, fn, replicated: int = 0):
+        """jit(fn) on one device; with several, jit(shard_map(fn)): every argument but the last
+        `replicated` and every output split along axis 0 over the mesh."""
+        if self.mesh is None:
+            return jax.jit(fn)
+
+        def call(*args):
+            n = len(args) - replicated
+            specs = (PartitionSpec("worlds"),) * n + (PartitionSpec(),) * replicated
+            return jax.shard_map(fn, mesh=self.mesh, in_specs=specs, out_specs=PartitionSpec("worlds"),
+                                 check_vma=False)(*args)
+
+        return jax.jit(call)
+
+    @property
+    def sharding(self):
+        """The world-axis sharding of batch arrays (None on one device)."""
+        return NamedSharding(self.mesh, PartitionSpec("worlds")) if self.mesh is not None else None
 
     # --- reset ------------------------------------------------------------------------------
     def _reset(self, keys: jax.Array) -> EnvState:
         """keys (N, 2) -> settled state. Same key, same initial state."""
-        m, n = self.mj_model, self.nworld
+        m, n = self.mj_model, self.local_nworld
         d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=NACON_PER_WORLD * n,
                                               naccdmax=NACCD_PER_WORLD * n, njmax=NJMAX))(
             jnp.arange(n))
@@ -135,6 +179,10 @@ class Env:
 
         d = jax.lax.scan(substep, state.data, jnp.arange(n_sub, dtype=jnp.float32))[0]
         return EnvState(data=d, t=state.t + 1, grip=grip)
+
+    def _forward(self, d: mjx.Data) -> mjx.Data:
+        """Positions, contacts and sensors recomputed from qpos / mocap (after a direct edit)."""
+        return jax.vmap(mjx.forward, in_axes=(None, 0))(self.mx, d)
 
     def _control(self, qpos, grip, action):
         """Per world: (qpos, gripper state, action (7,)) -> (ctrl (nu,), new gripper state).
@@ -189,15 +237,24 @@ class Env:
 
     # --- rendering --------------------------------------------------------------------------
     def render_context(self, res: int, cameras=("agentview", "robot0_eye_in_hand")):
-        """A (cached) MJX batch render context for `nworld` worlds at res x res."""
+        """A (cached) MJX batch render context for `local_nworld` worlds per device at res x res."""
         key = (res, tuple(cameras))
         if key not in self._render_ctx:
             cam_ids = [self.mj_model.camera(c).id for c in cameras]
             on = [i in cam_ids for i in range(self.mj_model.ncam)]
-            rc = mjx.create_render_context(self.mj_model, nworld=self.nworld, cam_res=(res, res),
+            render = functools.partial(self._render_batch, cam_ids=tuple(cam_ids))
+            # Warp looks a render context up by its own device, and the host-platform devices
+            # that stand in for GPUs in CPU tests are all one Warp CPU device: their shards would
+            # share one context's buffers concurrently. So there the shards render one by one.
+            gpus = self.devices is not None and any(d.platform != "cpu" for d in self.devices)
+            rc = mjx.create_render_context(self.mj_model, nworld=self.local_nworld, cam_res=(res, res),
+                                           devices=_warp_devices(self.devices) if gpus else None,
                                            render_rgb=on, render_depth=[False] * self.mj_model.ncam,
                                            use_textures=False, use_shadows=False)
-            fn = jax.jit(functools.partial(self._render_batch, cam_ids=tuple(cam_ids)))
+            if self.devices is None or gpus:
+                fn = self._per_device(render, replicated=1)
+            else:
+                fn = functools.partial(_shard_by_shard, jax.jit(render), self.devices)
             self._render_ctx[key] = (rc, fn)
         return self._render_ctx[key]
 
@@ -228,8 +285,9 @@ class Env:
         track = jnp.asarray(tb.geom_track)
         a, b = track[g[:, 0]], track[g[:, 1]]
         valid = valid & (a >= 0) & (b >= 0)
-        w = jnp.where(valid, impl.contact__worldid, self.nworld)  # out-of-range rows are dropped
-        table = jnp.zeros((self.nworld, tb.ntrack, tb.ntrack), jnp.int32)
+        n = self.local_nworld  # contacts are per device (see the module docstring)
+        w = jnp.where(valid, impl.contact__worldid, n)  # out-of-range rows are dropped
+        table = jnp.zeros((n, tb.ntrack, tb.ntrack), jnp.int32)
         a, b = jnp.maximum(a, 0), jnp.maximum(b, 0)
         table = table.at[w, a, b].add(1, mode="drop").at[w, b, a].add(1, mode="drop")
         return table > 0
@@ -416,6 +474,23 @@ def _has_site(m, name):
         return True
     except KeyError:
         return False
+
+
+def _shard_by_shard(fn, devices, data, *args):
+    """fn over each device's piece of a world-sharded pytree in turn, on that device (every leaf's
+    axis 0 holds the devices' pieces end to end), concatenated along axis 0."""
+    n = len(devices)
+
+    def piece(i):
+        return jax.device_put(jax.tree.map(lambda x: x[i * (x.shape[0] // n):(i + 1) * (x.shape[0] // n)], data),
+                              devices[i])
+
+    return jnp.concatenate([jax.device_put(fn(piece(i), *args), devices[0]) for i in range(n)])
+
+
+def _warp_devices(devices):
+    """Warp device names of JAX GPU devices: one render context each."""
+    return [f"cuda:{d.local_hardware_id}" for d in devices]
 
 
 class HostEnv:

@@ -38,7 +38,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from envs_mjx.env import Env, EnvState
 
@@ -253,7 +252,7 @@ class Perturber:
                               goal_delta=jnp.where(do_g[:, None], delta_g, e.goal_delta))
             d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos)
             # Recompute positions, contacts and sensors so the next observation sees the shift.
-            d = jax.vmap(mjx.forward, in_axes=(None, 0))(self.env.mx, d)
+            d = self.env.forward(d)
             return st.replace(data=d), e
 
         return jax.lax.cond(jnp.any(due_t | due_g), apply, lambda s: s, (state, ev))

@@ -1,6 +1,7 @@
 """Benchmarks. Figures go to docs/BENCHMARKS.md with the command and the machine.
 
     python -m eval.bench env --suite libero_object --worlds 4096 --steps 200 [--render none|policy|schedule]
+    python -m eval.bench env --suite libero_object --worlds 4096 --devices 1,2,4,8 --render schedule
     python -m eval.bench controller --suite libero_object --worlds 16 --steps 40
     python -m eval.bench policy --transport inprocess --batch 1024 --iters 20 [--policy noop]
     python -m eval.bench policy --transport websocket --batch 64 --connections 8 [--policy noop]
@@ -9,6 +10,9 @@
 `env`: batched env steps per second with random LIBERO actions. --render policy adds both policy
 cameras at 256x256 every 5 steps (the replan interval); --render schedule adds, on top, both
 verifier cameras at 112x112 every 2 steps (the paper's schedule). Prints one JSON line last.
+`--devices 1,2,4` runs each count of local devices (`Env(devices=...)`, worlds split over a mesh)
+with --worlds worlds per device (weak scaling) and reports the scaling efficiency against the first
+count: throughput(D) / (D / D0 x throughput(D0)).
 
 `policy`: frozen-policy transport, `infer_batch` over B openpi LIBERO observations (two 224x224x3
 images, state (8,), prompt), in-process or through our websocket server on 127.0.0.1 (run in this
@@ -54,11 +58,11 @@ def overflow_names(data) -> dict:
     return out
 
 
-def bench_env(suite: str, task: int, worlds: int, steps: int, render: str) -> dict:
+def bench_env(suite: str, task: int, worlds: int, steps: int, render: str, devices=None) -> dict:
     from envs_mjx import scene, suites
     from envs_mjx.env import Env
 
-    env = Env(scene.build_scene(suites.load(suite, task)), nworld=worlds)
+    env = Env(scene.build_scene(suites.load(suite, task)), nworld=worlds, devices=devices)
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(worlds))
     act_key = jax.random.PRNGKey(1)
 
@@ -95,7 +99,7 @@ def bench_env(suite: str, task: int, worlds: int, steps: int, render: str) -> di
     return {"bench": "env", "suite": suite, "task": task, "worlds": worlds, "steps": steps, "render": render,
             "env_steps_per_s": worlds * steps / wall, "wall_s": wall, "reset_and_compile_s": reset_s,
             "step_compile_s": compile_s, "overflow_flags": overflow, "device": str(jax.devices()[0]),
-            "device_kind": jax.devices()[0].device_kind}
+            "device_kind": jax.devices()[0].device_kind, "devices": len(devices) if devices else 1}
 
 
 def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int = 0) -> dict:
@@ -226,6 +230,8 @@ def main(argv=None):
     e.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
     e.add_argument("--steps", type=int, default=200)
     e.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    e.add_argument("--devices", default=None,
+                   help="comma-separated local device counts (weak scaling: --worlds per device)")
     c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
     c.add_argument("--suite", default="libero_object")
     c.add_argument("--task", type=int, default=0)
@@ -273,12 +279,22 @@ def main(argv=None):
         print(json.dumps(r))
         return 0
     rows = []
-    for w in [int(x) for x in args.worlds.split(",")]:
-        r = bench_env(args.suite, args.task, w, args.steps, args.render)
-        print(f"worlds={w} render={args.render}: {r['env_steps_per_s']:,.0f} env steps/s "
-              f"(step compile {r['step_compile_s']:.1f}s, reset+compile {r['reset_and_compile_s']:.1f}s) "
-              f"on {r['device_kind']}", flush=True)
-        rows.append(r)
+    counts = [None] if args.devices is None else [int(x) for x in args.devices.split(",")]
+    local = jax.local_devices()
+    if any(c is not None and not 1 <= c <= len(local) for c in counts):
+        ap.error(f"--devices {args.devices}: this process sees {len(local)} local device(s)")
+    for c in counts:
+        for w in [int(x) for x in args.worlds.split(",")]:
+            total = w * (c or 1)
+            r = bench_env(args.suite, args.task, total, args.steps, args.render, local[:c] if c else None)
+            base = next((b for b in rows if b["worlds"] // b["devices"] == w), None) if c else None
+            if base is not None:
+                r["scaling_efficiency"] = r["env_steps_per_s"] / (r["devices"] / base["devices"] * base["env_steps_per_s"])
+            eff = f", scaling efficiency {r['scaling_efficiency']:.1%}" if "scaling_efficiency" in r else ""
+            print(f"worlds={total} devices={r['devices']} render={args.render}: {r['env_steps_per_s']:,.0f} env steps/s"
+                  f"{eff} (step compile {r['step_compile_s']:.1f}s, reset+compile {r['reset_and_compile_s']:.1f}s) "
+                  f"on {r['device_kind']}", flush=True)
+            rows.append(r)
     print(json.dumps(rows))
     return 0
 

@@ -4,7 +4,8 @@ resumable results store.
     python -m eval.run                                   # the small default grid, a few minutes on a CPU
     python -m eval.run --suites libero_object,libero_spatial --configs no_assist,rule_prompt,learned_prompt \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --episodes-per-condition 1000 \\
-        --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N]
+        --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N] \
+        [--devices all]
     python -m eval.run --max-steps 20 --recovery-budget 10 --out results/smoke   # a shortened protocol
     python -m eval.report results/NAME                   # tables, figures, videos from the store
 
@@ -26,6 +27,17 @@ Each world's episode id (`episode_id`, the store's `episode`) is a function of (
 condition, seed), so an episode is the same in any batch layout. The stand-in's chance draws
 (`notice_prob`) are keyed by the loop's scenario id (seed, condition) instead, so all configurations
 of a seed draw alike until a trigger parts their courses: the comparison is paired.
+
+Devices. `--devices all` (or a count) splits every batch's worlds evenly over the local devices
+(`envs_mjx.env.Env(devices=...)`: a `jax.sharding.Mesh`, each device stepping and rendering its
+own piece under `shard_map`); batches are then a multiple of the device count, `--max-worlds`
+counts worlds over all devices (default 4096 per GPU, 8 per CPU device), and the host loop still
+gathers every world's policy request into one call. Each device's piece is simulated exactly as a
+one-device batch of those worlds would be, so a run over D devices gives the records of a
+one-device run whose batches are those pieces (tested on CPU with
+`XLA_FLAGS=--xla_force_host_platform_device_count=4`); other batch layouts differ only by MJX-Warp's
+batch-dependent rounding (~1e-6 m per step on CPU), which can flip a borderline episode.
+Several hosts: see docs/ARCHITECTURE.md (one process per host over its local devices).
 
 `--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
 change the protocol and so belong to the results folder.
@@ -213,20 +225,39 @@ def connect_policy(spec: str):
         raise ConfigError(str(e)) from None
 
 
-def get_env(suite: str, task: int, nworld: int):
-    """The compiled `Env` of (suite, task, nworld), cached (the last ENV_CACHE_SIZE)."""
-    return _cached(suite, task, nworld)[0]
+def parse_devices(spec: str) -> list:
+    """`--devices`: 'all' or a count N -> the first N local JAX devices; ConfigError if unavailable."""
+    import jax
+
+    local = jax.local_devices()
+    if spec.strip() == "all":
+        return local
+    try:
+        n = int(spec)
+    except ValueError:
+        raise ConfigError(f"--devices takes a count or 'all', got {spec!r}") from None
+    if not 1 <= n <= len(local):
+        raise ConfigError(f"--devices {n}: this process sees {len(local)} local device(s) ({local[0].platform}); "
+                          f"pass 1..{len(local)} or all")
+    return local[:n]
 
 
-def _cached(suite: str, task: int, nworld: int):
-    key = (suite, task, nworld)
+def get_env(suite: str, task: int, nworld: int, devices=None):
+    """The compiled `Env` of (suite, task, nworld) over `devices` (None: the default device),
+    cached (the last ENV_CACHE_SIZE)."""
+    return _cached(suite, task, nworld, devices)[0]
+
+
+def _cached(suite: str, task: int, nworld: int, devices=None):
+    devices = tuple(devices) if devices is not None and len(devices) > 1 else None
+    key = (suite, task, nworld, devices)
     if key not in _ENVS:
         from envs_mjx import scene, suites
         from envs_mjx.env import Env
 
         while len(_ENVS) >= ENV_CACHE_SIZE:
             _ENVS.popitem(last=False)
-        _ENVS[key] = (Env(scene.build_scene(suites.load(suite, task)), nworld=nworld), {})
+        _ENVS[key] = (Env(scene.build_scene(suites.load(suite, task)), nworld=nworld, devices=devices), {})
     _ENVS.move_to_end(key)
     return _ENVS[key]
 
@@ -241,10 +272,13 @@ def task_monitor(env, config: str, verifier: str | None):
     return monitors.build(config, env, verifier)
 
 
-def batches(todo: list, max_worlds: int) -> tuple[int, list[list]]:
-    """(worlds per batch, near-equal batches of at most max_worlds keys)."""
-    n = math.ceil(len(todo) / max_worlds)
-    size = math.ceil(len(todo) / n)
+def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[list]]:
+    """(worlds per batch, near-equal batches of at most max_worlds keys). The batch size is a
+    multiple of `multiple` (the device count; the last batch is padded), at most max_worlds
+    rounded up to one."""
+    cap = math.ceil(max_worlds / multiple) * multiple
+    n = math.ceil(len(todo) / cap)
+    size = math.ceil(math.ceil(len(todo) / n) / multiple) * multiple
     return size, [todo[i:i + size] for i in range(0, len(todo), size)]
 
 
@@ -297,8 +331,8 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)")
     ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
     ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
-    # --devices (spreading a grid's tasks over several GPUs) is a later issue: each (suite, task)
-    # below is an independent work unit with its own batches, so a device pool would take them here.
+    ap.add_argument("--devices", default="1",
+                    help="local devices to split each batch's worlds over: a count or 'all' (default 1)")
 
 
 def main(argv=None, after_batch=None) -> int:
@@ -321,9 +355,10 @@ def _run(args, after_batch) -> int:
 
     plan = make_plan(args.suites, None if args.tasks == "all" else args.tasks, args.configs, args.conditions,
                      args.episodes_per_condition)
+    devices = parse_devices(args.devices)
     max_worlds = args.max_worlds
     if max_worlds is None:
-        max_worlds = GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS
+        max_worlds = (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS) * len(devices)
     if max_worlds < 1:
         raise ConfigError(f"--max-worlds must be >= 1, got {max_worlds}")
     overrides = {k: v for k, v in (("max_steps", args.max_steps), ("recovery_budget", args.recovery_budget))
@@ -340,18 +375,17 @@ def _run(args, after_batch) -> int:
             store = store_mod.Store.open(args.out, proto)
         except store_mod.ProtocolMismatch as e:
             raise ConfigError(str(e)) from None
-        return _run_grid(args, plan, store, policy, verifier, max_worlds, after_batch)
+        return _run_grid(args, plan, store, policy, verifier, max_worlds, after_batch, devices)
     finally:
         if hasattr(policy, "close"):
             policy.close()
 
 
-def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_batch) -> int:
-    import jax
+def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_batch, devices) -> int:
     from tqdm import tqdm
 
     proto = store.protocol()
-    device = str(jax.devices()[0])
+    device = str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
     ckpt = verifier["path"] if verifier else None
     t0, ran, committed = time.time(), 0, 0
     grid = {s: _grid_keys(plan, s) for s in plan.suites}
@@ -364,8 +398,8 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                 todo = [k for k in plan.keys(suite, task) if (suite, task, *k) not in done[suite]]
                 if not todo:
                     continue
-                size, chunks = batches(todo, max_worlds)
-                env = get_env(suite, task, size)
+                size, chunks = batches(todo, max_worlds, len(devices))
+                env = get_env(suite, task, size, devices)
                 for keys in chunks:
                     tb, shown = time.time(), [0]
 

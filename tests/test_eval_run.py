@@ -245,3 +245,41 @@ def _no_envs(monkeypatch):
         raise AssertionError("an env was built before the input was validated")
 
     monkeypatch.setattr(run, "_cached", refuse)
+
+
+DEVICES_SCRIPT = """
+import json, sys
+from eval import run
+from tests.test_eval_run import GRID, what_happened
+args = [a for a in GRID if a not in ("--max-worlds", "4")]
+one = run.main(args + ["--max-worlds", "2", "--devices", "1", "--out", sys.argv[1] + "/one"])
+four = run.main(args + ["--max-worlds", "8", "--devices", "all", "--out", sys.argv[1] + "/four"])
+print(json.dumps({"rc": [one, four], "one": what_happened(sys.argv[1] + "/one"),
+                  "four": what_happened(sys.argv[1] + "/four")}))
+"""
+
+
+def test_devices_all_gives_the_records_of_one_device(tmp_path):
+    """Four host-platform devices (XLA_FLAGS): one batch of 8 worlds split 2 per device gives the
+    records of one device running the same pieces as batches of 2."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
+    p = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(tmp_path)], env=env, capture_output=True,
+                       text=True, timeout=1200)
+    assert p.returncode == 0, p.stderr[-3000:]
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out["rc"] == [0, 0]
+    assert len(out["four"]) == 8 and out["four"] == out["one"]
+    with store.Store.open(str(tmp_path / "four")) as s:
+        rows = s.conn.execute("SELECT DISTINCT batch_worlds, device FROM episodes").fetchall()
+    assert rows == [(8, "4 x cpu")]
+
+
+def test_devices_flag_is_checked(capsys):
+    assert run.main(GRID + ["--devices", "99", "--out", "/tmp/never"]) == 2
+    assert "local device" in capsys.readouterr().err
+    assert run.main(GRID + ["--devices", "two", "--out", "/tmp/never"]) == 2
+    assert "count or 'all'" in capsys.readouterr().err
