@@ -476,6 +476,22 @@ def _has_site(m, name):
         return False
 
 
+def pick_devices(spec: str) -> list:
+    """A `--devices` value: 'all' or a count N -> the first N local JAX devices (ValueError if
+    this process has fewer)."""
+    local = jax.local_devices()
+    if str(spec).strip() == "all":
+        return local
+    try:
+        n = int(spec)
+    except ValueError:
+        raise ValueError(f"--devices takes a count or 'all', got {spec!r}") from None
+    if not 1 <= n <= len(local):
+        raise ValueError(f"--devices {n}: this process sees {len(local)} local device(s) ({local[0].platform}); "
+                         f"pass 1..{len(local)} or all")
+    return local[:n]
+
+
 def _shard_by_shard(fn, devices, data, *args):
     """fn over each device's piece of a world-sharded pytree in turn, on that device (every leaf's
     axis 0 holds the devices' pieces end to end), concatenated along axis 0."""

@@ -227,19 +227,12 @@ def connect_policy(spec: str):
 
 def parse_devices(spec: str) -> list:
     """`--devices`: 'all' or a count N -> the first N local JAX devices; ConfigError if unavailable."""
-    import jax
+    from envs_mjx.env import pick_devices
 
-    local = jax.local_devices()
-    if spec.strip() == "all":
-        return local
     try:
-        n = int(spec)
-    except ValueError:
-        raise ConfigError(f"--devices takes a count or 'all', got {spec!r}") from None
-    if not 1 <= n <= len(local):
-        raise ConfigError(f"--devices {n}: this process sees {len(local)} local device(s) ({local[0].platform}); "
-                          f"pass 1..{len(local)} or all")
-    return local[:n]
+        return pick_devices(spec)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
 
 
 def get_env(suite: str, task: int, nworld: int, devices=None):

@@ -2,7 +2,7 @@
 
     python -m train.collect --suite libero_object --episodes 120 \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --out data/verifier/object
-    [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64]
+    [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64] [--devices all]
 
 `--episodes` in all, spread evenly over the selected tasks (120 over LIBERO-Object's 10 tasks = 12
 per task, the paper's dataset size); a task's episode e runs seed e under condition
@@ -25,6 +25,10 @@ Layout (robomimic / LIBERO-like), one HDF5 shard per batch of episodes:
 Shards are written to a temporary name and renamed, then the manifest is rewritten the same way,
 so a killed collection leaves no half-written file; rerunning the same command skips finished
 shards and resumes with the first missing one.
+
+`--devices all` (or a count) splits each shard's worlds over the local devices (`envs_mjx.env.Env`
+with `devices`); a shard not divisible by the device count is padded with worlds that are not
+stored. The data do not depend on it beyond MJX-Warp's batch-dependent rounding (see eval.run).
 """
 
 from __future__ import annotations
@@ -125,13 +129,14 @@ def main(argv=None) -> int:
     ap.add_argument("--mix-recovery", type=float, default=0.0, help="fraction of episodes run as Rule + Prompt")
     ap.add_argument("--shard-size", type=int, default=64, help="episodes per batch and shard")
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
+    ap.add_argument("--devices", default="1", help="local devices to split each shard's worlds over: a count or all")
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
 
     from corrector import loop, monitors, teacher
     from envs_mjx import perturb, scene, suites
-    from envs_mjx.env import Env
+    from envs_mjx.env import Env, pick_devices
     from corrector.policy.registry import from_spec
 
     try:
@@ -146,6 +151,7 @@ def main(argv=None) -> int:
         if not 0.0 <= args.mix_recovery <= 1.0:
             raise ValueError(f"--mix-recovery {args.mix_recovery} is not a fraction in [0, 1]")
         policy = from_spec(args.policy)
+        devices = pick_devices(args.devices)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -175,10 +181,12 @@ def main(argv=None) -> int:
             continue
         episodes = list(range(e0, min(e0 + args.shard_size, per_task)))
         n = len(episodes)
-        key = (args.suite, task, n)
+        worlds = -(-n // len(devices)) * len(devices)  # padded to the device count; extra worlds are not stored
+        key = (args.suite, task, worlds, len(devices))
         if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
             _ENVS.clear()
-            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=n)
+            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=worlds,
+                             devices=devices if len(devices) > 1 else None)
         env = _ENVS[key]
         conds = [conditions[e % len(conditions)] for e in episodes]
         # Rule + Prompt for a deterministic fraction of the episodes, by the episode's index in the
@@ -187,8 +195,11 @@ def main(argv=None) -> int:
         rule = np.array([((task * per_task + e) * GOLDEN) % 1.0 < args.mix_recovery for e in episodes])
         rec = Recorder()
         configs = ["rule_prompt" if r else "no_assist" for r in rule]
-        masked = monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs) if rule.any() else None
-        records = loop.run_episodes(env, policy, np.asarray(episodes), conds, cfg, monitor=masked, observers=[rec])
+        pad = worlds - n
+        masked = monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs + ["no_assist"] * pad) \
+            if rule.any() else None
+        records = loop.run_episodes(env, policy, np.asarray(episodes + [episodes[0]] * pad), conds + [conds[0]] * pad,
+                                    cfg, monitor=masked, observers=[rec])[:n]
         write_shard(os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec,
                     configs)
         manifest["shards"][name] = {"task": task, "episodes": episodes,
