@@ -20,14 +20,18 @@ Tables:
     store.done_keys("libero_object", 0)            # {(suite, task, config, condition, seed), ...}
     store.insert(rows)                             # one transaction
     store.records(config="rule_prompt")            # [dict], JSON columns decoded
+
+    python -m eval.store merge results/ALL results/host0 results/host1   # pool folders of one protocol
 """
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
 import sqlite3
+import sys
 
 FILENAME = "results.sqlite"
 SCHEMA_VERSION = 1
@@ -173,3 +177,50 @@ def _where(**filters) -> tuple[str, list]:
     if not items:
         return "", []
     return " WHERE " + " AND ".join(f"{k} = ?" for k, _ in items), [v for _, v in items]
+
+
+def merge(out: str, folders: list[str]) -> int:
+    """Pool the episodes of results folders run under one protocol (e.g. one per host, each with
+    other --suites / --conditions / --configs) into `out`, created or extended. Every folder's
+    protocol must agree with `out`'s (ProtocolMismatch names what differs); an episode already in
+    `out` is skipped if its record is the same and refused (ValueError) if not. One transaction per
+    folder. -> episodes added."""
+    added = 0
+    for folder in folders:
+        with Store.open(folder) as src:
+            proto = {k: v for k, v in src.protocol().items() if k != "schema_version"}
+            rows = [dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes")]
+        with Store.open(out, proto) as dst:
+            have = {tuple(r[c] for c in KEY): r for r in
+                    (dict(zip(COLUMNS, v)) for v in dst.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes"))}
+            new = []
+            for r in rows:
+                old = have.get(tuple(r[c] for c in KEY))
+                if old is None:
+                    new.append(r)
+                elif any(old[c] != r[c] for c in COLUMNS if c not in RUN_COLUMNS):
+                    raise ValueError(f"{folder} and {out} hold different records of episode "
+                                     f"{dict((c, r[c]) for c in KEY)}; they were not run the same way")
+            dst.insert(new)
+            added += len(new)
+    return added
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Results store tools.")
+    sub = ap.add_subparsers(dest="what", required=True)
+    m = sub.add_parser("merge", help="pool results folders of one protocol into OUT")
+    m.add_argument("out")
+    m.add_argument("folders", nargs="+")
+    args = ap.parse_args(argv)
+    try:
+        n = merge(args.out, args.folders)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"out": args.out, "added": n}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

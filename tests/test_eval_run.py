@@ -283,3 +283,35 @@ def test_devices_flag_is_checked(capsys):
     assert "local device" in capsys.readouterr().err
     assert run.main(GRID + ["--devices", "two", "--out", "/tmp/never"]) == 2
     assert "count or 'all'" in capsys.readouterr().err
+
+
+def test_folders_of_one_protocol_merge_into_the_whole_grid(tmp_path, uninterrupted, capsys):
+    """Two shares of the grid (one condition each, as two hosts would run them) pooled with
+    `eval.store merge` give the uninterrupted run's records; merging again adds nothing; a
+    folder of another protocol or a conflicting record is refused."""
+    import shutil
+    import sqlite3
+
+    grid = [a for a in GRID]
+    i = grid.index("--conditions")
+    for cond in ("clean", "combined"):
+        share = grid[:i + 1] + [cond] + grid[i + 2:]
+        assert run.main(share + ["--out", str(tmp_path / cond)]) == 0
+    capsys.readouterr()
+    merged = str(tmp_path / "all")
+    assert store.main(["merge", merged, str(tmp_path / "clean"), str(tmp_path / "combined")]) == 0
+    assert last_json(capsys)["added"] == 8
+    assert what_happened(merged) == uninterrupted
+    assert store.merge(merged, [str(tmp_path / "clean")]) == 0
+
+    other = grid[:i + 1] + ["clean"] + grid[i + 2:]
+    other[other.index("--max-steps") + 1] = "12"
+    assert run.main(other + ["--out", str(tmp_path / "short")]) == 0
+    with pytest.raises(store.ProtocolMismatch, match="max_steps"):
+        store.merge(merged, [str(tmp_path / "short")])
+
+    bad = shutil.copytree(tmp_path / "clean", tmp_path / "bad")
+    with sqlite3.connect(str(bad / store.FILENAME)) as c:
+        c.execute("UPDATE episodes SET success = 1 - success WHERE seed = 0 AND config = 'no_assist'")
+    assert store.main(["merge", merged, str(bad)]) == 2
+    assert "different records" in capsys.readouterr().err
