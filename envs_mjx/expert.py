@@ -48,6 +48,11 @@ class ExpertConfig:
     reach_tol: float = 0.01  # m
     descend_tol: float = 0.008  # m
     rot_tol: float = 0.08  # rad
+    # A phase's tolerances widen by one multiple every `tol_growth` steps spent in it. Under action
+    # noise the hand wanders ~1 cm per axis between two queries, so a fixed 1 cm test is rarely met at
+    # a query and every phase ran into its timeout; widening lets it move on once the hand is as
+    # close as it gets. 0: fixed tolerances.
+    tol_growth: int = 10
     close_steps: int = 10  # gripper full swing takes 8 steps
     release_steps: int = 8
     lift_clearance: float = 0.04  # m between the carried object's bottom and the goal's top
@@ -208,12 +213,14 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     dist = jnp.linalg.norm(err)
     xy_err = jnp.linalg.norm(err[:2])
     timeout = timer >= cfg.phase_timeout
+    grow = 1.0 + timer / cfg.tol_growth if cfg.tol_growth > 0 else 1.0
+    reach_tol, descend_tol, rot_tol = grow * cfg.reach_tol, grow * cfg.descend_tol, grow * cfg.rot_tol
 
     nxt = phase
-    nxt = jnp.where(sees & (phase == Phase.APPROACH) & (((xy_err < cfg.reach_tol) & (jnp.abs(err[2]) < 2 * cfg.reach_tol)
-                                                   & (rot_err < cfg.rot_tol) & (gap > 0.07)) | timeout),
+    nxt = jnp.where(sees & (phase == Phase.APPROACH) & (((xy_err < reach_tol) & (jnp.abs(err[2]) < 2 * reach_tol)
+                                                   & (rot_err < rot_tol) & (gap > 0.07)) | timeout),
                     Phase.DESCEND, nxt)
-    nxt = jnp.where(sees & (phase == Phase.DESCEND) & ((dist < cfg.descend_tol) | timeout), Phase.CLOSE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.DESCEND) & ((dist < descend_tol) | timeout), Phase.CLOSE, nxt)
     closed = timer >= cfg.close_steps
     empty = closed & (gap < cfg.empty_gap)
     nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
@@ -221,10 +228,10 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
         nxt = jnp.where(sees & (phase == Phase.CLOSE) & empty, Phase.APPROACH, nxt)
     else:
         nxt = jnp.where((phase == Phase.CLOSE) & empty, Phase.LIFT, nxt)
-    nxt = jnp.where(sees & (phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * cfg.reach_tol) | timeout), Phase.MOVE, nxt)
-    nxt = jnp.where(sees & (phase == Phase.MOVE) & ((xy_err < cfg.reach_tol) | timeout), Phase.LOWER, nxt)
+    nxt = jnp.where(sees & (phase == Phase.LIFT) & ((jnp.abs(err[2]) < 2 * reach_tol) | timeout), Phase.MOVE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.MOVE) & ((xy_err < reach_tol) | timeout), Phase.LOWER, nxt)
     resting = (timer > cfg.settle_steps) & (jnp.abs(p.eef_vel[2]) < cfg.rest_speed)  # object sits on the goal
-    nxt = jnp.where(sees & (phase == Phase.LOWER) & ((dist < cfg.reach_tol) | resting | timeout), Phase.RELEASE, nxt)
+    nxt = jnp.where(sees & (phase == Phase.LOWER) & ((dist < reach_tol) | resting | timeout), Phase.RELEASE, nxt)
     if cfg.retry:
         nxt = jnp.where(holding & (held_err > cfg.lost_dist), Phase.APPROACH, nxt)
     nxt = jnp.where((phase == Phase.RELEASE) & (timer >= cfg.release_steps), Phase.RETREAT, nxt)
