@@ -122,3 +122,22 @@ def test_privileged_eef_velocity_matches_motion(host, env, state0):
     p1 = env.privileged(s)
     finite = np.asarray(p1.eef_pos - p0.eef_pos)[:, 1] / 0.05
     np.testing.assert_allclose(np.asarray(p1.eef_vel)[:, 1], finite, rtol=0.35)
+
+
+@pytest.mark.parametrize("growth,timer,moves_on", [(10, 0, False), (10, 10, True), (0, 10, False)])
+def test_expert_tolerance_widens_with_time_in_phase(env, state0, growth, timer, moves_on):
+    """Carrying 1.5 cm beside the place point: outside the 1 cm tolerance at first, inside it
+    once it has doubled (10 steps in the phase with tol_growth 10); fixed with tol_growth 0."""
+    import dataclasses
+
+    p = env.privileged(state0)
+    k = env.scene.movable.index(env.scene.target)
+    eef = p.goal_pos + jnp.array([0.015, 0.0, 0.0])
+    eef = eef.at[:, 2].set(0.3)
+    p = p.replace(eef_pos=eef, obj_pos=p.obj_pos.at[:, k].set(eef), eef_vel=jnp.zeros_like(eef))
+    s = expert.init_state(N).replace(phase=jnp.full(N, expert.Phase.MOVE, jnp.int32),
+                                     timer=jnp.full(N, timer, jnp.int32))
+    act = expert.make_policy(env, dataclasses.replace(expert.ExpertConfig(), tol_growth=growth))
+    _, s1 = act(p, s)
+    want = expert.Phase.LOWER if moves_on else expert.Phase.MOVE
+    assert (np.asarray(s1.phase) == want).all(), np.asarray(s1.phase)
