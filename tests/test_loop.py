@@ -100,3 +100,24 @@ def test_scripted_policy_reads_the_recovery_directive():
 def test_scripted_policy_without_privileged_state_is_a_clear_error():
     with pytest.raises(ValueError, match="needs privileged state"):
         ScriptedPolicy().infer_batch([{"observation/state": np.zeros(8, np.float32), "prompt": "x"}])
+
+
+def test_scripted_policy_compiles_once_per_batch_bucket():
+    """Batches of 3, 5 and 7 requests share the 8-row bucket (one plan compilation), and a
+    request's chunk does not depend on the batch it came in."""
+    from corrector.policy import scripted
+    from eval.bench import _add_privileged
+
+    obs = [{"observation/state": np.zeros(8, np.float32), "prompt": "pick up the alphabet soup and place it in the basket"}
+           for _ in range(7)]
+    _add_privileged(obs, np.random.default_rng(0))
+    assert [scripted.bucket(n) for n in (1, 8, 9, 1500)] == [8, 8, 16, 2048]
+    chunks = {}
+    p = ScriptedPolicy()
+    for n in (3, 5, 7):
+        for i, o in enumerate(obs[:n]):
+            o["privileged/episode"], o["privileged/t"] = np.int64(100 * n + i), np.int32(0)
+        chunks[n] = p.infer_batch(obs[:n])
+        assert chunks[n].shape == (n, 10, 7)
+    assert p.traces == 1
+    np.testing.assert_array_equal(chunks[3], chunks[7][:3])

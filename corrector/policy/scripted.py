@@ -44,6 +44,13 @@ from envs_mjx.expert import ExpertConfig, ExpertState, Phase
 
 FINGER_SPEED = 0.005  # m per step: a full 0.04 m finger swing takes 8 control steps
 MEMORY_CAP = 200_000  # episodes remembered (oldest forgotten first)
+MIN_BUCKET = 8  # batches are padded to a power of two >= this before planning
+
+
+def bucket(n: int) -> int:
+    """The padded batch size for n requests: the plan compiles once per bucket, not once per n (the
+    loop's replans desynchronise, so a 1500-world batch asks for hundreds of different sizes)."""
+    return max(MIN_BUCKET, 1 << (n - 1).bit_length())
 
 # Stage of each expert phase, and the phase a recovery directive re-enters.
 STAGE_OF_PHASE = np.array([Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.MOVE, Stage.MOVE, Stage.PLACE,
@@ -75,7 +82,8 @@ class _Memory:
 
 
 class ScriptedPolicy:
-    """In-process stand-in VLA. `infer_batch` plans all B chunks in one jitted call."""
+    """In-process stand-in VLA. `infer_batch` plans all B chunks in one jitted call, padded to a
+    power-of-two batch (`bucket`) so that it compiles a handful of times per task."""
 
     def __init__(self, cfg: ScriptedConfig = ScriptedConfig()):
         self.cfg = cfg
@@ -85,6 +93,7 @@ class ScriptedPolicy:
         self.last_errors: dict[int, str] = {}
         self._memory: OrderedDict[int, _Memory] = OrderedDict()
         self._plans: dict = {}
+        self.traces = 0  # plan compilations (one per task and batch-size bucket)
 
     # --- protocol ---------------------------------------------------------------------------
     def infer(self, obs: dict) -> dict:
@@ -104,8 +113,11 @@ class ScriptedPolicy:
                 raise ValueError(f"observation {i} is from another task than observation 0; send one task per batch")
         mems = [self._recall(o) for o in obs_list]
         belief, es, careful = self._belief(obs_list, mems)
-        actions, chunk = self._plan(consts)(belief, es, careful)
-        actions, chunk = np.asarray(actions), jax.tree.map(np.asarray, chunk)
+        n = len(obs_list)
+        # NumPy padding: an eager jnp.pad would itself compile once per batch size.
+        pad = lambda x: np.pad(x, [(0, bucket(n) - n)] + [(0, 0)] * (x.ndim - 1), mode="edge")  # noqa: E731
+        actions, chunk = self._plan(consts)(*jax.tree.map(pad, (belief, es, careful)))
+        actions, chunk = np.asarray(actions)[:n], jax.tree.map(lambda v: np.asarray(v)[:n], chunk)
         for i, (o, m) in enumerate(zip(obs_list, mems)):
             m.t = int(o["privileged/t"])
             m.chunk = {f: v[i] for f, v in chunk.items()}
@@ -158,16 +170,16 @@ class ScriptedPolicy:
             m.stage_seen = cur
             rows.append((o, m, st, stage is not None))
         n = len(rows)
-        stack = lambda key: jnp.asarray(np.stack([r[0][f"privileged/{key}"] for r in rows]))  # noqa: E731
+        stack = lambda key: np.asarray(np.stack([r[0][f"privileged/{key}"] for r in rows]))  # noqa: E731
         belief = Privileged(
-            obj_pos=jnp.asarray(np.stack([r[1].target_pos for r in rows]))[:, None],
-            obj_quat=jnp.asarray(np.stack([r[1].target_quat for r in rows]))[:, None],
-            obj_vel=jnp.zeros((n, 1, 3)), fixture_pos=jnp.zeros((n, 0, 3)), fixture_yaw=jnp.zeros((n, 0)),
-            goal_pos=jnp.asarray(np.stack([r[1].goal_pos for r in rows])),
+            obj_pos=np.asarray(np.stack([r[1].target_pos for r in rows]))[:, None],
+            obj_quat=np.asarray(np.stack([r[1].target_quat for r in rows]))[:, None],
+            obj_vel=np.zeros((n, 1, 3)), fixture_pos=np.zeros((n, 0, 3)), fixture_yaw=np.zeros((n, 0)),
+            goal_pos=np.asarray(np.stack([r[1].goal_pos for r in rows])),
             eef_pos=stack("eef_pos"), eef_mat=stack("eef_mat"), eef_vel=stack("eef_vel"), fingers=stack("fingers"),
-            touching=jnp.zeros((n, 3, 3), bool))
-        es = ExpertState(**{f: jnp.asarray(np.stack([r[2][f] for r in rows])) for f in ("phase", "timer", "offset", "grasp_z")})
-        careful = jnp.asarray(np.array([r[3] for r in rows]))
+            touching=np.zeros((n, 3, 3), bool))
+        es = ExpertState(**{f: np.asarray(np.stack([r[2][f] for r in rows])) for f in ("phase", "timer", "offset", "grasp_z")})
+        careful = np.asarray(np.array([r[3] for r in rows]))
         return belief, es, careful
 
     def _notices(self, o: dict) -> bool:
@@ -212,6 +224,7 @@ class ScriptedPolicy:
                                  fingers=jnp.stack([f, -f], axis=-1))
 
             def plan(belief, es, careful):
+                self.traces += 1  # at trace time only: one per compiled batch size
                 def body(carry, k):
                     p, s = carry
                     a, s1 = act(p, s, k == 0)
