@@ -279,14 +279,17 @@ def main(argv=None):
         print(json.dumps(r))
         return 0
     rows = []
-    counts = [None] if args.devices is None else [int(x) for x in args.devices.split(",")]
-    local = jax.local_devices()
-    if any(c is not None and not 1 <= c <= len(local) for c in counts):
-        ap.error(f"--devices {args.devices}: this process sees {len(local)} local device(s)")
-    for c in counts:
+    from envs_mjx.env import pick_devices
+
+    try:
+        pools = [None] if args.devices is None else [pick_devices(c) for c in args.devices.split(",")]
+    except ValueError as e:
+        ap.error(str(e))
+    for devs in pools:
+        c = len(devs) if devs else None
         for w in [int(x) for x in args.worlds.split(",")]:
             total = w * (c or 1)
-            r = bench_env(args.suite, args.task, total, args.steps, args.render, local[:c] if c else None)
+            r = bench_env(args.suite, args.task, total, args.steps, args.render, devs)
             base = next((b for b in rows if b["worlds"] // b["devices"] == w), None) if c else None
             if base is not None:
                 r["scaling_efficiency"] = r["env_steps_per_s"] / (r["devices"] / base["devices"] * base["env_steps_per_s"])

@@ -185,8 +185,7 @@ def main(argv=None) -> int:
         key = (args.suite, task, worlds, len(devices))
         if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
             _ENVS.clear()
-            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=worlds,
-                             devices=devices if len(devices) > 1 else None)
+            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=worlds, devices=devices)
         env = _ENVS[key]
         conds = [conditions[e % len(conditions)] for e in episodes]
         # Rule + Prompt for a deterministic fraction of the episodes, by the episode's index in the

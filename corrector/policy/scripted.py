@@ -170,16 +170,16 @@ class ScriptedPolicy:
             m.stage_seen = cur
             rows.append((o, m, st, stage is not None))
         n = len(rows)
-        stack = lambda key: np.asarray(np.stack([r[0][f"privileged/{key}"] for r in rows]))  # noqa: E731
+        stack = lambda key: np.stack([r[0][f"privileged/{key}"] for r in rows])  # noqa: E731
         belief = Privileged(
-            obj_pos=np.asarray(np.stack([r[1].target_pos for r in rows]))[:, None],
-            obj_quat=np.asarray(np.stack([r[1].target_quat for r in rows]))[:, None],
+            obj_pos=np.stack([r[1].target_pos for r in rows])[:, None],
+            obj_quat=np.stack([r[1].target_quat for r in rows])[:, None],
             obj_vel=np.zeros((n, 1, 3)), fixture_pos=np.zeros((n, 0, 3)), fixture_yaw=np.zeros((n, 0)),
-            goal_pos=np.asarray(np.stack([r[1].goal_pos for r in rows])),
+            goal_pos=np.stack([r[1].goal_pos for r in rows]),
             eef_pos=stack("eef_pos"), eef_mat=stack("eef_mat"), eef_vel=stack("eef_vel"), fingers=stack("fingers"),
             touching=np.zeros((n, 3, 3), bool))
-        es = ExpertState(**{f: np.asarray(np.stack([r[2][f] for r in rows])) for f in ("phase", "timer", "offset", "grasp_z")})
-        careful = np.asarray(np.array([r[3] for r in rows]))
+        es = ExpertState(**{f: np.stack([r[2][f] for r in rows]) for f in ("phase", "timer", "offset", "grasp_z")})
+        careful = np.array([r[3] for r in rows])
         return belief, es, careful
 
     def _notices(self, o: dict) -> bool:
