@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import Callable, Protocol
 
 import jax
@@ -75,13 +76,17 @@ class EpisodeRecord:
 def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConfig(),
                  monitor: Monitor | None = None, episode_ids=None,
                  perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
-                 progress: Callable[[int, int], None] | None = None, observers=()) -> list[EpisodeRecord]:
+                 progress: Callable[[int, int], None] | None = None, observers=(),
+                 timing: dict | None = None) -> list[EpisodeRecord]:
     """Runs one episode per world: seeds (N,), conditions (N,) names. Returns N records.
 
     `episode_ids` (N,) int identify episodes to stateful policies (default: the world index); they
     must be distinct within a batch. A policy sees an episode's clock start again at step 0.
     `observers` get `reset(env, state)` and, after every env step, `on_step(env, state, executed
     actions (N, 7), success (N,), active (N,) bool)` (e.g. a dataset recorder).
+    `timing`, a dict, gets wall seconds added per phase: "policy" (observations and `infer_batch`),
+    "step" (perturbation, physics, goal test, until its result is on the host), "monitor" (with
+    `on_step` and observers), and "steps", the env steps run (a batch runs until its last episode ends).
     """
     n = env.nworld
     seeds = np.asarray(seeds)
@@ -130,7 +135,9 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     triggers: list[list] = [[] for _ in range(n)]
     n_triggers = np.zeros(n, np.int32)
     t = 0
+    clock = _Clock(timing)
     while active.any():
+        clock.lap(None)
         need = active & (left <= 0)
         if need.any():
             idx = np.nonzero(need)[0]
@@ -150,12 +157,14 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 active[i] = False
         actions = np.where(active[:, None], queue[np.arange(n), np.minimum(pos, queue.shape[1] - 1)], hold)
         was_active = active.copy()
+        clock.lap("policy")
         state, events, ok_dev, executed = step(state, sched, events, jnp.asarray(actions))
+        ok = np.asarray(ok_dev)
+        clock.lap("step")
         if on_step is not None:
             on_step(env, state, ok_dev, executed)
         for ob in observers:
             ob.on_step(env, state, executed, ok_dev, was_active)
-        ok = np.asarray(ok_dev)
         t += 1
         steps[active] += 1
         normal_steps[active & ~recovering] += 1
@@ -183,11 +192,29 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
             n_triggers += fire
             budget[fire] = cfg.recovery_budget
             left[fire] = 0  # drop the pending chunk
+        clock.lap("monitor")
         if progress is not None:
             progress(int((~active).sum()), n)
+    if timing is not None:
+        timing["steps"] = timing.get("steps", 0) + t
     return [EpisodeRecord(seed=int(seeds[i]), condition=conditions[i], success=bool(success[i]), steps=int(steps[i]),
                           perturbation=events.record(i), triggers=triggers[i], recovery_actions=int(spent[i]),
                           policy_error=errors[i]) for i in range(n)]
+
+
+class _Clock:
+    """Adds the wall time since the last lap to `timing[phase]` (no-op without a dict)."""
+
+    def __init__(self, timing: dict | None):
+        self.timing, self.last = timing, time.perf_counter()
+
+    def lap(self, phase: str | None) -> None:
+        if self.timing is None:
+            return
+        now = time.perf_counter()
+        if phase is not None:
+            self.timing[phase] = self.timing.get(phase, 0.0) + now - self.last
+        self.last = now
 
 
 @functools.lru_cache(maxsize=8)

@@ -4,8 +4,8 @@ resumable results store.
     python -m eval.run                                   # the small default grid, a few minutes on a CPU
     python -m eval.run --suites libero_object,libero_spatial --configs no_assist,rule_prompt,learned_prompt \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --episodes-per-condition 1000 \\
-        --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N] \
-        [--devices all]
+        --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N] \\
+        [--devices all] [--shard I/N]
     python -m eval.run --max-steps 20 --recovery-budget 10 --out results/smoke   # a shortened protocol
     python -m eval.report results/NAME                   # tables, figures, videos from the store
 
@@ -47,7 +47,14 @@ Store and resume. Each batch's records are committed in one transaction to `OUT/
 already stored, so a killed run resumes losing at most the batch in flight; rerunning a finished
 command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
 policy, verifier and its hash, episodes per condition, --tasks) must match the command's; suites,
-configurations and conditions may be added by later runs. One writer per folder at a time.
+configurations and conditions may be added by later runs. Several processes may write one folder
+at once only if they run disjoint shards (below); otherwise one writer per folder at a time.
+
+Shards. `--shard I/N` runs every N-th task of each suite from the I-th (0-based) with the grid and
+protocol of the whole command (seeds per task count all tasks). N processes with shards 0/N .. N-1/N
+together run the whole grid, into one folder or into several pooled with `eval.store merge`: on
+one GPU they overlap one process's host work and compilation with another's simulation; over
+hosts each takes a share. The records do not depend on the sharding (a task's batches are the same).
 
 Every input is checked before anything is built (exit 2, the message says what to change): unknown
 suite, task, condition or configuration, learned_prompt without an existing `--verifier`, a policy
@@ -92,16 +99,23 @@ class ConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Plan:
-    """The grid of one command. `tasks[suite]` are its task indices; seeds 0..seeds_per_task[suite]-1."""
+    """The grid of one command. `tasks[suite]` are its task indices; seeds 0..seeds_per_task[suite]-1.
+    `shard` (i, n): this process runs every n-th of them from the i-th (`run_tasks`); the grid, and
+    so the seeds per task, stay those of all tasks."""
 
     suites: tuple[str, ...]
     tasks: dict
     configs: tuple[str, ...]
     conditions: tuple[str, ...]
     episodes_per_condition: int
+    shard: tuple[int, int] = (0, 1)
 
     def seeds_per_task(self, suite: str) -> int:
         return self.episodes_per_condition // len(self.tasks[suite])
+
+    def run_tasks(self, suite: str) -> list[int]:
+        i, n = self.shard
+        return list(self.tasks[suite])[i::n]
 
     def keys(self, suite: str, task: int) -> list[tuple[str, str, int]]:
         """(config, condition, seed) of one task in batch order: condition, seed, then configuration."""
@@ -109,7 +123,7 @@ class Plan:
                 for cfg in self.configs]
 
     def total(self) -> int:
-        return sum(len(self.tasks[s]) * self.seeds_per_task(s) for s in self.suites) * len(self.configs) * len(self.conditions)
+        return sum(len(self.run_tasks(s)) * self.seeds_per_task(s) for s in self.suites) * len(self.configs) * len(self.conditions)
 
 
 def episode_id(task: int, config: str, condition: str, seed: int) -> int:
@@ -120,7 +134,19 @@ def episode_id(task: int, config: str, condition: str, seed: int) -> int:
             + perturb.condition_index(condition)) * SEED_SPAN + seed
 
 
-def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, episodes: int) -> Plan:
+def parse_shard(spec: str) -> tuple[int, int]:
+    """`--shard I/N` -> (I, N) with 0 <= I < N; ConfigError otherwise."""
+    try:
+        i, n = (int(v) for v in spec.split("/"))
+    except ValueError:
+        raise ConfigError(f"--shard must be I/N (e.g. 0/2 and 1/2 for two processes), got {spec!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise ConfigError(f"--shard {spec}: need N >= 1 and 0 <= I < N (shards are numbered 0..N-1)")
+    return i, n
+
+
+def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, episodes: int,
+              shard: tuple[int, int] = (0, 1)) -> Plan:
     """Validated grid; ConfigError says what was wrong."""
     from envs_mjx import perturb
     from envs_mjx import suites as suites_mod
@@ -147,7 +173,10 @@ def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, epi
                       *((ts, f"task of {s}") for s, ts in task_lists.items())):
         if len(set(dup)) != len(dup):
             raise ConfigError(f"a {what} is listed twice in {dup}")
-    return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes)
+    if shard[1] > 1 and all(len(ts) <= shard[0] for ts in task_lists.values()):
+        raise ConfigError(f"--shard {shard[0]}/{shard[1]} gets no task: the selection has at most "
+                          f"{max(len(ts) for ts in task_lists.values())} tasks per suite; use fewer shards")
+    return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes, shard)
 
 
 def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict | None, tasks: str = "all") -> dict:
@@ -276,7 +305,8 @@ def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[l
 
 
 def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
-              progress=None, observers=(), monitors_by_config: dict | None = None) -> list[dict]:
+              progress=None, observers=(), monitors_by_config: dict | None = None,
+              timing: dict | None = None) -> list[dict]:
     """Run (config, condition, seed) `keys` (at most env.nworld) in one loop call; padding worlds
     repeat the first key under no_assist. -> one `EpisodeRecord.as_dict()` per key, with "config"
     and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`)."""
@@ -292,8 +322,19 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     mons = {c: (monitors_by_config or {}).get(c) or task_monitor(env, c, verifier) for c in set(configs)}
     monitor = monitors.PerWorld(mons, configs) if any(m is not None for m in mons.values()) else None
     records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
-                                perturb_cfg=perturb_cfg, progress=progress, observers=observers)
+                                perturb_cfg=perturb_cfg, progress=progress, observers=observers, timing=timing)
     return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]
+
+
+def batch_line(suite: str, task: int, episodes: int, worlds: int, wall: float, timing: dict) -> str:
+    """One log line per batch: where its wall time went (`loop.run_episodes(timing=...)`; a function's
+    first-use compilation counts in its phase); the rest is env reset, the monitors' reset and
+    bookkeeping."""
+    phases = ("policy", "step", "monitor")
+    rest = wall - sum(timing.get(p, 0.0) for p in phases)
+    parts = ", ".join(f"{p} {timing.get(p, 0.0):.1f}" for p in phases)
+    return (f"{suite} task {task}: {episodes} episodes in {worlds} worlds, {timing.get('steps', 0)} env steps, "
+            f"{wall:.1f} s ({parts}, reset/compile/other {rest:.1f})")
 
 
 def success_table(records: list[dict], plan: Plan) -> str:
@@ -324,6 +365,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)")
     ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
     ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
+    ap.add_argument("--shard", default="0/1",
+                    help="I/N: run every N-th task from the I-th (processes sharing a GPU or several hosts; "
+                         "one results folder or several merged with eval.store merge)")
     ap.add_argument("--devices", default="1",
                     help="local devices to split each batch's worlds over: a count or 'all' (default 1)")
 
@@ -347,7 +391,7 @@ def _run(args, after_batch) -> int:
     from envs_mjx import perturb
 
     plan = make_plan(args.suites, None if args.tasks == "all" else args.tasks, args.configs, args.conditions,
-                     args.episodes_per_condition)
+                     args.episodes_per_condition, parse_shard(args.shard))
     devices = parse_devices(args.devices)
     max_worlds = args.max_worlds
     if max_worlds is None:
@@ -387,7 +431,7 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
         bar.update(sum(len(done[s] & grid[s]) for s in plan.suites))
         for suite in plan.suites:
             cfg, pcfg = loop_config(proto, suite), perturb_config(proto)
-            for task in plan.tasks[suite]:
+            for task in plan.run_tasks(suite):
                 todo = [k for k in plan.keys(suite, task) if (suite, task, *k) not in done[suite]]
                 if not todo:
                     continue
@@ -402,8 +446,10 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                             bar.update(step)
                             shown[0] += step
 
-                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress)
+                    timing: dict = {}
+                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress, timing=timing)
                     wall = time.time() - tb
+                    bar.write(batch_line(suite, task, len(keys), env.nworld, wall, timing), file=sys.stderr)
                     store.insert([store_mod.row(suite, task, r["config"], r["episode"], r, wall, env.nworld, device)
                                   for r in recs])
                     bar.update(len(keys) - shown[0])
@@ -433,7 +479,7 @@ def _success_cells(records: list[dict]) -> dict:
 
 def _grid_keys(plan: Plan, suite: str) -> set:
     """The store's done keys (suite, task, config, condition, seed) of the plan's grid in one suite."""
-    return {(suite, t, *k) for t in plan.tasks[suite] for k in plan.keys(suite, t)}
+    return {(suite, t, *k) for t in plan.run_tasks(suite) for k in plan.keys(suite, t)}
 
 
 def _key(r: dict) -> tuple:

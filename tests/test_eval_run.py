@@ -173,6 +173,9 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     (["--configs", "learned_prompt", "--verifier", "/nonexistent/ckpt"], "/nonexistent/ckpt does not exist"),
     (["--tasks", "0,1", "--episodes-per-condition", "3"], "pass a multiple of 2"),
     (["--tasks", "12"], "libero_object has tasks 0..9"),
+    (["--shard", "2/2"], "0 <= I < N"),
+    (["--shard", "half"], "--shard must be I/N"),
+    (["--tasks", "0", "--shard", "1/2"], "gets no task"),
 ])
 def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
     _no_envs(monkeypatch)
@@ -257,6 +260,18 @@ four = run.main(args + ["--max-worlds", "8", "--devices", "all", "--out", sys.ar
 print(json.dumps({"rc": [one, four], "one": what_happened(sys.argv[1] + "/one"),
                   "four": what_happened(sys.argv[1] + "/four")}))
 """
+
+
+def test_shards_partition_the_grid_and_keep_its_seeds():
+    whole = run.make_plan("libero_object,libero_spatial", None, "no_assist,rule_prompt", "clean,combined", 20)
+    shards = [run.make_plan("libero_object,libero_spatial", None, "no_assist,rule_prompt", "clean,combined", 20,
+                            (i, 3)) for i in range(3)]
+    for suite in whole.suites:
+        got = [run._grid_keys(p, suite) for p in shards]
+        assert set.union(*got) == run._grid_keys(whole, suite) and sum(map(len, got)) == len(run._grid_keys(whole, suite))
+        assert [p.run_tasks(suite) for p in shards] == [[0, 3, 6, 9], [1, 4, 7], [2, 5, 8]]
+        assert all(p.seeds_per_task(suite) == 2 for p in shards)
+    assert sum(p.total() for p in shards) == whole.total() == 2 * 10 * 2 * 2 * 2
 
 
 def test_devices_all_gives_the_records_of_one_device(tmp_path):
