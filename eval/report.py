@@ -401,6 +401,38 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
     return {"path": path, "matches_store": matches, "record": rec}
 
 
+def coverage(records: list[dict], proto: dict) -> list[str]:
+    """Markdown lines naming, per suite, the tasks present and the episodes per (configuration,
+    condition) cell, with a warning when that falls short of the protocol's episodes per condition
+    (a run still in progress or stopped: rerunning its eval.run command completes it)."""
+    want = proto.get("episodes_per_condition")
+    lines = []
+    for suite in sorted({r["suite"] for r in records}):
+        rs = [r for r in records if r["suite"] == suite]
+        tasks = sorted({r["task"] for r in rs})
+        cells = collections.Counter((r["config"], r["condition"]) for r in rs)
+        lo, hi = min(cells.values()), max(cells.values())
+        size = f"{lo}" if lo == hi else f"{lo}-{hi}"
+        line = f"- {suite}: tasks {_ranges(tasks)}; {size} episodes per configuration and condition"
+        if want is not None and lo < want:
+            line += (f" (**incomplete**: the protocol asks for {want}; rerun the same `eval.run` command to "
+                     f"finish it)")
+        lines.append(line)
+    return lines + [""]
+
+
+def _ranges(xs: list[int]) -> str:
+    """[0, 1, 2, 5, 7, 8] -> '0-2, 5, 7-8'."""
+    out, start = [], None
+    for i, x in enumerate(xs):
+        if start is None:
+            start = x
+        if i + 1 == len(xs) or xs[i + 1] != x + 1:
+            out.append(f"{start}" if start == x else f"{start}-{x}")
+            start = None
+    return ", ".join(out)
+
+
 def write_report(folder: str, out: str | None = None) -> dict:
     """All tables and the figure of a results folder. -> {"out", "files", "episodes"}."""
     out = out or os.path.join(folder, "report")
@@ -417,7 +449,7 @@ def write_report(folder: str, out: str | None = None) -> dict:
     md = [f"# Results: {folder}", "",
           f"{len(records)} episodes; policy `{proto.get('policy')}`; {proto.get('episodes_per_condition')} "
           f"episodes per condition; devices {', '.join(sorted({r['device'] or '?' for r in records}))}.", "",
-          "![overall](overall.png)", ""]
+          *coverage(records, proto), "![overall](overall.png)", ""]
     for scope in scopes:
         name = "All suites" if scope == ALL else scope
         md += [f"## {name}: success % (change against No Assistance, points)", "", robustness_markdown(table, scope), "",

@@ -110,3 +110,13 @@ def test_report_writes_tables_and_the_figure(hand_store, capsys):
 def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
     assert report.main([str(tmp_path / "nothing")]) == 2
     assert "python -m eval.run --out" in capsys.readouterr().err
+
+
+def test_coverage_names_tasks_and_flags_an_incomplete_grid(hand_store):
+    with store.Store.open(hand_store) as s:
+        records, proto = s.records(), s.protocol()
+    lines = report.coverage(records, proto)
+    obj, spatial = [ln for ln in lines if ln]
+    assert obj.startswith("- libero_object: tasks 0; 4 episodes") and "incomplete" not in obj
+    assert spatial.startswith("- libero_spatial: tasks 0; 2 episodes") and "**incomplete**: the protocol asks for 4" in spatial
+    assert report._ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
