@@ -55,6 +55,8 @@ protocol of the whole command (seeds per task count all tasks). N processes with
 together run the whole grid, into one folder or into several pooled with `eval.store merge`: on
 one GPU they overlap one process's host work and compilation with another's simulation; over
 hosts each takes a share. The records do not depend on the sharding (a task's batches are the same).
+Processes sharing a GPU need `XLA_PYTHON_CLIENT_PREALLOCATE=false` (JAX otherwise reserves 75% of
+the GPU's memory in each).
 
 Every input is checked before anything is built (exit 2, the message says what to change): unknown
 suite, task, condition or configuration, learned_prompt without an existing `--verifier`, a policy
