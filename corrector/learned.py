@@ -27,6 +27,7 @@ from corrector import checkpoint, gate, prompts
 from corrector.features import featurize
 from corrector.stages import Stage
 from corrector.verifier import FIELDS, Inputs
+from envs_mjx.env import select_worlds
 
 
 def online_step(model):
@@ -94,7 +95,7 @@ class LearnedMonitor:
         self.uses_actions = model.encoder.mask.state_action
         self.init, self.step = online_step(model)
         self.object, self.goal = prompts.context_names(env.scene)
-        self.carry = self.gate = self.executed = self.last_t = None
+        self.carry = self.gate = self.executed = self.last_t = self.fresh = None
         self.risk = self.stage_probs = None  # the latest verifier outputs (N,), (N, 5), for logging
 
     @classmethod
@@ -105,8 +106,20 @@ class LearnedMonitor:
         return cls(model, meta, env, gate_cfg)
 
     def reset(self, env, state) -> None:
-        self.carry = self.last_t = self.executed = self.risk = self.stage_probs = None
+        self.carry = self.last_t = self.executed = self.risk = self.stage_probs = self.fresh = None
         self.gate = gate.init(env.nworld)
+
+    @property
+    def period(self) -> int:
+        """Env steps of one gate cycle: worlds refilled at multiples of it sample in phase."""
+        return self.gate_cfg.interval
+
+    def reset_worlds(self, env, state, mask) -> None:
+        """Worlds `mask` (N,) bool start new episodes (loop refill): their gate restarts now and
+        their GRU carry restarts from their next input."""
+        if self.gate is not None:
+            self.gate = select_worlds(mask, gate.init(env.nworld), self.gate)
+        self.fresh = np.asarray(mask, bool) if self.fresh is None else self.fresh | np.asarray(mask, bool)
 
     def on_step(self, env, state, success, executed=None) -> None:
         if executed is not None:
@@ -127,6 +140,9 @@ class LearnedMonitor:
         x = observation_inputs(obs["agentview"], obs["wrist"], obs["state"], jnp.asarray(self.executed))
         if self.carry is None:
             self.carry = self.init(x)
+        elif self.fresh is not None and self.fresh.any():
+            self.carry = select_worlds(self.fresh, self.init(x), self.carry)
+        self.fresh = None
         self.carry, self.risk, self.stage_probs = self.step(self.carry, x)
         if t % self.gate_cfg.interval:
             route = np.asarray(gate.route(self.stage_probs, self.gate_cfg.route_confidence))

@@ -14,6 +14,10 @@ the others. Each control step:
    `q` is restored. Recovery ends only by its budget (or success), the same rule for Rule + Prompt
    and Learned + Prompt; a trigger during recovery restarts it with the new directive.
 
+Refill: with more episodes than worlds, a world whose episode ended takes the next one (at a step
+that keeps the monitor's sampling in phase), so a batch no longer idles until its longest episode
+ends; see `run_episodes`.
+
 An episode ends at success, at the step cap (normal steps only; recovery actions do not count
 against it, and at most `max_interventions` x `recovery_budget` of them run), or with
 `policy_error` when the policy's reply for it failed. `no_assist` is this
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import time
 from typing import Callable, Protocol
 
@@ -35,7 +40,10 @@ from corrector import prompts
 from corrector.policy import privileged
 from corrector.stages import Stage
 from envs_mjx import perturb
-from envs_mjx.env import Env
+from envs_mjx.env import Env, select_worlds
+
+
+REFILL_AT = 0.25  # share of idle worlds that triggers a refill (each costs a full-batch reset)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,30 +85,52 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                  monitor: Monitor | None = None, episode_ids=None,
                  perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
                  progress: Callable[[int, int], None] | None = None, observers=(),
-                 timing: dict | None = None) -> list[EpisodeRecord]:
-    """Runs one episode per world: seeds (N,), conditions (N,) names. Returns N records.
+                 timing: dict | None = None, on_refill: Callable[[np.ndarray, np.ndarray], None] | None = None,
+                 refill_at: float = REFILL_AT) -> list[EpisodeRecord]:
+    """Runs the episodes of seeds (K,), conditions (K,) names. Returns K records, in that order.
 
-    `episode_ids` (N,) int identify episodes to stateful policies (default: the world index); they
-    must be distinct within a batch. A policy sees an episode's clock start again at step 0.
-    `observers` get `reset(env, state)` and, after every env step, `on_step(env, state, executed
-    actions (N, 7), success (N,), active (N,) bool)` (e.g. a dataset recorder).
+    K == env.nworld: one episode per world. K > env.nworld (refill): the first nworld episodes
+    start at once and each world whose episode ended takes the next one, in order, at a step that
+    is a multiple of `refill_period(cfg, monitor)` (so a monitor's sampling keeps its phase within
+    every episode), once a `refill_at` share of the worlds is idle (or none is active; idle worlds
+    hold still meanwhile): a refill costs a full-batch reset (`SETTLE_STEPS` control steps), so it
+    pays to do it for many worlds at once. Refilling resets those worlds (a masked
+    full-batch reset), their perturbation schedules and events, the loop's per-world state and,
+    through `monitor.reset_worlds(env, state, mask)`, the monitor's; `on_refill(worlds, episodes)`
+    is told which episode indices now run in which worlds (e.g. to re-mask per-world monitors).
+    An episode's record does not depend on where or when it ran beyond MJX-Warp's batch rounding.
+
+    `episode_ids` (K,) int identify episodes to stateful policies (default: the episode index);
+    they must be distinct. A policy sees an episode's clock start again at step 0.
+    `observers` (one episode per world only) get `reset(env, state)` and, after every env step,
+    `on_step(env, state, executed actions (N, 7), success (N,), active (N,) bool)` (e.g. a dataset
+    recorder).
     `timing`, a dict, gets wall seconds added per phase: "policy" (observations and `infer_batch`),
     "step" (perturbation, physics, goal test, until its result is on the host), "monitor" (with
-    `on_step` and observers), and "steps", the env steps run (a batch runs until its last episode ends).
+    `on_step` and observers), "refill", and "steps", the env steps run (a batch runs until its last
+    episode ends).
     """
     n = env.nworld
     seeds = np.asarray(seeds)
-    if seeds.shape != (n,):
-        raise ValueError(f"seeds has shape {seeds.shape}; expected ({n},), one per world")
-    if len(conditions) != n:
-        raise ValueError(f"{len(conditions)} conditions for {n} worlds; pass one per world")
-    cond_idx = np.array([perturb.condition_index(c) for c in conditions], np.int32)
+    k_total = len(seeds)
+    if seeds.ndim != 1 or k_total < n:
+        raise ValueError(f"seeds has shape {seeds.shape}; expected ({n},) or more (K,) with K > {n} to refill "
+                         "worlds as episodes end")
+    if len(conditions) != k_total:
+        raise ValueError(f"{len(conditions)} conditions for {k_total} seeds; pass one per episode")
+    refill = k_total > n
+    if refill and observers:
+        raise ValueError("observers need one episode per world; pass as many seeds as env.nworld")
+    if refill and monitor is not None and not hasattr(monitor, "reset_worlds"):
+        raise ValueError(f"{type(monitor).__name__} has no reset_worlds(env, state, mask), which refilling "
+                         "worlds needs; pass as many seeds as env.nworld")
+    all_cond = np.array([perturb.condition_index(c) for c in conditions], np.int32)
     # Shared by every configuration of a (seed, condition), so a stochastic policy draws alike in
     # all of them until their courses part (a paired comparison).
-    scenario = seeds.astype(np.int64) * len(perturb.CONDITIONS) + cond_idx
-    ids = np.asarray(episode_ids if episode_ids is not None else np.arange(n), np.int64)
-    if len(np.unique(ids)) != n:
-        raise ValueError("episode_ids must be distinct within a batch (stateful policies key their memory on them)")
+    all_scenario = seeds.astype(np.int64) * len(perturb.CONDITIONS) + all_cond
+    all_ids = np.asarray(episode_ids if episode_ids is not None else np.arange(k_total), np.int64)
+    if all_ids.shape != (k_total,) or len(np.unique(all_ids)) != k_total:
+        raise ValueError("episode_ids must be distinct, one per episode (stateful policies key their memory on them)")
     pert = perturb.Perturber(env, perturb_cfg)
     pert.check(set(conditions))
     step = _step_fn(env, perturb_cfg)
@@ -108,11 +138,18 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     meta = getattr(policy, "metadata", {}) or {}
     wants_priv = bool(meta.get("needs_privileged", False))
     wants_images = bool(meta.get("needs_images", True))
+    period = refill_period(cfg, monitor)
 
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.uint32))
-    sched = pert.schedule(perturb.schedule_keys(keys), jnp.asarray(cond_idx))
-    state = env.reset(keys)
-    events = pert.init_events(sched)
+    slot = np.arange(n)  # episode index running in each world (-1: idle)
+    world_seeds = seeds[:n].copy()
+
+    def start(world_seeds):
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(world_seeds, jnp.uint32))
+        cond = jnp.asarray(all_cond[np.maximum(slot, 0)])
+        sched = pert.schedule(perturb.schedule_keys(keys), cond)
+        return env.reset(keys), sched, pert.init_events(sched)
+
+    state, sched, events = start(world_seeds)
     if monitor is not None and hasattr(monitor, "reset"):
         monitor.reset(env, state)
     on_step = getattr(monitor, "on_step", None)
@@ -134,10 +171,48 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     errors: list[str | None] = [None] * n
     triggers: list[list] = [[] for _ in range(n)]
     n_triggers = np.zeros(n, np.int32)
+    records: list[EpisodeRecord | None] = [None] * k_total
+    next_episode = n
     t = 0
     clock = _Clock(timing)
-    while active.any():
+
+    def finish(worlds, events_host):
+        for i in worlds:
+            e = int(slot[i])
+            records[e] = EpisodeRecord(seed=int(seeds[e]), condition=conditions[e], success=bool(success[i]),
+                                       steps=int(steps[i]), perturbation=events_host.record(i), triggers=triggers[i],
+                                       recovery_actions=int(spent[i]), policy_error=errors[i])
+            slot[i] = -1
+
+    while active.any() or next_episode < k_total:
         clock.lap(None)
+        if refill and next_episode < k_total and t % period == 0:
+            idle = np.nonzero(slot < 0)[0][:k_total - next_episode]
+            want = min(max(1, math.ceil(refill_at * n)), k_total - next_episode)
+            if len(idle) >= want or (len(idle) and not active.any()):
+                new = np.arange(next_episode, next_episode + len(idle))
+                next_episode += len(idle)
+                slot[idle] = new
+                world_seeds[idle] = seeds[new]
+                mask = np.zeros(n, bool)
+                mask[idle] = True
+                fresh = start(world_seeds)
+                m = jnp.asarray(mask)
+                state, sched, events = (select_worlds(m, f, o) for f, o in zip(fresh, (state, sched, events)))
+                for name, arr in (("queue", queue), ("left", left), ("pos", pos), ("steps", steps),
+                                  ("normal_steps", normal_steps), ("budget", budget), ("spent", spent),
+                                  ("n_triggers", n_triggers)):
+                    arr[idle] = 0
+                active[idle], success[idle], recovering[idle] = True, False, False
+                for i in idle:
+                    record_prompt[i], errors[i], triggers[i] = instruction, None, []
+                if monitor is not None:
+                    monitor.reset_worlds(env, state, mask)
+                if on_refill is not None:
+                    on_refill(idle, new)
+                clock.lap("refill")
+        live = slot >= 0
+        ids, scenario = all_ids[np.maximum(slot, 0)], all_scenario[np.maximum(slot, 0)]
         need = active & (left <= 0)
         if need.any():
             idx = np.nonzero(need)[0]
@@ -192,14 +267,21 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
             n_triggers += fire
             budget[fire] = cfg.recovery_budget
             left[fire] = 0  # drop the pending chunk
+        ended = np.nonzero(live & ~active)[0]
+        if len(ended):
+            finish(ended, jax.device_get(events))
         clock.lap("monitor")
         if progress is not None:
-            progress(int((~active).sum()), n)
+            progress(sum(r is not None for r in records) if refill else int((~active).sum()), k_total)
     if timing is not None:
         timing["steps"] = timing.get("steps", 0) + t
-    return [EpisodeRecord(seed=int(seeds[i]), condition=conditions[i], success=bool(success[i]), steps=int(steps[i]),
-                          perturbation=events.record(i), triggers=triggers[i], recovery_actions=int(spent[i]),
-                          policy_error=errors[i]) for i in range(n)]
+    return records
+
+
+def refill_period(cfg: LoopConfig, monitor=None) -> int:
+    """Env steps between refills: a multiple of the loop's monitor stride and of the monitor's own
+    `period` (e.g. a gate interval), so every episode starts in phase with them."""
+    return math.lcm(cfg.monitor_every, int(getattr(monitor, "period", 1) or 1))
 
 
 class _Clock:

@@ -11,6 +11,8 @@ triggers pass; `no_assist` worlds (no monitor) never trigger, so their records a
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from corrector.stages import Stage
@@ -50,20 +52,37 @@ class PerWorld:
 
     Args:
         monitors: configuration name -> monitor (None or absent for no_assist).
-        configs: (N,) configuration name of each world.
+        configs: (N,) configuration name of each world; `assign` changes it for refilled worlds.
     """
 
     def __init__(self, monitors: dict, configs):
-        configs = np.asarray(configs)
-        self.parts = [(m, configs == name) for name, m in monitors.items() if m is not None and (configs == name).any()]
+        self.configs = np.array(configs, dtype=object)
+        self.monitors = {name: m for name, m in monitors.items() if m is not None}
+        self.period = math.lcm(1, *(int(getattr(m, "period", 1) or 1) for m in self.monitors.values()))
+
+    @property
+    def parts(self):
+        """[(monitor, world mask)] of the configurations that have worlds now."""
+        return [(m, self.configs == name) for name, m in self.monitors.items() if (self.configs == name).any()]
+
+    def assign(self, worlds, configs) -> None:
+        """Worlds `worlds` now run episodes of `configs` (loop refill)."""
+        unknown = set(configs) - set(self.monitors) - {"no_assist"}
+        if unknown:
+            raise ValueError(f"no monitor for configuration(s) {sorted(unknown)}; pass them to PerWorld")
+        self.configs[np.asarray(worlds)] = list(configs)
 
     def reset(self, env, state) -> None:
-        for m, _ in self.parts:
+        for m in self.monitors.values():
             if hasattr(m, "reset"):
                 m.reset(env, state)
 
+    def reset_worlds(self, env, state, mask) -> None:
+        for m in self.monitors.values():
+            m.reset_worlds(env, state, mask)
+
     def on_step(self, env, state, success, executed=None) -> None:
-        for m, _ in self.parts:
+        for m in self.monitors.values():
             if hasattr(m, "on_step"):
                 m.on_step(env, state, success, executed)
 
@@ -81,4 +100,3 @@ class PerWorld:
                 for i in np.nonzero(mask)[0]:
                     ctx[i] = cx[i]
         return trig, route, ctx
-

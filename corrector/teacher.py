@@ -36,7 +36,7 @@ from flax import struct
 from corrector import gate, prompts
 
 from corrector.stages import Stage
-from envs_mjx.env import Privileged
+from envs_mjx.env import Privileged, select_worlds
 
 
 class Failure(enum.IntEnum):
@@ -200,6 +200,12 @@ class RuleMonitor:
         self.state = self.teacher.init(priv)
         self.gate = gate.init(env.nworld)
         self.failures = np.zeros(env.nworld, np.int32)
+
+    def reset_worlds(self, env, state, mask) -> None:
+        """Worlds `mask` (N,) bool start new episodes (loop refill): their stage machine and gate restart."""
+        self.state = select_worlds(mask, self.teacher.init(env.privileged(state)), self.state)
+        self.gate = select_worlds(mask, gate.init(env.nworld), self.gate)
+        self.failures = np.where(mask, 0, self.failures)
 
     def on_step(self, env, state, success, executed=None) -> None:
         self.state, self.out = self.teacher.step(self.state, env.privileged(state), success)

@@ -532,3 +532,18 @@ class HostEnv:
             bad = np.argwhere(~np.isfinite(a).all(axis=1)).ravel()
             raise ValueError(f"actions for worlds {bad.tolist()[:10]} contain NaN or inf; refusing to step")
         return self.env.step(state, jnp.asarray(a, jnp.float32))
+
+
+def select_worlds(mask, new, old):
+    """Leaf-wise `where(mask, new, old)` over the leading world axis of two pytrees of the same
+    structure: mask (N,) bool picks `new`'s worlds (e.g. worlds that start a new episode). Leaves
+    without a leading world axis (shared by all worlds) are kept from `old`."""
+    mask = jnp.asarray(mask)
+    n = mask.shape[0]
+
+    def pick(a, b):
+        if jnp.ndim(a) == 0 or jnp.shape(a)[0] != n:
+            return b
+        return jnp.where(mask.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)

@@ -5,7 +5,7 @@ resumable results store.
     python -m eval.run --suites libero_object,libero_spatial --configs no_assist,rule_prompt,learned_prompt \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --episodes-per-condition 1000 \\
         --verifier runs/verifier/ckpt --out results/NAME [--tasks 0,3] [--policy ws://host:port] [--max-worlds N] \\
-        [--devices all] [--shard I/N]
+        [--devices all] [--shard I/N] [--refill]
     python -m eval.run --max-steps 20 --recovery-budget 10 --out results/smoke   # a shortened protocol
     python -m eval.report results/NAME                   # tables, figures, videos from the store
 
@@ -38,6 +38,13 @@ one-device run whose batches are those pieces (tested on CPU with
 `XLA_FLAGS=--xla_force_host_platform_device_count=4`); other batch layouts differ only by MJX-Warp's
 batch-dependent rounding (~1e-6 m per step on CPU), which can flip a borderline episode.
 Several hosts: see docs/ARCHITECTURE.md (one process per host over its local devices).
+
+Refill. A batch runs until its longest episode ends (580 env steps on LIBERO-Object: 280 normal
+plus 3 x 100 recovery actions) while episodes average ~150, so most of a batch's world-steps belong
+to finished episodes. `--refill` streams each task's episodes through one batch of at most
+`--max-worlds` worlds instead, each finished world taking the next episode (`loop.run_episodes`);
+choose `--max-worlds` below the task's episode count (e.g. 512 for 1,500) for it to matter. The
+records are those of separate batches up to MJX-Warp's batch rounding (tested on CPU: identical).
 
 `--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
 change the protocol and so belong to the results folder.
@@ -309,22 +316,25 @@ def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[l
 def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
               progress=None, observers=(), monitors_by_config: dict | None = None,
               timing: dict | None = None) -> list[dict]:
-    """Run (config, condition, seed) `keys` (at most env.nworld) in one loop call; padding worlds
-    repeat the first key under no_assist. -> one `EpisodeRecord.as_dict()` per key, with "config"
+    """Run (config, condition, seed) `keys` in one loop call: fewer than env.nworld are padded with
+    worlds that repeat the first key under no_assist (records dropped); more refill the worlds as
+    episodes end (`loop.run_episodes`). -> one `EpisodeRecord.as_dict()` per key, with "config"
     and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`)."""
     from corrector import loop
 
-    pad = env.nworld - len(keys)
-    if pad < 0:
-        raise ValueError(f"{len(keys)} episodes for an env of {env.nworld} worlds")
+    pad = max(0, env.nworld - len(keys))
     configs = [k[0] for k in keys] + ["no_assist"] * pad
     conds = [k[1] for k in keys] + [keys[0][1]] * pad
     seeds = np.array([k[2] for k in keys] + [keys[0][2]] * pad)
     ids = [episode_id(task, *k) for k in keys] + [PAD_EPISODE + j for j in range(pad)]
     mons = {c: (monitors_by_config or {}).get(c) or task_monitor(env, c, verifier) for c in set(configs)}
-    monitor = monitors.PerWorld(mons, configs) if any(m is not None for m in mons.values()) else None
+    monitor = on_refill = None
+    if any(m is not None for m in mons.values()):
+        monitor = monitors.PerWorld(mons, configs[:env.nworld])
+        on_refill = lambda worlds, episodes: monitor.assign(worlds, [configs[e] for e in episodes])  # noqa: E731
     records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
-                                perturb_cfg=perturb_cfg, progress=progress, observers=observers, timing=timing)
+                                perturb_cfg=perturb_cfg, progress=progress, observers=observers, timing=timing,
+                                on_refill=on_refill)
     return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]
 
 
@@ -367,6 +377,9 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)")
     ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
     ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
+    ap.add_argument("--refill", action="store_true",
+                    help="stream each task's episodes through --max-worlds worlds, a finished world taking the "
+                         "next episode (a batch no longer waits for its longest episode)")
     ap.add_argument("--shard", default="0/1",
                     help="I/N: run every N-th task from the I-th (processes sharing a GPU or several hosts; "
                          "one results folder or several merged with eval.store merge)")
@@ -438,6 +451,8 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                 if not todo:
                     continue
                 size, chunks = batches(todo, max_worlds, len(devices))
+                if args.refill:  # one loop call streams the task's episodes through `size` worlds
+                    size, chunks = min(size, math.ceil(max_worlds / len(devices)) * len(devices)), [todo]
                 env = get_env(suite, task, size, devices)
                 for keys in chunks:
                     tb, shown = time.time(), [0]

@@ -79,6 +79,16 @@ def test_a_killed_run_resumes_to_the_same_records(tmp_path, uninterrupted, capsy
     assert summary["episodes_run"] == 0 and summary["episodes"] == 8
 
 
+def test_refilling_worlds_gives_the_records_of_separate_batches(tmp_path, uninterrupted, capsys):
+    """The grid's 8 episodes streamed through 3 worlds (each finished world takes the next episode)
+    give the records of two separate batches of 4."""
+    out = str(tmp_path / "refill")
+    grid = GRID[:-1] + ["3", "--refill"]
+    assert run.main(grid + ["--out", out]) == 0
+    assert "8 episodes in 3 worlds" in capsys.readouterr().err
+    assert what_happened(out) == uninterrupted
+
+
 def test_a_no_assist_world_in_a_mixed_batch_equals_it_alone(full_run, uninterrupted):
     """The same episodes without any monitor, at other world positions, with a padding world."""
     from corrector.policy.scripted import ScriptedPolicy
@@ -129,6 +139,10 @@ def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
         [("no_assist", [])] * 2
     with store.Store.open(out) as s:
         assert s.protocol()["verifier"]["sha256"] == run.checkpoint_hash(ckpt)
+    # Streamed through 2 refilled worlds: each episode's gate and GRU restart with it.
+    refilled = str(tmp_path / "learned_refill")
+    assert run.main(args[:-5] + ["2", "--refill", "--verifier", ckpt, "--out", refilled]) == 0
+    assert what_happened(refilled) == recs
 
     # The checkpoint moved (another machine): the folder resumes, pinned by the bytes, not the path.
     import shutil

@@ -121,3 +121,18 @@ def test_scripted_policy_compiles_once_per_batch_bucket():
         assert chunks[n].shape == (n, 10, 7)
     assert p.traces == 1
     np.testing.assert_array_equal(chunks[3], chunks[7][:3])
+
+
+def test_refill_refuses_what_it_cannot_restart():
+    import types
+
+    loop_mod = loop
+    env = types.SimpleNamespace(nworld=2)
+    with pytest.raises(ValueError, match="observers need one episode per world"):
+        loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, observers=[object()])
+    with pytest.raises(ValueError, match="has no reset_worlds"):
+        loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, monitor=lambda env, state, t: None)
+    with pytest.raises(ValueError, match=r"expected \(2,\) or more"):
+        loop_mod.run_episodes(env, None, [0], ["clean"])
+    assert loop_mod.refill_period(loop_mod.LoopConfig(), types.SimpleNamespace(period=4)) == 4
+    assert loop_mod.refill_period(loop_mod.LoopConfig(monitor_every=2), types.SimpleNamespace(period=3)) == 6
