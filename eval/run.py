@@ -44,7 +44,9 @@ plus 3 x 100 recovery actions) while episodes average ~150, so most of a batch's
 to finished episodes. `--refill` streams each task's episodes through one batch of at most
 `--max-worlds` worlds instead, each finished world taking the next episode (`loop.run_episodes`);
 choose `--max-worlds` below the task's episode count (e.g. 512 for 1,500) for it to matter. The
-records are those of separate batches up to MJX-Warp's batch rounding (tested on CPU: identical).
+records are those of separate batches up to MJX-Warp's batch rounding (identical in the tests'
+short CPU grid; long perturbed episodes part as between any two layouts, see the README's
+Determinism).
 
 `--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
 change the protocol and so belong to the results folder.
