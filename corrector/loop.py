@@ -199,9 +199,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                 fresh = start(world_seeds)
                 m = jnp.asarray(mask)
                 state, sched, events = (select_worlds(m, f, o) for f, o in zip(fresh, (state, sched, events)))
-                for name, arr in (("queue", queue), ("left", left), ("pos", pos), ("steps", steps),
-                                  ("normal_steps", normal_steps), ("budget", budget), ("spent", spent),
-                                  ("n_triggers", n_triggers)):
+                for arr in (queue, left, pos, steps, normal_steps, budget, spent, n_triggers):
                     arr[idle] = 0
                 active[idle], success[idle], recovering[idle] = True, False, False
                 for i in idle:
@@ -272,7 +270,7 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
             finish(ended, jax.device_get(events))
         clock.lap("monitor")
         if progress is not None:
-            progress(sum(r is not None for r in records) if refill else int((~active).sum()), k_total)
+            progress(next_episode - int((slot >= 0).sum()), k_total)  # episodes ended so far
     if timing is not None:
         timing["steps"] = timing.get("steps", 0) + t
     return records

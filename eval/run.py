@@ -454,7 +454,7 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                     continue
                 size, chunks = batches(todo, max_worlds, len(devices))
                 if args.refill:  # one loop call streams the task's episodes through `size` worlds
-                    size, chunks = min(size, math.ceil(max_worlds / len(devices)) * len(devices)), [todo]
+                    chunks = [todo]
                 env = get_env(suite, task, size, devices)
                 for keys in chunks:
                     tb, shown = time.time(), [0]
