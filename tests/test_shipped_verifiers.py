@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from corrector import checkpoint
+from corrector import checkpoint, gate
 from corrector.learned import online_step, random_inputs
 from eval.run import checkpoint_hash
 
@@ -27,8 +27,7 @@ def test_every_shipped_checkpoint_is_listed_with_its_hash():
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_checkpoint_runs_an_online_step(name):
     model, meta = checkpoint.load(os.path.join(ROOT, name, "checkpoint"))
-    gate = meta["gate"]
-    assert 0.0 < gate["tau"] < 1.0 and gate["k"] >= 1 and gate["cooldown"] >= 0 and gate["interval"] >= 1
+    gate.GateConfig(**meta["gate"])  # raises on a gate LearnedMonitor could not run
     init, step = online_step(model)
     x = random_inputs(3)
     carry = init(x)
