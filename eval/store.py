@@ -14,7 +14,8 @@ Tables:
               (seconds of the batch it ran in), batch_worlds, device, finished_at (UTC ISO time)
     meta      key -> JSON value: the protocol (loop, perturbation, gate and teacher settings, policy,
               verifier checkpoint's hash, episodes per condition, schema version; `INFO_KEYS`
-              such as the checkpoint's path are kept for the reader, not compared)
+              such as the checkpoint's path are kept for the reader, not compared; `GROW_KEYS`,
+              the episodes per condition, may be raised by a rerun to add seeds)
 
     store = Store.open("results/NAME", protocol)   # creates, or checks the protocol matches
     store.done_keys("libero_object", 0)            # {(suite, task, config, condition, seed), ...}
@@ -45,6 +46,10 @@ LOCK_TIMEOUT_S = 30.0  # wait this long for another process's write transaction
 # where the verifier checkpoint lay on the machine that ran (its bytes are pinned by verifier.sha256),
 # so a results folder copied to another machine still resumes there.
 INFO_KEYS = ("verifier_path",)
+# Protocol keys a rerun may raise: seeds 0..E/T-1 of a smaller run are the first seeds of a larger
+# one, so `--episodes-per-condition 1000` on a folder of 500 adds seeds 50..99 per task (and 500 on
+# a folder of 1000 reads what is there). The largest value asked for is kept.
+GROW_KEYS = ("episodes_per_condition",)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -96,13 +101,15 @@ class Store:
     def _agree(self, protocol: dict) -> None:
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
-        diff = [k for k in want if k in have and k not in INFO_KEYS and _canonical(have[k]) != _canonical(want[k])]
+        diff = [k for k in want if k in have and k not in INFO_KEYS + GROW_KEYS
+                and _canonical(have[k]) != _canonical(want[k])]
         if diff:
             lines = "\n".join(f"  {name}: stored {a}, requested {b}" for k in diff for name, a, b in _differences(k, have[k], want[k]))
             raise ProtocolMismatch(
                 f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
                 f"use a new --out folder, or rerun with the stored settings to resume")
         new = {k: v for k, v in want.items() if k not in have or k in INFO_KEYS}
+        new.update({k: want[k] for k in GROW_KEYS if k in have and k in want and want[k] > have[k]})
         with self.conn:
             self.conn.executemany("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
                                   [(k, _canonical(v)) for k, v in new.items()])

@@ -79,6 +79,28 @@ def test_a_killed_run_resumes_to_the_same_records(tmp_path, uninterrupted, capsy
     assert summary["episodes_run"] == 0 and summary["episodes"] == 8
 
 
+def test_raising_episodes_per_condition_adds_seeds_to_a_folder(tmp_path, uninterrupted, capsys):
+    """A folder of 1 episode per condition, rerun with 2, runs only seed 1 and then holds the grid."""
+    out = str(tmp_path / "grow")
+    small = list(GRID)
+    small[small.index("--episodes-per-condition") + 1] = "1"
+    assert run.main(small + ["--out", out]) == 0
+    assert {r["seed"] for r in what_happened(out)} == {0}
+    capsys.readouterr()
+    assert run.main(GRID + ["--out", out]) == 0
+    assert last_json(capsys)["episodes_run"] == 4
+    grown = what_happened(out)
+    key = lambda r: (r["config"], r["condition"], r["seed"])  # noqa: E731
+    assert sorted(map(key, grown)) == sorted(map(key, uninterrupted))
+    assert grown == uninterrupted
+    with store.Store.open(out) as s:
+        assert s.protocol()["episodes_per_condition"] == 2
+    assert run.main(small + ["--out", out]) == 0  # a smaller count reads what is there
+    assert last_json(capsys)["episodes_run"] == 0
+    with store.Store.open(out) as s:
+        assert s.protocol()["episodes_per_condition"] == 2
+
+
 def test_refilling_worlds_gives_the_records_of_separate_batches(tmp_path, uninterrupted, capsys):
     """The grid's 8 episodes streamed through 3 worlds (each finished world takes the next episode)
     give the records of two separate batches of 4."""
