@@ -212,6 +212,7 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     (["--shard", "2/2"], "0 <= I < N"),
     (["--shard", "half"], "--shard must be I/N"),
     (["--tasks", "0", "--shard", "1/2"], "gets no task"),
+    (["--policy", "scripted:notice_prob=2"], "notice_prob must be in [0, 1]"),
 ])
 def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
     _no_envs(monkeypatch)

@@ -120,6 +120,22 @@ def test_registry():
         registry.register("noop")(lambda: None)
 
 
+def test_policy_spec_passes_knobs_and_names_bad_ones():
+    assert registry.parse_spec("scripted") == ("scripted", {})
+    assert registry.parse_spec("scripted:notice_prob=0.6, retry=true,horizon=8") == \
+        ("scripted", {"notice_prob": 0.6, "retry": True, "horizon": 8})
+    p = registry.from_spec("scripted:notice_prob=0.6,check_grasp=true")
+    assert (p.cfg.notice_prob, p.cfg.check_grasp, p.cfg.retry) == (0.6, True, False)
+    assert registry.from_spec("noop:horizon=4").infer({})["actions"].shape == (4, 7)
+    for spec, message in [("scripted:foo=1", "no knob foo; its knobs: horizon, latch, notice_prob"),
+                          ("scripted:notice_prob=1.5", r"notice_prob must be in \[0, 1\]"),
+                          ("scripted:retry=yes", "retry must be true or false"),
+                          ("scripted:horizon=0", "horizon must be an integer >= 1"),
+                          ("scripted:notice_prob", "takes key=value")]:
+        with pytest.raises(ValueError, match=message):
+            registry.from_spec(spec)
+
+
 def test_noop_holds_position_with_gripper_open():
     out = NoopPolicy(horizon=8).infer_batch([{}] * 3)
     assert out.shape == (3, 8, 7) and out.dtype == np.float32

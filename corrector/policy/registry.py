@@ -5,6 +5,7 @@ can build in-process.
     class NoopPolicy: ...
 
     policy = make("noop", horizon=10)
+    policy = from_spec("scripted:notice_prob=0.6,check_grasp=true")   # a command line's --policy
 """
 
 from __future__ import annotations
@@ -52,10 +53,34 @@ def _load_builtins() -> None:
         importlib.import_module(module)
 
 
+def parse_arg(item: str) -> tuple[str, int | float | bool | str]:
+    """"horizon=10" -> ("horizon", 10); values become int, float or bool where they parse as one."""
+    key, sep, text = item.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"a policy argument takes key=value, got {item!r}")
+    key, text = key.strip(), text.strip()
+    if text.lower() in ("true", "false"):
+        return key, text.lower() == "true"
+    for kind in (int, float):
+        try:
+            return key, kind(text)
+        except ValueError:
+            pass
+    return key, text
+
+
+def parse_spec(spec: str) -> tuple[str, dict]:
+    """"scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True})."""
+    name, _, args = spec.partition(":")
+    return name, dict(parse_arg(a) for a in args.split(",") if a.strip()) if args else {}
+
+
 def from_spec(spec: str) -> Policy:
-    """A command line's `--policy`: a registered name ("scripted", "noop") or "ws://host:port"."""
+    """A command line's `--policy`: "ws://host:port", or a registered name with optional factory
+    arguments after a colon ("scripted", "scripted:notice_prob=0.6,horizon=8", "noop")."""
     if spec.startswith("ws://"):
         from corrector.policy.client import WebsocketPolicy
 
         return WebsocketPolicy.from_uri(spec)
-    return make(spec)
+    name, kwargs = parse_spec(spec)
+    return make(name, **kwargs)

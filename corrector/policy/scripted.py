@@ -12,6 +12,9 @@ Real VLAs fail under perturbation in recognisable ways; each is a knob of `Scrip
 - `check_grasp=False`: it does not check that a grasp took before lifting and carrying.
 - `retry=False`: it never goes back on its own after losing the object.
 
+From a command line: `--policy scripted:notice_prob=0.6,retry=true` (eval.run, eval.noassist,
+train.collect; the server's `--policy scripted --policy-arg notice_prob=0.6`).
+
 It reads its instruction: a prompt carrying `Immediate recovery: <directive>` (see
 `corrector.prompts`) makes it re-perceive and re-enter the stage the directive names, and while
 the directive stays in the prompt it is careful: it perceives target and goal at every query (no
@@ -66,6 +69,18 @@ class ScriptedConfig:
     retry: bool = False
     track_ratio: float = 0.87  # fraction of a commanded displacement its motion model assumes (measured)
     expert: ExpertConfig = ExpertConfig()
+
+    def __post_init__(self):
+        if not (isinstance(self.horizon, int) and self.horizon >= 1):
+            raise ValueError(f"horizon must be an integer >= 1 (actions per chunk), got {self.horizon!r}")
+        if not 0.0 <= self.notice_prob <= 1.0:
+            raise ValueError(f"notice_prob must be in [0, 1] (chance per query of perceiving target and goal), "
+                             f"got {self.notice_prob!r}")
+        if not self.track_ratio > 0:
+            raise ValueError(f"track_ratio must be > 0, got {self.track_ratio!r}")
+        for name in ("latch", "check_grasp", "retry"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
 
 
 @dataclasses.dataclass
@@ -247,4 +262,9 @@ class ScriptedPolicy:
 
 @registry.register("scripted")
 def make_scripted(**kwargs) -> ScriptedPolicy:
+    """`ScriptedConfig`'s knobs as keywords (`--policy scripted:notice_prob=0.6,retry=true`)."""
+    knobs = [f.name for f in dataclasses.fields(ScriptedConfig) if f.name != "expert"]
+    unknown = sorted(set(kwargs) - set(knobs))
+    if unknown:
+        raise ValueError(f"scripted policy has no knob {', '.join(unknown)}; its knobs: {', '.join(knobs)}")
     return ScriptedPolicy(ScriptedConfig(**kwargs))

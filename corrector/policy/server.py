@@ -172,18 +172,10 @@ def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: st
 
 
 def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
-    """"horizon=10" -> ("horizon", 10); values become int, float or bool where they parse as one."""
-    key, sep, text = item.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--policy-arg takes key=value, got {item!r}")
-    if text.lower() in ("true", "false"):
-        return key, text.lower() == "true"
-    for kind in (int, float):
-        try:
-            return key, kind(text)
-        except ValueError:
-            pass
-    return key, text
+    try:
+        return registry.parse_arg(item)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> None:
