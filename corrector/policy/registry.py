@@ -72,7 +72,7 @@ def parse_arg(item: str) -> tuple[str, int | float | bool | str]:
 def parse_spec(spec: str) -> tuple[str, dict]:
     """"scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True})."""
     name, _, args = spec.partition(":")
-    return name, dict(parse_arg(a) for a in args.split(",") if a.strip()) if args else {}
+    return name, dict(parse_arg(a) for a in args.split(",") if a.strip())
 
 
 def from_spec(spec: str) -> Policy:
