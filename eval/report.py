@@ -9,6 +9,7 @@ Writes:
     report.md            every table below, with the figure linked
     robustness.csv       per suite and over all suites ("all"): config x condition -> episodes,
                          successes, success %, change against No Assistance (points), Wilson 95% interval
+    per_task.csv         per suite, task, config and condition: episodes, successes, success %
     gate.csv             gate diagnostics per suite / all, config and condition (configs with a monitor)
     overall.png          success per configuration grouped by condition (+ average), Wilson error bars
     video_<suite>_<task>_<config>_<condition>_<seed>.gif   one per --video
@@ -110,6 +111,35 @@ def robustness(records: list[dict]) -> dict:
             cell["delta"] = None if base is None or cfg == "no_assist" else cell["success"] - base["success"]
         out[scope] = {"configs": configs, "conditions": conditions, "cells": cells}
     return out
+
+
+def per_task(records: list[dict]) -> dict:
+    """{(suite, task, config, condition): (successes, episodes)}: where in a suite a configuration
+    wins or loses (a suite's average can hide a task that always fails)."""
+    counts: dict = collections.defaultdict(lambda: [0, 0])
+    for r in records:
+        c = counts[(r["suite"], r["task"], r["config"], r["condition"])]
+        c[0] += int(r["success"])
+        c[1] += 1
+    return {k: tuple(v) for k, v in sorted(counts.items())}
+
+
+def per_task_markdown(cells: dict, suite: str) -> str:
+    """Markdown for one suite: a row per task, a column per condition, each cell the success % of
+    every configuration present, in CONFIG_LABELS order, joined by " / "."""
+    keys = [k for k in cells if k[0] == suite]
+    configs = _order({k[2] for k in keys}, CONFIG_LABELS)
+    conditions = _order({k[3] for k in keys}, CONDITION_LABELS)
+    lines = ["| task | " + " | ".join(CONDITION_LABELS.get(c, c) for c in conditions) + " |",
+             "| ---: |" + " ---: |" * len(conditions)]
+    for task in sorted({k[1] for k in keys}):
+        row = []
+        for cond in conditions:
+            vals = [cells.get((suite, task, cfg, cond)) for cfg in configs]
+            row.append(" / ".join("-" if v is None else f"{100 * v[0] / v[1]:.0f}" for v in vals))
+        lines.append(f"| {task} | " + " | ".join(row) + " |")
+    legend = " / ".join(CONFIG_LABELS.get(c, c) for c in configs)
+    return f"Success % per task: {legend}.\n\n" + "\n".join(lines)
 
 
 def _cell(k: int, n: int, success: float) -> dict:
@@ -232,6 +262,15 @@ def write_csvs(table: dict, rows: list[dict], out: str) -> list[str]:
             w.writeheader()
             w.writerows({k: _num(v) if isinstance(v, float) else v for k, v in r.items()} for r in rows)
     return paths
+
+
+def write_per_task_csv(cells: dict, path: str) -> str:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["suite", "task", "config", "condition", "episodes", "successes", "success_pct"])
+        for (suite, task, cfg, cond), (k, n) in cells.items():
+            w.writerow([suite, task, cfg, cond, n, k, round(100 * k / n, 4)])
+    return path
 
 
 def _num(x):
@@ -443,6 +482,8 @@ def write_report(folder: str, out: str | None = None) -> dict:
     os.makedirs(out, exist_ok=True)
     table, rows = robustness(records), gate_diagnostics(records)
     files = write_csvs(table, rows, out)
+    tasks = per_task(records)
+    files.append(write_per_task_csv(tasks, os.path.join(out, "per_task.csv")))
     files.append(bar_chart(table, ALL, os.path.join(out, "overall.png")))
     suites = sorted(set(table) - {ALL})
     scopes = suites + [ALL] if len(suites) > 1 else suites  # one suite: "all" would repeat it
@@ -456,6 +497,8 @@ def write_report(folder: str, out: str | None = None) -> dict:
                f"### {name}: success % [Wilson 95%] (episodes)", "", wilson_markdown(table, scope), ""]
         if any(r["scope"] == scope for r in rows):
             md += [f"### {name}: gate diagnostics", "", gate_markdown(rows, scope), ""]
+        if scope != ALL:
+            md += [f"### {name}: per task", "", per_task_markdown(tasks, scope), ""]
     md += ["A trigger is true when the No Assistance episode of the same suite, task, condition and seed failed. "
            "Recovery success: triggered episodes that succeeded. NA-solved: episodes No Assistance solved.", ""]
     path = os.path.join(out, "report.md")

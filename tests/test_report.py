@@ -120,3 +120,31 @@ def test_coverage_names_tasks_and_flags_an_incomplete_grid(hand_store):
     assert obj.startswith("- libero_object: tasks 0; 4 episodes") and "incomplete" not in obj
     assert spatial.startswith("- libero_spatial: tasks 0; 2 episodes") and "**incomplete**: the protocol asks for 4" in spatial
     assert report._ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
+
+
+def test_per_task_table_splits_a_suite_by_task(hand_store):
+    with store.Store.open(hand_store) as s:
+        records = s.records()
+    # Move seeds 2 and 3 of LIBERO-Object to task 4: the suite's cells split into two tasks.
+    for r in records:
+        if r["suite"] == "libero_object" and r["seed"] >= 2:
+            r["task"] = 4
+    cells = report.per_task(records)
+    assert cells[("libero_object", 0, "no_assist", "clean")] == (2, 2)
+    assert cells[("libero_object", 4, "no_assist", "clean")] == (0, 2)
+    assert cells[("libero_object", 4, "rule_prompt", "clean")] == (1, 2)
+    assert cells[("libero_spatial", 0, "rule_prompt", "clean")] == (1, 2)
+    md = report.per_task_markdown(cells, "libero_object").splitlines()
+    assert md[0] == "Success % per task: No Assistance / Rule + Prompt."
+    assert md[2] == "| task | Clean | Combined |"
+    assert md[4:] == ["| 0 | 100 / 100 | 0 / 50 |", "| 4 | 0 / 50 | 0 / 0 |"]
+
+
+def test_report_writes_the_per_task_csv(hand_store, capsys):
+    assert report.main([hand_store]) == 0
+    with open(os.path.join(hand_store, "report", "per_task.csv")) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(HAND)  # one task per (suite, config, condition) in the hand store
+    row = next(r for r in rows if (r["suite"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "clean"))
+    assert (row["task"], row["episodes"], row["successes"], row["success_pct"]) == ("0", "4", "3", "75.0")
+    assert "### libero_object: per task" in open(os.path.join(hand_store, "report", "report.md")).read()
