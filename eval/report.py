@@ -27,6 +27,8 @@ episode of the same (suite, task, condition, seed) when the store has it:
   paired No Assistance episode failed (the episode needed help; which step fired is not judged);
 - recovery success: episodes with >= 1 trigger that succeeded / episodes with >= 1 trigger;
 - interventions per episode and recovery actions per episode (means over all episodes);
+- median trigger step: the env step at which triggers fired (early ones, in the window where
+  target shifts happen, are a verifier reacting to the time in the episode more than to the scene);
 - false triggers: triggers on episodes No Assistance solved, per solved episode, and the share of
   solved episodes with any; rescued / broken: episodes No Assistance failed that succeed / solved
   that fail.
@@ -172,12 +174,14 @@ def _diagnose(recs: list[dict], base: dict) -> dict:
     paired_triggers = sum(r["n_triggers"] for r, _ in paired)
     true_triggers = sum(r["n_triggers"] for r, solved in paired if not solved)
     solved = [r for r, ok in paired if ok]
+    steps = [t["step"] for r in recs for t in r["triggers"]]
     return {
         "episodes": len(recs), "paired": len(paired), "triggers": sum(r["n_triggers"] for r in recs),
         "trigger_precision": _ratio(true_triggers, paired_triggers),
         "triggered_episodes": len(triggered),
         "recovery_success": _ratio(sum(r["success"] for r in triggered), len(triggered)),
         "interventions_per_episode": _ratio(sum(r["n_triggers"] for r in recs), len(recs)),
+        "median_trigger_step": float(np.median(steps)) if steps else None,
         "recovery_actions_per_episode": _ratio(sum(r["recovery_actions"] for r in recs), len(recs)),
         "no_assist_solved": len(solved),
         "false_triggers": sum(r["n_triggers"] for r in solved),
@@ -219,6 +223,7 @@ def _config_table(t: dict, fmt) -> str:
 
 GATE_COLUMNS = [("trigger_precision", "trigger precision", "%"), ("recovery_success", "recovery success", "%"),
                 ("interventions_per_episode", "interventions / ep", "f"),
+                ("median_trigger_step", "median trigger step", "0"),
                 ("recovery_actions_per_episode", "recovery actions / ep", "f"),
                 ("false_triggers_per_solved", "false triggers / NA-solved ep", "f"),
                 ("solved_with_false_trigger", "NA-solved eps with a false trigger", "%"),
@@ -234,7 +239,8 @@ def gate_markdown(rows: list[dict], scope: str) -> str:
         vals = []
         for key, _, kind in GATE_COLUMNS:
             v = r[key]
-            vals.append("-" if v is None else _pct(100 * v) if kind == "%" else f"{v:.2f}" if kind == "f" else str(v))
+            vals.append("-" if v is None else _pct(100 * v) if kind == "%" else f"{v:.2f}" if kind == "f"
+                        else f"{v:.0f}" if kind == "0" else str(v))
         lines.append(f"| {CONFIG_LABELS.get(r['config'], r['config'])} | "
                      f"{CONDITION_LABELS.get(r['condition'], r['condition'])} | " + " | ".join(vals) + " |")
     return "\n".join(lines)

@@ -81,6 +81,7 @@ def test_gate_diagnostics_of_known_records(hand_store):
     assert clean["trigger_precision"] == 0.75
     assert clean["recovery_success"] == pytest.approx(2 / 3)  # seeds 0, 2, 3 triggered; 0 and 2 succeeded
     assert clean["interventions_per_episode"] == 1.0
+    assert clean["median_trigger_step"] == 10.0  # triggers at steps 10 | - | 10, 20 | 10
     assert clean["recovery_actions_per_episode"] == RECOVERY_ACTIONS_PER_TRIGGER
     assert clean["false_triggers"] == 1 and clean["false_triggers_per_solved"] == 0.5
     assert clean["solved_with_false_trigger"] == 0.5
@@ -104,7 +105,7 @@ def test_report_writes_tables_and_the_figure(hand_store, capsys):
     combined = [r for r in rows if (r["scope"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "combined")]
     assert combined[0]["success_pct"] == "25.0" and combined[0]["delta_vs_no_assist_pts"] == "25.0"
     md = open(os.path.join(out, "report.md")).read()
-    assert "## All suites" in md and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
+    assert "## All suites" in md and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 10 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
 
 
 def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
