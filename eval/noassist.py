@@ -3,18 +3,26 @@
     python -m eval.noassist --suite libero_object --seeds 50 [--tasks 0,3] [--condition clean|combined|all]
     python -m eval.noassist --suite libero_object --seeds 50 --config rule_prompt --condition combined
     python -m eval.noassist --suite libero_spatial --seeds 50 --condition clean,combined --policy ws://127.0.0.1:8000
+    python -m eval.noassist --suite libero_object --seeds 8 --condition action_noise --arm-kp-scale 0.25
 
 The embedded stand-in VLA (`scripted`) runs in-process by default; `--policy ws://host:port` uses
 any OpenPI server. All conditions of a task share one batch (seeds x conditions worlds), so they
 share initial states and shift schedules. Prints one line per task and condition, then one JSON line.
 `python -m eval.run` is the paper's grid (all configurations in one batch, a resumable store); this
 command is the quick per-task look.
+
+`--arm-kp-scale S` multiplies the arm's joint servo stiffness (`robot.ControllerConfig.arm_kp`)
+by S, to study how a softer arm changes what the policy does (the stand-in's motion model,
+`track_ratio`, stays the one measured on the default arm). It is an experiment on the environment:
+`eval.run`, `train.collect` and the shipped verifiers use the default arm.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 import time
 
@@ -29,6 +37,8 @@ def main(argv=None):
     ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
     ap.add_argument("--config", default="no_assist", choices=("no_assist", "rule_prompt"),
                     help="rule_prompt: the privileged teacher drives the gate and prompt recovery")
+    ap.add_argument("--arm-kp-scale", type=float, default=1.0,
+                    help="multiply the arm's joint servo stiffness by this (default 1: LIBERO-like stiff servos)")
     args = ap.parse_args(argv)
 
     from corrector import loop, monitors
@@ -37,6 +47,7 @@ def main(argv=None):
 
     try:
         g = grid.parse(args)
+        scene_config = arm_scene_config(args.arm_kp_scale)
         policy = registry.from_spec(args.policy)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -44,12 +55,13 @@ def main(argv=None):
     suite, tasks, conditions = g.suite, g.tasks, g.conditions
     cfg = loop.LoopConfig(max_steps=suite.max_steps)
     result = {"suite": args.suite, "policy": args.policy, "config": args.config, "conditions": conditions, "seeds": args.seeds,
-              "max_steps": suite.max_steps, "device": str(jax.devices()[0]), "tasks": {}}
+              "max_steps": suite.max_steps, "arm_kp_scale": args.arm_kp_scale, "device": str(jax.devices()[0]),
+              "tasks": {}}
     totals = {c: 0 for c in conditions}
     n_seed = args.seeds
     for i in tasks:
         t0 = time.time()
-        env = run.get_env(args.suite, i, n_seed * len(conditions))
+        env = run.get_env(args.suite, i, n_seed * len(conditions), scene_config=scene_config)
         seeds, conds = g.worlds()
         monitor = monitors.build(args.config, env)
         records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor)
@@ -64,6 +76,19 @@ def main(argv=None):
     result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
     print(json.dumps(result))
     return 0
+
+
+def arm_scene_config(scale: float):
+    """The scene with the arm's servo stiffness scaled; None (the default scene) for 1. Raises
+    ValueError for a scale that is not a positive number."""
+    from envs_mjx import robot, scene
+
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"--arm-kp-scale must be a positive number (1 is the default arm), got {scale}")
+    if scale == 1.0:
+        return None
+    ctrl = robot.ControllerConfig()
+    return scene.SceneConfig(controller=dataclasses.replace(ctrl, arm_kp=tuple(scale * k for k in ctrl.arm_kp)))
 
 
 if __name__ == "__main__":

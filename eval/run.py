@@ -276,22 +276,24 @@ def parse_devices(spec: str) -> list:
         raise ConfigError(str(e)) from None
 
 
-def get_env(suite: str, task: int, nworld: int, devices=None):
+def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None):
     """The compiled `Env` of (suite, task, nworld) over `devices` (None: the default device),
-    cached (the last ENV_CACHE_SIZE)."""
-    return _cached(suite, task, nworld, devices)[0]
+    cached (the last ENV_CACHE_SIZE). `scene_config`: an `envs_mjx.scene.SceneConfig` (None: the
+    default scene, the one every stored protocol assumes)."""
+    return _cached(suite, task, nworld, devices, scene_config)[0]
 
 
-def _cached(suite: str, task: int, nworld: int, devices=None):
+def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None):
     devices = tuple(devices) if devices is not None and len(devices) > 1 else None
-    key = (suite, task, nworld, devices)
+    key = (suite, task, nworld, devices) + ((scene_config,) if scene_config is not None else ())
     if key not in _ENVS:
         from envs_mjx import scene, suites
         from envs_mjx.env import Env
 
         while len(_ENVS) >= ENV_CACHE_SIZE:
             _ENVS.popitem(last=False)
-        _ENVS[key] = (Env(scene.build_scene(suites.load(suite, task)), nworld=nworld, devices=devices), {})
+        built = scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig())
+        _ENVS[key] = (Env(built, nworld=nworld, devices=devices), {})
     _ENVS.move_to_end(key)
     return _ENVS[key]
 
