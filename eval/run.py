@@ -102,7 +102,7 @@ SEED_SPAN = 100_000  # seeds per (task, configuration, condition) that episode i
 PAD_EPISODE = 2_000_000_000  # episode ids of padding worlds (above every real id)
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
-_ENVS: collections.OrderedDict = collections.OrderedDict()  # (suite, task, nworld) -> (Env, {config: monitor})
+_ENVS: collections.OrderedDict = collections.OrderedDict()  # (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
 
 
 class ConfigError(ValueError):
@@ -285,7 +285,7 @@ def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None)
 
 def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None):
     devices = tuple(devices) if devices is not None and len(devices) > 1 else None
-    key = (suite, task, nworld, devices) + ((scene_config,) if scene_config is not None else ())
+    key = (suite, task, nworld, devices, scene_config)
     if key not in _ENVS:
         from envs_mjx import scene, suites
         from envs_mjx.env import Env
