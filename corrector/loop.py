@@ -86,7 +86,8 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
                  perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
                  progress: Callable[[int, int], None] | None = None, observers=(),
                  timing: dict | None = None, on_refill: Callable[[np.ndarray, np.ndarray], None] | None = None,
-                 refill_at: float = REFILL_AT) -> list[EpisodeRecord]:
+                 refill_at: float = REFILL_AT,
+                 on_end: Callable[[list[tuple[int, EpisodeRecord]]], None] | None = None) -> list[EpisodeRecord]:
     """Runs the episodes of seeds (K,), conditions (K,) names. Returns K records, in that order.
 
     K == env.nworld: one episode per world. K > env.nworld (refill): the first nworld episodes
@@ -98,6 +99,8 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     full-batch reset), their perturbation schedules and events, the loop's per-world state and,
     through `monitor.reset_worlds(env, state, mask)`, the monitor's; `on_refill(worlds, episodes)`
     is told which episode indices now run in which worlds (e.g. to re-mask per-world monitors).
+    `on_end([(episode index, record), ...])` is called after every env step at which episodes
+    ended, with those episodes (e.g. to store them as they are produced).
     An episode's record does not depend on where or when it ran beyond MJX-Warp's batch rounding.
 
     `episode_ids` (K,) int identify episodes to stateful policies (default: the episode index);
@@ -177,12 +180,16 @@ def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConf
     clock = _Clock(timing)
 
     def finish(worlds, events_host):
+        ended = []
         for i in worlds:
             e = int(slot[i])
             records[e] = EpisodeRecord(seed=int(seeds[e]), condition=conditions[e], success=bool(success[i]),
                                        steps=int(steps[i]), perturbation=events_host.record(i), triggers=triggers[i],
                                        recovery_actions=int(spent[i]), policy_error=errors[i])
+            ended.append((e, records[e]))
             slot[i] = -1
+        if on_end is not None:
+            on_end(ended)
 
     while active.any() or next_episode < k_total:
         clock.lap(None)

@@ -53,7 +53,9 @@ change the protocol and so belong to the results folder.
 
 Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
 (`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
-already stored, so a killed run resumes losing at most the batch in flight; rerunning a finished
+already stored, so a killed run resumes losing at most the batch in flight (with `--refill`, the
+episodes that ended are committed every `COMMIT_EVERY_S` seconds, so a kill loses only the episodes
+running and those of the last few seconds); rerunning a finished
 command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
 policy, verifier and its hash, --tasks) must match the command's; suites, configurations and
 conditions may be added by later runs, and a larger --episodes-per-condition adds seeds (500 then
@@ -100,6 +102,7 @@ CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
 PROBE_TIMEOUT_S = 3.0  # s to wait for a policy server before refusing to start
 SEED_SPAN = 100_000  # seeds per (task, configuration, condition) that episode ids can tell apart
 PAD_EPISODE = 2_000_000_000  # episode ids of padding worlds (above every real id)
+COMMIT_EVERY_S = 5.0  # a refilled stream commits the episodes that ended at most this often
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
 _ENVS: collections.OrderedDict = collections.OrderedDict()  # (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
@@ -320,11 +323,12 @@ def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[l
 
 def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
               progress=None, observers=(), monitors_by_config: dict | None = None,
-              timing: dict | None = None) -> list[dict]:
+              timing: dict | None = None, on_records=None) -> list[dict]:
     """Run (config, condition, seed) `keys` in one loop call: fewer than env.nworld are padded with
     worlds that repeat the first key under no_assist (records dropped); more refill the worlds as
     episodes end (`loop.run_episodes`). -> one `EpisodeRecord.as_dict()` per key, with "config"
-    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`)."""
+    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`).
+    `on_records([record dict, ...])`, if given, also gets the keys' records as their episodes end."""
     from corrector import loop
 
     pad = max(0, env.nworld - len(keys))
@@ -337,10 +341,19 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     if any(m is not None for m in mons.values()):
         monitor = monitors.PerWorld(mons, configs[:env.nworld])
         on_refill = lambda worlds, episodes: monitor.assign(worlds, [configs[e] for e in episodes])  # noqa: E731
+    def as_dict(k, r):
+        return {**r.as_dict(), "config": configs[k], "episode": ids[k]}
+
+    on_end = None
+    if on_records is not None:
+        def on_end(ended):
+            real = [as_dict(k, r) for k, r in ended if k < len(keys)]
+            if real:
+                on_records(real)
     records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
                                 perturb_cfg=perturb_cfg, progress=progress, observers=observers, timing=timing,
-                                on_refill=on_refill)
-    return [{**r.as_dict(), "config": c, "episode": e} for r, c, e in zip(records[:len(keys)], configs, ids)]
+                                on_refill=on_refill, on_end=on_end)
+    return [as_dict(k, r) for k, r in enumerate(records[:len(keys)])]
 
 
 def batch_line(suite: str, task: int, episodes: int, worlds: int, wall: float, timing: dict) -> str:
@@ -469,16 +482,34 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                             shown[0] += step
 
                     timing: dict = {}
-                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress, timing=timing)
+                    pending: list[dict] = []
+                    flushed = [time.time()]
+
+                    def commit():
+                        nonlocal committed
+                        store.insert([store_mod.row(suite, task, r["config"], r["episode"], r, time.time() - tb,
+                                                    env.nworld, device) for r in pending])
+                        pending.clear()
+                        flushed[0] = time.time()
+                        committed += 1
+                        if after_batch is not None:
+                            after_batch(committed)
+
+                    def stream(recs):  # a refilled batch commits its episodes as they end
+                        pending.extend(recs)
+                        if time.time() - flushed[0] >= COMMIT_EVERY_S:
+                            commit()
+
+                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress, timing=timing,
+                                     on_records=stream if args.refill else None)
                     wall = time.time() - tb
                     bar.write(batch_line(suite, task, len(keys), env.nworld, wall, timing), file=sys.stderr)
-                    store.insert([store_mod.row(suite, task, r["config"], r["episode"], r, wall, env.nworld, device)
-                                  for r in recs])
+                    if not args.refill:
+                        pending[:] = recs
+                    if pending:
+                        commit()
                     bar.update(len(keys) - shown[0])
                     ran += len(keys)
-                    committed += 1
-                    if after_batch is not None:
-                        after_batch(committed)
         records = [r for s in plan.suites for r in store.records(suite=s) if _key(r) in grid[s]]
     print(success_table(records, plan))
     cells = _success_cells(records)

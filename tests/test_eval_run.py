@@ -111,6 +111,26 @@ def test_refilling_worlds_gives_the_records_of_separate_batches(tmp_path, uninte
     assert what_happened(out) == uninterrupted
 
 
+def test_a_refilled_stream_commits_as_it_goes_and_resumes(tmp_path, uninterrupted, capsys, monkeypatch):
+    """Killed at its first commit (the first episodes to end), a refilled stream keeps those
+    episodes; the rerun runs only the rest and the folder then holds the uninterrupted records."""
+    monkeypatch.setattr(run, "COMMIT_EVERY_S", 0.0)
+    out = str(tmp_path / "refill_killed")
+    grid = GRID[:-1] + ["3", "--refill", "--out", out]
+
+    def kill(committed):
+        raise Killed(committed)
+
+    with pytest.raises(Killed):
+        run.main(grid, after_batch=kill)
+    kept = len(what_happened(out))
+    assert 0 < kept < 8
+    capsys.readouterr()
+    assert run.main(grid) == 0
+    assert last_json(capsys)["episodes_run"] == 8 - kept
+    assert what_happened(out) == uninterrupted
+
+
 def test_a_no_assist_world_in_a_mixed_batch_equals_it_alone(full_run, uninterrupted):
     """The same episodes without any monitor, at other world positions, with a padding world."""
     from corrector.policy.scripted import ScriptedPolicy
