@@ -44,6 +44,8 @@ plus 3 x 100 recovery actions) while episodes average ~150, so most of a batch's
 to finished episodes. `--refill` streams each task's episodes through one batch of at most
 `--max-worlds` worlds instead, each finished world taking the next episode (`loop.run_episodes`);
 choose `--max-worlds` below the task's episode count (e.g. 512 for 1,500) for it to matter. The
+stream starts the conditions of long episodes first (`STREAM_ORDER`) so that it ends on short
+clean ones. The
 records are those of separate batches up to MJX-Warp's batch rounding (identical in the tests'
 short CPU grid; long perturbed episodes part as between any two layouts, see the README's
 Determinism).
@@ -102,6 +104,10 @@ CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
 PROBE_TIMEOUT_S = 3.0  # s to wait for a policy server before refusing to start
 SEED_SPAN = 100_000  # seeds per (task, configuration, condition) that episode ids can tell apart
 PAD_EPISODE = 2_000_000_000  # episode ids of padding worlds (above every real id)
+# A refilled stream starts the conditions of long episodes first, so that its tail (the steps after
+# the last refill, until the last episode ends) runs short clean episodes (LIBERO-Object means, in
+# env steps: combined ~210, action noise ~180, target shift ~170, goal shift ~95, clean ~75).
+STREAM_ORDER = ("combined", "action_noise", "target_shift", "goal_shift", "clean")
 COMMIT_EVERY_S = 5.0  # a refilled stream commits the episodes that ended at most this often
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
@@ -470,7 +476,7 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                     continue
                 size, chunks = batches(todo, max_worlds, len(devices))
                 if args.refill:  # one loop call streams the task's episodes through `size` worlds
-                    chunks = [todo]
+                    chunks = [sorted(todo, key=lambda k: STREAM_ORDER.index(k[1]))]
                 env = get_env(suite, task, size, devices)
                 for keys in chunks:
                     tb, shown = time.time(), [0]

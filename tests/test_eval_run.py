@@ -387,3 +387,9 @@ def test_folders_of_one_protocol_merge_into_the_whole_grid(tmp_path, uninterrupt
         c.execute("UPDATE episodes SET success = 1 - success WHERE seed = 0 AND config = 'no_assist'")
     assert store.main(["merge", merged, str(bad)]) == 2
     assert "different records" in capsys.readouterr().err
+
+
+def test_the_refill_stream_order_names_every_condition():
+    from envs_mjx import perturb
+
+    assert sorted(run.STREAM_ORDER) == sorted(perturb.CONDITIONS)
