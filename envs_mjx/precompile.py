@@ -1,0 +1,148 @@
+"""Warp's CUDA kernels for the suites' envs, compiled ahead of time on any machine (no GPU needed).
+
+    python -m envs_mjx.precompile                          # both suites, every task, for sm_90 (H100, H200)
+    python -m envs_mjx.precompile --suites libero_object --tasks 0,3 --arch 80 --cache-dir /image/warp-cache
+
+MJX's Warp backend builds its kernels for each model on first use and keeps them in Warp's kernel
+cache (`~/.cache/warp/<version>`, or `WARP_CACHE_PATH`); on a fresh GPU machine that takes about
+four minutes before the first env step. This command builds each task's env on the local CPU,
+resets, steps and renders it (so Warp creates every module the GPU run will load: physics and
+both cameras at `--res`), and compiles each module with Warp's NVRTC for the target GPU into the
+cache (`warp.compile_aot_module`). Copy the cache folder to the GPU machine (or bake it into an
+image) and its first run loads those kernels instead of compiling them; Warp's log then says
+`(cached)` for each module found, `(compiled)` for the others.
+
+Both output formats Warp may choose on the GPU are written: CUBIN for `--arch` and PTX for
+min(arch, Warp's default PTX arch) (Warp picks PTX when the driver is at least as new as its
+bundled toolkit, else CUBIN). A module's cache key is a hash of its source and its block size,
+so this matches a GPU process that builds the same task's env fresh, as an `eval.run --shard`
+process of one task does; each task runs here in a fresh process for that reason. Kernels that a
+GPU run launches with a block size other than the module's default, or modules that change as a
+process goes on to another task, still compile on the GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+DEFAULT_ARCH = 90  # H100 and H200
+RENDER_RES = (112, 256)  # the verifier's views and the policy cameras (eval.bench's POLICY_RES)
+
+
+def touch_task(suite: str, task: int, res=RENDER_RES) -> None:
+    """Build `suite` task `task` on the CPU with 2 worlds, reset, step and render at each `res`,
+    so that Warp creates (and loads for the CPU) every module the env uses."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs_mjx import scene, suites
+    from envs_mjx.env import Env
+
+    env = Env(scene.build_scene(suites.load(suite, task)), nworld=2)
+    state = env.reset(jax.vmap(jax.random.PRNGKey)(jnp.arange(2)))
+    state = env.step(state, jnp.zeros((2, 7), jnp.float32))
+    for r in res:
+        jax.block_until_ready(env.render(state, r))
+
+
+def loaded_modules() -> list:
+    """Warp modules that have been loaded on some device in this process."""
+    from warp._src import context
+
+    return [m for m in context.user_modules.values() if m.execs]
+
+
+def compile_for_gpu(modules, arch: int) -> list[str]:
+    """Compile each module's default-block-size variant as CUBIN for `arch` and PTX for
+    min(arch, Warp's default PTX arch) into Warp's kernel cache (a module of generic kernels
+    without overloads has nothing to compile and is skipped). -> the files written."""
+    import warp as wp
+    from warp._src import context
+
+    ptx_arch = min(arch, context.runtime.default_ptx_arch)
+    files = []
+    for m in modules:
+        if not any(not k.is_generic or k.overloads for k in m.kernels.values()):
+            continue  # only generic kernels without overloads: nothing to compile ahead of time
+        files += [str(p) for p in wp.compile_aot_module(m, arch=arch, use_ptx=False)]
+        files += [str(p) for p in wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)]
+    return files
+
+
+def _one(suite: str, task: int, arch: int, res) -> dict:
+    """In this process: touch one task and compile its modules. -> a summary dict."""
+    import warp as wp
+
+    wp.config.quiet = True
+    t0 = time.time()
+    touch_task(suite, task, res)
+    t1 = time.time()
+    mods = loaded_modules()
+    files = compile_for_gpu(mods, arch)
+    return {"suite": suite, "task": task, "modules": len(mods), "files": len(files),
+            "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
+
+
+def main(argv=None) -> int:
+    from envs_mjx import suites
+
+    ap = argparse.ArgumentParser(prog="python -m envs_mjx.precompile", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--suites", default="libero_object,libero_spatial")
+    ap.add_argument("--tasks", default="all", help="comma-separated task indices, or all")
+    ap.add_argument("--arch", type=int, default=DEFAULT_ARCH, help="CUDA compute capability x 10 (90: H100/H200)")
+    ap.add_argument("--res", default=",".join(map(str, RENDER_RES)), help="render resolutions to build")
+    ap.add_argument("--cache-dir", default=None, help="Warp's kernel cache folder (default: Warp's own)")
+    ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # SUITE:TASK, in a child process
+    args = ap.parse_args(argv)
+    try:
+        res = tuple(int(r) for r in args.res.split(","))
+    except ValueError:
+        ap.error(f"--res {args.res!r}: expected comma-separated integers such as 112,256")
+    if args.arch < 50:
+        ap.error(f"--arch {args.arch}: expected a compute capability times ten, e.g. 90 for sm_90 (H100)")
+    if args.cache_dir:
+        os.environ["WARP_CACHE_PATH"] = os.path.abspath(args.cache_dir)
+    if args.one:
+        suite, task = args.one.rsplit(":", 1)
+        print(json.dumps(_one(suite, int(task), args.arch, res)))
+        return 0
+
+    jobs = []
+    for suite in args.suites.split(","):
+        try:
+            suites.get_suite(suite)
+            tasks = suites.parse_task_list(suite, None if args.tasks == "all" else args.tasks)
+        except ValueError as e:
+            ap.error(str(e))
+        jobs += [(suite, t) for t in tasks]
+
+    from tqdm import tqdm
+
+    t0 = time.time()
+    done = []
+    for suite, task in tqdm(jobs, desc="envs_mjx.precompile", unit="task"):
+        cmd = [sys.executable, "-m", "envs_mjx.precompile", "--one", f"{suite}:{task}", "--arch", str(args.arch),
+               "--res", args.res]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            sys.stderr.write(out.stderr[-4000:])
+            print(f"envs_mjx.precompile: {suite} task {task} failed (exit {out.returncode}); see above", file=sys.stderr)
+            return 1
+        done.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    cache = wp.config.kernel_cache_dir
+    print(json.dumps({"arch": args.arch, "tasks": len(done), "modules_compiled": sum(d["modules"] for d in done),
+                      "cache_dir": cache, "seconds": round(time.time() - t0, 1), "per_task": done}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
