@@ -14,11 +14,11 @@ image) and its first run loads those kernels instead of compiling them; Warp's l
 
 Both output formats Warp may choose on the GPU are written: CUBIN for `--arch` and PTX for
 min(arch, Warp's default PTX arch) (Warp picks PTX when the driver is at least as new as its
-bundled toolkit, else CUBIN). A module's cache key is a hash of its source and its block size,
-so this matches a GPU process that builds the same task's env fresh, as an `eval.run --shard`
-process of one task does; each task runs here in a fresh process for that reason. Kernels that a
-GPU run launches with a block size other than the module's default, or modules that change as a
-process goes on to another task, still compile on the GPU.
+bundled toolkit, else CUBIN). A module's cache key is a hash of its source and its block size: the
+block sizes that launches ask for are recorded here (a CPU runs every launch with a block of 1)
+and each variant is compiled too. Each task runs here in a fresh process, so the keys match a GPU
+process that builds the same task's env fresh, as an `eval.run --shard` process of one task does;
+modules that change as a process goes on to another task still compile on the GPU.
 """
 
 from __future__ import annotations
@@ -57,10 +57,41 @@ def loaded_modules() -> list:
     return [m for m in context.user_modules.values() if m.execs]
 
 
-def compile_for_gpu(modules, arch: int) -> list[str]:
-    """Compile each module's default-block-size variant as CUBIN for `arch` and PTX for
-    min(arch, Warp's default PTX arch) into Warp's kernel cache (a module of generic kernels
-    without overloads has nothing to compile and is skipped). -> the files written."""
+class LaunchBlockDims:
+    """Context manager that records the block sizes launches ask for, per module: on a CPU Warp
+    runs every launch with a block of 1, but on a GPU a launch's `block_dim` selects a variant of
+    its module (its own cache key). `.by_module` maps module name -> {block_dim, ...}."""
+
+    def __init__(self):
+        self.by_module: dict[str, set[int]] = {}
+
+    def __enter__(self):
+        import warp as wp
+
+        self._saved = (wp.launch, wp.launch_tiled)
+
+        def spy(fn):
+            def launch(kernel, *args, **kwargs):
+                bd = kwargs.get("block_dim")
+                if bd is not None and hasattr(kernel, "module"):
+                    self.by_module.setdefault(kernel.module.name, set()).add(int(bd))
+                return fn(kernel, *args, **kwargs)
+            return launch
+
+        wp.launch, wp.launch_tiled = spy(wp.launch), spy(wp.launch_tiled)
+        return self
+
+    def __exit__(self, *exc):
+        import warp as wp
+
+        wp.launch, wp.launch_tiled = self._saved
+
+
+def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None = None) -> list[str]:
+    """Compile each module as CUBIN for `arch` and PTX for min(arch, Warp's default PTX arch)
+    into Warp's kernel cache: its default-block-size variant and one per block size in
+    `block_dims[module name]` (a module of generic kernels without overloads has nothing to
+    compile and is skipped). -> the files written."""
     import warp as wp
     from warp._src import context
 
@@ -69,8 +100,14 @@ def compile_for_gpu(modules, arch: int) -> list[str]:
     for m in modules:
         if not any(not k.is_generic or k.overloads for k in m.kernels.values()):
             continue  # only generic kernels without overloads: nothing to compile ahead of time
-        files += [str(p) for p in wp.compile_aot_module(m, arch=arch, use_ptx=False)]
-        files += [str(p) for p in wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)]
+        default = m.options["block_dim"]
+        for bd in [default, *sorted((block_dims or {}).get(m.name, set()) - {default})]:
+            m.options["block_dim"] = bd  # the variant a GPU launch with this block size loads
+            try:
+                files += [str(p) for p in wp.compile_aot_module(m, arch=arch, use_ptx=False)]
+                files += [str(p) for p in wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)]
+            finally:
+                m.options["block_dim"] = default
     return files
 
 
@@ -80,11 +117,13 @@ def _one(suite: str, task: int, arch: int, res) -> dict:
 
     wp.config.quiet = True
     t0 = time.time()
-    touch_task(suite, task, res)
+    with LaunchBlockDims() as launched:
+        touch_task(suite, task, res)
     t1 = time.time()
     mods = loaded_modules()
-    files = compile_for_gpu(mods, arch)
-    return {"suite": suite, "task": task, "modules": len(mods), "files": len(files),
+    files = compile_for_gpu(mods, arch, launched.by_module)
+    variants = sum(len(v - {m.options["block_dim"]}) for m in mods for v in [launched.by_module.get(m.name, set())])
+    return {"suite": suite, "task": task, "modules": len(mods), "block_dim_variants": variants, "files": len(files),
             "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
 
 

@@ -31,6 +31,22 @@ def test_a_cpu_loaded_module_is_compiled_for_the_gpu():
     assert precompile.compile_for_gpu([module], arch=90) == files  # cached: the same files, not rebuilt
 
 
+def test_a_launch_block_size_gets_its_own_variant():
+    """On a GPU a launch's block_dim picks another cache key; the CPU runs it with a block of 1, so
+    the recorder keeps what was asked and that variant is compiled as well."""
+    a = wp.zeros(8, dtype=float, device="cpu")
+    with precompile.LaunchBlockDims() as launched:
+        wp.launch(_double, dim=8, inputs=[a], device="cpu", block_dim=64)
+    module = _double.module
+    assert wp.launch.__name__ == "launch" and launched.by_module[module.name] == {64}
+    default = module.options["block_dim"]
+    files = [os.path.basename(f) for f in precompile.compile_for_gpu([module], 90, launched.by_module)]
+    ident, ident64 = module.get_module_identifier(default), module.get_module_identifier(64)
+    assert ident != ident64
+    assert files == [f"{ident}.sm90.cubin", f"{ident}.sm75.ptx", f"{ident64}.sm90.cubin", f"{ident64}.sm75.ptx"]
+    assert module.options["block_dim"] == default  # restored
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--suites", "libero_nowhere"], "unknown suite"),
     (["--suites", "libero_object", "--tasks", "12"], "tasks 0..9"),
