@@ -12,9 +12,10 @@ cache (`warp.compile_aot_module`). Copy the cache folder to the GPU machine (or 
 image) and its first run loads those kernels instead of compiling them; Warp's log then says
 `(cached)` for each module found, `(compiled)` for the others.
 
-Both output formats Warp may choose on the GPU are written: CUBIN for `--arch` and PTX for
-min(arch, Warp's default PTX arch) (Warp picks PTX when the driver is at least as new as its
-bundled toolkit, else CUBIN). A module's cache key is a hash of its source and its block size: the
+Both output formats Warp may choose on the GPU are written (`--format both`): CUBIN for `--arch`
+and PTX for min(arch, Warp's default PTX arch) (Warp picks PTX when the driver is at least as
+new as its bundled toolkit, else CUBIN); `--format cubin` or `ptx` halves the cache where the
+GPU machine's choice is known. A module's cache key is a hash of its source and its block size: the
 block sizes that launches ask for are recorded here (a CPU runs every launch with a block of 1)
 and each variant is compiled too. Each task runs here in a fresh process, so the keys match a GPU
 process that builds the same task's env fresh, as an `eval.run --shard` process of one task does;
@@ -87,9 +88,13 @@ class LaunchBlockDims:
         wp.launch, wp.launch_tiled = self._saved
 
 
-def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None = None) -> list[str]:
-    """Compile each module as CUBIN for `arch` and PTX for min(arch, Warp's default PTX arch)
-    into Warp's kernel cache: its default-block-size variant and one per block size in
+FORMATS = ("cubin", "ptx")
+
+
+def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None = None,
+                    formats=FORMATS) -> list[str]:
+    """Compile each module in `formats`, CUBIN for `arch` and PTX for min(arch, Warp's default PTX
+    arch), into Warp's kernel cache: its default-block-size variant and one per block size in
     `block_dims[module name]` (a module of generic kernels without overloads has nothing to
     compile and is skipped). -> the files written."""
     import warp as wp
@@ -104,14 +109,16 @@ def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None =
         for bd in [default, *sorted((block_dims or {}).get(m.name, set()) - {default})]:
             m.options["block_dim"] = bd  # the variant a GPU launch with this block size loads
             try:
-                files += [str(p) for p in wp.compile_aot_module(m, arch=arch, use_ptx=False)]
-                files += [str(p) for p in wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)]
+                if "cubin" in formats:
+                    files += [str(p) for p in wp.compile_aot_module(m, arch=arch, use_ptx=False)]
+                if "ptx" in formats:
+                    files += [str(p) for p in wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)]
             finally:
                 m.options["block_dim"] = default
     return files
 
 
-def _one(suite: str, task: int, arch: int, res) -> dict:
+def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
     """In this process: touch one task and compile its modules. -> a summary dict."""
     import warp as wp
 
@@ -121,7 +128,7 @@ def _one(suite: str, task: int, arch: int, res) -> dict:
         touch_task(suite, task, res)
     t1 = time.time()
     mods = loaded_modules()
-    files = compile_for_gpu(mods, arch, launched.by_module)
+    files = compile_for_gpu(mods, arch, launched.by_module, formats)
     variants = sum(len(v - {m.options["block_dim"]}) for m in mods for v in [launched.by_module.get(m.name, set())])
     return {"suite": suite, "task": task, "modules": len(mods), "block_dim_variants": variants, "files": len(files),
             "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
@@ -135,6 +142,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", default="all", help="comma-separated task indices, or all")
     ap.add_argument("--arch", type=int, default=DEFAULT_ARCH, help="CUDA compute capability x 10 (90: H100/H200)")
     ap.add_argument("--res", default=",".join(map(str, RENDER_RES)), help="render resolutions to build")
+    ap.add_argument("--format", default="both", choices=["both", *FORMATS],
+                    help="what to write: Warp loads PTX where the driver is at least as new as Warp's "
+                         "toolkit, else CUBIN (both: either way)")
     ap.add_argument("--cache-dir", default=None, help="Warp's kernel cache folder (default: Warp's own)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # SUITE:TASK, in a child process
     args = ap.parse_args(argv)
@@ -144,11 +154,12 @@ def main(argv=None) -> int:
         ap.error(f"--res {args.res!r}: expected comma-separated integers such as 112,256")
     if args.arch < 50:
         ap.error(f"--arch {args.arch}: expected a compute capability times ten, e.g. 90 for sm_90 (H100)")
+    formats = FORMATS if args.format == "both" else (args.format,)
     if args.cache_dir:
         os.environ["WARP_CACHE_PATH"] = os.path.abspath(args.cache_dir)
     if args.one:
         suite, task = args.one.rsplit(":", 1)
-        print(json.dumps(_one(suite, int(task), args.arch, res)))
+        print(json.dumps(_one(suite, int(task), args.arch, res, formats)))
         return 0
 
     jobs = []
@@ -166,7 +177,7 @@ def main(argv=None) -> int:
     done = []
     for suite, task in tqdm(jobs, desc="envs_mjx.precompile", unit="task"):
         cmd = [sys.executable, "-m", "envs_mjx.precompile", "--one", f"{suite}:{task}", "--arch", str(args.arch),
-               "--res", args.res]
+               "--res", args.res, "--format", args.format]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             sys.stderr.write(out.stderr[-4000:])

@@ -29,6 +29,7 @@ def test_a_cpu_loaded_module_is_compiled_for_the_gpu():
         assert os.path.getsize(f) > 0
         assert os.path.basename(os.path.dirname(f)) == ident
     assert precompile.compile_for_gpu([module], arch=90) == files  # cached: the same files, not rebuilt
+    assert precompile.compile_for_gpu([module], arch=90, formats=("ptx",)) == files[1:]
 
 
 def test_a_launch_block_size_gets_its_own_variant():
@@ -52,6 +53,7 @@ def test_a_launch_block_size_gets_its_own_variant():
     (["--suites", "libero_object", "--tasks", "12"], "tasks 0..9"),
     (["--arch", "9"], "compute capability"),
     (["--res", "big"], "comma-separated integers"),
+    (["--format", "fatbin"], "invalid choice"),
 ])
 def test_bad_input_exits_2_and_says_what_to_change(argv, says, capsys):
     with pytest.raises(SystemExit) as e:
