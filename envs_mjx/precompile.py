@@ -129,7 +129,7 @@ def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
     t1 = time.time()
     mods = loaded_modules()
     files = compile_for_gpu(mods, arch, launched.by_module, formats)
-    variants = sum(len(v - {m.options["block_dim"]}) for m in mods for v in [launched.by_module.get(m.name, set())])
+    variants = sum(len(launched.by_module.get(m.name, set()) - {m.options["block_dim"]}) for m in mods)
     return {"suite": suite, "task": task, "modules": len(mods), "block_dim_variants": variants, "files": len(files),
             "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
 

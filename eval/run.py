@@ -45,10 +45,9 @@ to finished episodes. `--refill` streams each task's episodes through one batch 
 `--max-worlds` worlds instead, each finished world taking the next episode (`loop.run_episodes`);
 choose `--max-worlds` below the task's episode count (e.g. 512 for 1,500) for it to matter. The
 stream starts the conditions of long episodes first (`STREAM_ORDER`) so that it ends on short
-clean ones. The
-records are those of separate batches up to MJX-Warp's batch rounding (identical in the tests'
-short CPU grid; long perturbed episodes part as between any two layouts, see the README's
-Determinism).
+clean ones. The records are those of separate batches up to MJX-Warp's batch rounding (identical
+in the tests' short CPU grid; long perturbed episodes part as between any two layouts, see the
+README's Determinism).
 
 `--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
 change the protocol and so belong to the results folder.
@@ -56,9 +55,9 @@ change the protocol and so belong to the results folder.
 Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
 (`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
 already stored, so a killed run resumes losing at most the batch in flight (with `--refill`, the
-episodes that ended are committed every `COMMIT_EVERY_S` seconds, so a kill loses only the episodes
-running and those of the last few seconds); rerunning a finished
-command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
+episodes that ended are committed every `COMMIT_EVERY_S` seconds, their `batch_wall_s` the
+stream's time so far, so a kill loses only the episodes running and those of the last few
+seconds); rerunning a finished command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
 policy, verifier and its hash, --tasks) must match the command's; suites, configurations and
 conditions may be added by later runs, and a larger --episodes-per-condition adds seeds (500 then
 1000 runs seeds 0..49 of each task, then 50..99). Several processes may write one folder
@@ -347,6 +346,7 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     if any(m is not None for m in mons.values()):
         monitor = monitors.PerWorld(mons, configs[:env.nworld])
         on_refill = lambda worlds, episodes: monitor.assign(worlds, [configs[e] for e in episodes])  # noqa: E731
+
     def as_dict(k, r):
         return {**r.as_dict(), "config": configs[k], "episode": ids[k]}
 
