@@ -31,8 +31,10 @@ import subprocess
 import sys
 import time
 
+from envs_mjx import images
+
 DEFAULT_ARCH = 90  # H100 and H200
-RENDER_RES = (112, 256)  # the verifier's views and the policy cameras (eval.bench's POLICY_RES)
+RENDER_RES = (images.VERIFIER_RES, images.POLICY_RENDER)  # the verifier's views, the policy cameras
 
 
 def touch_task(suite: str, task: int, res=RENDER_RES) -> None:
