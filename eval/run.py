@@ -55,13 +55,14 @@ change the protocol and so belong to the results folder.
 Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
 (`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
 already stored, so a killed run resumes losing at most the batch in flight (with `--refill`, the
-episodes that ended are committed every `COMMIT_EVERY_S` seconds, their `batch_wall_s` the
-stream's time so far, so a kill loses only the episodes running and those of the last few
-seconds); rerunning a finished command does nothing new. The folder's protocol (loop, perturbation, gate and teacher settings,
-policy, verifier and its hash, --tasks) must match the command's; suites, configurations and
-conditions may be added by later runs, and a larger --episodes-per-condition adds seeds (500 then
-1000 runs seeds 0..49 of each task, then 50..99). Several processes may write one folder
-at once only if they run disjoint shards (below); otherwise one writer per folder at a time.
+episodes that ended are committed every `COMMIT_EVERY_S` seconds, their `batch_wall_s` the stream's
+time so far, so a kill loses only the episodes running and those of the last few seconds);
+rerunning a finished command does nothing new. The folder's protocol (loop, perturbation, gate and
+teacher settings, policy, verifier and its hash, --tasks) must match the command's; suites,
+configurations and conditions may be added by later runs, and a larger --episodes-per-condition
+adds seeds (500 then 1000 runs seeds 0..49 of each task, then 50..99). Several processes may write
+one folder at once only if they run disjoint shards (below); otherwise one writer per folder at a
+time.
 
 Shards. `--shard I/N` runs every N-th task of each suite from the I-th (0-based) with the grid and
 protocol of the whole command (seeds per task count all tasks). N processes with shards 0/N .. N-1/N
