@@ -38,7 +38,8 @@ the stand-in policy draws the same), both 112 px views side by side (agent view,
 `FRAME_EVERY` env steps, and for a configuration with a monitor a strip under the frames: its risk
 (learned verifier) or alarm (rule teacher) over time with the gate threshold, the stage it sees as
 a colour band, and ticks at triggers. On the same backend the replay reproduces the stored record
-(checked; a mismatch is reported, e.g. across GPU runs).
+(checked; a mismatch is reported, e.g. across GPU runs). report.md then gains a Videos section:
+each GIF beside the stored record and the replay's (success, steps, triggers, device).
 """
 
 from __future__ import annotations
@@ -414,6 +415,8 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
     """Re-simulate one stored episode and write its GIF. -> {"path", "matches_store", "record"}.
     `verifier`: the checkpoint where it lies now (default: where the run found it); its hash must
     be the run's."""
+    import jax
+
     from eval import run
 
     suite, task, config, condition, seed = parse_video(spec)
@@ -443,7 +446,31 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
     path = os.path.join(out, f"video_{suite}_{task}_{config}_{condition}_{seed}.gif")
     title = f"{CONFIG_LABELS.get(config, config)} | {condition} | seed {seed}"
     render_gif(strip, rec, title, proto["gate"]["tau"], cfg.recovery_budget, path)
-    return {"path": path, "matches_store": matches, "record": rec}
+    return {"path": path, "matches_store": matches, "record": rec, "stored": stored[0],
+            "replay_device": jax.default_backend()}
+
+
+def _outcome(rec: dict, device: str) -> str:
+    """'success at step 81, 1 trigger (step 40, GRASP), on cuda:0' for a report's videos table."""
+    head = f"success at step {rec['steps']}" if rec["success"] else f"failure after {rec['steps']} steps"
+    trig = rec["triggers"] or []
+    fired = ", ".join(f"step {t['step']}, {t['stage']}" for t in trig)
+    n = f"{len(trig)} trigger{'s' if len(trig) != 1 else ''}" + (f" ({fired})" if trig else "")
+    return f"{head}, {n}, on {device}"
+
+
+def videos_markdown(videos: list[dict]) -> str:
+    """The Videos section of report.md: each GIF, its stored record and its replay's."""
+    md = ["## Videos", "",
+          "Each episode re-simulated from its seed under this folder's protocol. A replay on another "
+          "backend than the run's (a GPU record on a CPU) can take another course: README, Determinism.", ""]
+    for v in videos:
+        name = os.path.basename(v["path"])
+        same = "the replay matches the stored record" if v["matches_store"] else "the replay differs from the stored record"
+        md += [f"### {name}", "", f"![{name}]({name})", "",
+               f"- stored: {_outcome(v['stored'], v['stored'].get('device') or '?')}",
+               f"- replay: {_outcome(v['record'], v['replay_device'])}; {same}", ""]
+    return "\n".join(md)
 
 
 def coverage(records: list[dict], proto: dict) -> list[str]:
@@ -537,6 +564,9 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if videos:
+        with open(result["files"][0], "a") as f:  # report.md
+            f.write("\n" + videos_markdown(videos))
     for v in videos:
         if not v["matches_store"]:
             print(f"warning: the replay of {v['path']} differs from the stored record (another backend or GPU "

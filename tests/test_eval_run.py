@@ -214,11 +214,26 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     v = report.video(str(full_run), f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
                      str(tmp_path), ScriptedPolicy(), env)
     assert v["matches_store"]
+    md = report.videos_markdown([v])
+    assert f"![{os.path.basename(v['path'])}]" in md and "the replay matches the stored record" in md
+    steps = f"step {stored['steps']}" if stored["success"] else f"after {stored['steps']} steps"
+    assert md.count(steps) == 2 and md.count(f"step {stored['triggers'][0]['step']}, ") == 2  # stored and replay
     gif = Image.open(v["path"])
     assert gif.n_frames == stored["steps"] // report.FRAME_EVERY
     assert gif.size == (2 * 112 * report.VIDEO_SCALE, 112 * report.VIDEO_SCALE + 14 + report.STRIP_HEIGHT)
     with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
         report.parse_video("libero_object:0:rule_prompt")
+
+
+def test_report_videos_section_says_when_a_replay_differs():
+    from eval import report
+
+    stored = {"success": True, "steps": 81, "triggers": [{"step": 40, "stage": "GRASP"}], "device": "cuda:0"}
+    replay = {"success": False, "steps": 280, "triggers": []}
+    md = report.videos_markdown([{"path": "out/video_x.gif", "matches_store": False, "stored": stored,
+                                  "record": replay, "replay_device": "cpu"}])
+    assert "- stored: success at step 81, 1 trigger (step 40, GRASP), on cuda:0" in md
+    assert "- replay: failure after 280 steps, 0 triggers, on cpu; the replay differs from the stored record" in md
 
 
 @pytest.mark.parametrize("extra, message", [
