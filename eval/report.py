@@ -412,7 +412,8 @@ def parse_video(spec: str) -> tuple[str, int, str, str, int]:
 
 
 def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str | None = None) -> dict:
-    """Re-simulate one stored episode and write its GIF. -> {"path", "matches_store", "record"}.
+    """Re-simulate one stored episode and write its GIF.
+    -> {"path", "matches_store", "record" (the replay's), "stored", "replay_device"}.
     `verifier`: the checkpoint where it lies now (default: where the run found it); its hash must
     be the run's."""
     import jax
@@ -451,7 +452,7 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
 
 
 def _outcome(rec: dict, device: str) -> str:
-    """'success at step 81, 1 trigger (step 40, GRASP), on cuda:0' for a report's videos table."""
+    """'success at step 81, 1 trigger (step 40, GRASP), on cuda:0' for report.md's Videos section."""
     head = f"success at step {rec['steps']}" if rec["success"] else f"failure after {rec['steps']} steps"
     trig = rec["triggers"] or []
     fired = ", ".join(f"step {t['step']}, {t['stage']}" for t in trig)
