@@ -448,7 +448,7 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
     title = f"{CONFIG_LABELS.get(config, config)} | {condition} | seed {seed}"
     render_gif(strip, rec, title, proto["gate"]["tau"], cfg.recovery_budget, path)
     return {"path": path, "matches_store": matches, "record": rec, "stored": stored[0],
-            "replay_device": jax.default_backend()}
+            "replay_device": run.device_label(jax.devices()[:1])}
 
 
 def _outcome(rec: dict, device: str) -> str:
@@ -566,7 +566,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if videos:
-        with open(result["files"][0], "a") as f:  # report.md
+        with open(os.path.join(result["out"], "report.md"), "a") as f:
             f.write("\n" + videos_markdown(videos))
     for v in videos:
         if not v["matches_store"]:

@@ -285,6 +285,11 @@ def parse_devices(spec: str) -> list:
         raise ConfigError(str(e)) from None
 
 
+def device_label(devices) -> str:
+    """How the store names where a batch ran: 'cuda:0', or '4 x cpu' for a batch sharded over devices."""
+    return str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
+
+
 def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None):
     """The compiled `Env` of (suite, task, nworld) over `devices` (None: the default device),
     cached (the last ENV_CACHE_SIZE). `scene_config`: an `envs_mjx.scene.SceneConfig` (None: the
@@ -462,7 +467,7 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
     from tqdm import tqdm
 
     proto = store.protocol()
-    device = str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
+    device = device_label(devices)
     ckpt = verifier["path"] if verifier else None
     t0, ran, committed = time.time(), 0, 0
     grid = {s: _grid_keys(plan, s) for s in plan.suites}
