@@ -1,6 +1,7 @@
 """Tables, figures and videos from an `eval.run` results folder.
 
     python -m eval.report results/NAME                       # -> results/NAME/report/
+    python -m eval.report results/A --compare results/B      # how two runs of one grid agree (prints)
     python -m eval.report results/NAME --out docs/results/NAME \\
         --video libero_object:0:rule_prompt:combined:3 [--video ...] [--policy ws://host:port] [--verifier CKPT]
 
@@ -67,6 +68,11 @@ VIDEO_SCALE = 2  # 112 px views are shown at 224 px
 STRIP_HEIGHT = 56  # px of the risk / stage strip
 STAGE_COLOURS = [(66, 133, 244), (0, 172, 193), (251, 188, 4), (52, 168, 83), (171, 71, 188), (120, 120, 120),
                  (234, 67, 53)]  # by Stage value: APPROACH .. PLACE, SUCCESS, UNKNOWN_FAILURE
+
+
+# What an episode did (a store row less its key and how it ran): two records are the same episode
+# when these agree (a video's replay against the store; `compare`'s same records).
+OUTCOME_KEYS = ("success", "steps", "perturbation", "triggers", "recovery_actions", "policy_error")
 
 
 def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -442,8 +448,7 @@ def video(folder: str, spec: str, out: str, policy=None, env=None, verifier: str
     cfg = run.loop_config(proto, suite)
     rec = run.run_batch(env, policy, task, [(config, condition, seed)], cfg, run.perturb_config(proto), verifier,
                         observers=[strip], monitors_by_config={config: monitor})[0]
-    keys = ("success", "steps", "perturbation", "triggers", "recovery_actions", "policy_error")
-    matches = all(rec[k] == stored[0][k] for k in keys)
+    matches = all(rec[k] == stored[0][k] for k in OUTCOME_KEYS)
     path = os.path.join(out, f"video_{suite}_{task}_{config}_{condition}_{seed}.gif")
     title = f"{CONFIG_LABELS.get(config, config)} | {condition} | seed {seed}"
     render_gif(strip, rec, title, proto["gate"]["tau"], cfg.recovery_budget, path)
@@ -542,15 +547,90 @@ def write_report(folder: str, out: str | None = None) -> dict:
     return {"out": out, "files": files, "episodes": len(records)}
 
 
+def compare(folder_a: str, folder_b: str) -> dict:
+    """How two results folders of the same grid agree (e.g. one command run twice, or on two cards).
+
+    -> {"episodes": [in A, in B], "shared", "only_a", "only_b", "same_success", "same_record" (every
+    OUTCOME_KEYS field), "by_condition": {condition: {"shared", "same_success", "same_record"}},
+    "cells": [{"scope", "config", "condition", "a", "b" (success %), "a_ci", "b_ci" (Wilson 95%),
+    "difference" (points, A - B), "overlap"}], "largest"}: the cells are over the shared episodes,
+    per suite (and "all" for several suites), averages included; "largest" is the per-condition cell
+    of a suite with the largest |difference|."""
+    recs = []
+    for folder in (folder_a, folder_b):
+        with store_mod.Store.open(folder) as s:
+            recs.append({tuple(r[k] for k in store_mod.KEY): r for r in s.records()})
+    a, b = recs
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        raise ValueError(f"{folder_a} and {folder_b} share no episode (suite, task, config, condition, seed); "
+                         "compare folders of the same grid")
+    by_condition: dict = collections.defaultdict(collections.Counter)
+    for key in shared:
+        c = by_condition[a[key]["condition"]]
+        c["shared"] += 1
+        c["same_success"] += a[key]["success"] == b[key]["success"]
+        c["same_record"] += all(a[key][k] == b[key][k] for k in OUTCOME_KEYS)
+    tables = [robustness([side[k] for k in shared]) for side in (a, b)]
+    suites = sorted(set(tables[0]) - {ALL})
+    cells = []
+    for scope in suites + [ALL] if len(suites) > 1 else suites:
+        for (cfg, cond), ca in tables[0][scope]["cells"].items():
+            cb = tables[1][scope]["cells"][(cfg, cond)]
+            if not ca["episodes"]:
+                continue
+            cells.append({"scope": scope, "config": cfg, "condition": cond, "episodes": ca["episodes"],
+                          "a": ca["success"], "b": cb["success"], "a_ci": [ca["lo"], ca["hi"]], "b_ci": [cb["lo"], cb["hi"]],
+                          "difference": ca["success"] - cb["success"],
+                          "overlap": ca["lo"] <= cb["hi"] and cb["lo"] <= ca["hi"]})
+    total = sum(by_condition.values(), collections.Counter())
+    return {"episodes": [len(a), len(b)], "shared": len(shared), "only_a": len(set(a) - set(b)),
+            "only_b": len(set(b) - set(a)), "same_success": total["same_success"], "same_record": total["same_record"],
+            "by_condition": {c: dict(by_condition[c]) for c in _order(set(by_condition), CONDITION_LABELS)},
+            "cells": cells,
+            "largest": max((c for c in cells if c["scope"] != ALL and c["condition"] != "average"),
+                           key=lambda c: abs(c["difference"]))}
+
+
+def compare_markdown(result: dict, folder_a: str, folder_b: str) -> str:
+    """The comparison as text: the agreement per condition, then each cell A against B."""
+    lines = [f"A: {folder_a} ({result['episodes'][0]} episodes), B: {folder_b} ({result['episodes'][1]}); "
+             f"{result['shared']} shared: the same success on {result['same_success']}, "
+             f"the same record on {result['same_record']}", "",
+             "| condition | shared | same success | same record |", "| --- | ---: | ---: | ---: |"]
+    lines += [f"| {CONDITION_LABELS.get(c, c)} | {v['shared']} | {v['same_success']} | {v['same_record']} |"
+              for c, v in result["by_condition"].items()]
+    lines += ["", "| scope | configuration | condition | A [Wilson 95%] | B [Wilson 95%] | A - B | overlap |",
+              "| --- | --- | --- | ---: | ---: | ---: | --- |"]
+    for c in result["cells"]:
+        lines.append(f"| {c['scope']} | {CONFIG_LABELS.get(c['config'], c['config'])} | "
+                     f"{CONDITION_LABELS.get(c['condition'], c['condition'])} | "
+                     f"{_pct(c['a'])} [{_pct(c['a_ci'][0])}, {_pct(c['a_ci'][1])}] | "
+                     f"{_pct(c['b'])} [{_pct(c['b_ci'][0])}, {_pct(c['b_ci'][1])}] | {c['difference']:+.1f} | "
+                     f"{'yes' if c['overlap'] else 'no'} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("folder", help="an eval.run results folder")
     ap.add_argument("--out", default=None, help="default: FOLDER/report")
+    ap.add_argument("--compare", default=None, metavar="OTHER",
+                    help="instead of a report: how FOLDER's episodes agree with OTHER's (text and a JSON line)")
     ap.add_argument("--video", action="append", default=[], help="suite:task:config:condition:seed (repeatable)")
     ap.add_argument("--policy", default=None, help="policy for the videos (default: the folder's)")
     ap.add_argument("--verifier", default=None,
                     help="the run's verifier checkpoint, for learned_prompt videos (default: where the run found it)")
     args = ap.parse_args(argv)
+    if args.compare:
+        try:
+            result = compare(args.folder, args.compare)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(compare_markdown(result, args.folder, args.compare))
+        print(json.dumps(result))
+        return 0
     try:
         for spec in args.video:
             parse_video(spec)

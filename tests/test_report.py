@@ -149,3 +149,42 @@ def test_report_writes_the_per_task_csv(hand_store, capsys):
     row = next(r for r in rows if (r["suite"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "clean"))
     assert (row["task"], row["episodes"], row["successes"], row["success_pct"]) == ("0", "4", "3", "75.0")
     assert "### libero_object: per task" in open(os.path.join(hand_store, "report", "report.md")).read()
+
+
+def test_compare_counts_agreement_and_cell_differences(hand_store, tmp_path, capsys):
+    """One store against a copy with one success flipped, one length changed and one episode left out."""
+    rows = hand_records()
+    other = []
+    for r in rows:
+        key = (r["suite"], r["config"], r["condition"], r["seed"])
+        if key == ("libero_object", "no_assist", "clean", 0):
+            r = {**r, "success": 0}  # 2 of 4 -> 1 of 4: 50.0 against 25.0
+        elif key == ("libero_object", "rule_prompt", "clean", 1):
+            r = {**r, "steps": 51}  # same success, another record
+        elif key == ("libero_spatial", "rule_prompt", "clean", 1):
+            continue  # only in A
+        other.append(r)
+    folder_b = str(tmp_path / "other")
+    with store.Store.open(folder_b, {"policy": "scripted"}) as s:
+        s.insert(other)
+    result = report.compare(hand_store, folder_b)
+    n = len(rows)
+    assert result["episodes"] == [n, n - 1] and result["shared"] == n - 1
+    assert (result["only_a"], result["only_b"]) == (1, 0)
+    assert result["same_success"] == n - 2 and result["same_record"] == n - 3
+    assert result["by_condition"]["clean"] == {"shared": 11, "same_success": 10, "same_record": 9}
+    largest = result["largest"]
+    assert (largest["scope"], largest["config"], largest["condition"]) == ("libero_object", "no_assist", "clean")
+    assert largest["difference"] == pytest.approx(25.0) and largest["overlap"]
+    assert {c["scope"] for c in result["cells"]} == {"libero_object", "libero_spatial", "all"}
+    assert report.main([hand_store, "--compare", folder_b]) == 0
+    out = capsys.readouterr().out
+    assert "the same success on 18" in out and json.loads(out.strip().splitlines()[-1])["shared"] == n - 1
+
+
+def test_compare_of_folders_without_shared_episodes_is_a_clear_error(hand_store, tmp_path, capsys):
+    folder_b = str(tmp_path / "other")
+    with store.Store.open(folder_b, {"policy": "scripted"}) as s:
+        s.insert([{**r, "seed": r["seed"] + 100} for r in hand_records()])
+    assert report.main([hand_store, "--compare", folder_b]) == 2
+    assert "share no episode" in capsys.readouterr().err
