@@ -524,8 +524,7 @@ def write_report(folder: str, out: str | None = None) -> dict:
     tasks = per_task(records)
     files.append(write_per_task_csv(tasks, os.path.join(out, "per_task.csv")))
     files.append(bar_chart(table, ALL, os.path.join(out, "overall.png")))
-    suites = sorted(set(table) - {ALL})
-    scopes = suites + [ALL] if len(suites) > 1 else suites  # one suite: "all" would repeat it
+    scopes = _scopes(table)
     md = [f"# Results: {folder}", "",
           f"{len(records)} episodes; policy `{proto.get('policy')}`; {proto.get('episodes_per_condition')} "
           f"episodes per condition; devices {', '.join(sorted({r['device'] or '?' for r in records}))}.", "",
@@ -545,6 +544,12 @@ def write_report(folder: str, out: str | None = None) -> dict:
         f.write("\n".join(md))
     files.insert(0, path)
     return {"out": out, "files": files, "episodes": len(records)}
+
+
+def _scopes(table: dict) -> list:
+    """The suites of a `robustness` table, then "all" where there are several (one suite: it would repeat it)."""
+    suites = sorted(set(table) - {ALL})
+    return suites + [ALL] if len(suites) > 1 else suites
 
 
 def compare(folder_a: str, folder_b: str) -> dict:
@@ -572,9 +577,8 @@ def compare(folder_a: str, folder_b: str) -> dict:
         c["same_success"] += a[key]["success"] == b[key]["success"]
         c["same_record"] += all(a[key][k] == b[key][k] for k in OUTCOME_KEYS)
     tables = [robustness([side[k] for k in shared]) for side in (a, b)]
-    suites = sorted(set(tables[0]) - {ALL})
     cells = []
-    for scope in suites + [ALL] if len(suites) > 1 else suites:
+    for scope in _scopes(tables[0]):
         for (cfg, cond), ca in tables[0][scope]["cells"].items():
             cb = tables[1][scope]["cells"][(cfg, cond)]
             if not ca["episodes"]:
