@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import pathlib
 import pickle
@@ -11,8 +12,8 @@ import sys
 
 import pytest
 
-from envs_mjx import bddl
-from envs_mjx.bddl import BDDLError, Predicate, ProblemClass, Region, TaskSpec
+from envs_mjx import bddl, libero_data
+from envs_mjx.bddl import BDDLError, Predicate, ProblemClass, Region
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXPECTED_COUNTS = {
@@ -27,15 +28,35 @@ DRAWER_BOWL_TASK = (
     "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate"
 )
 STOVE_MOKA_TASK = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"
+#: sha256 of the `sha256sum`-style manifest ("DIGEST  SUITE/NAME.bddl" lines, suites in LIBERO's
+#: order, names sorted) of the 130 files of libero==0.1.1's libero/libero/bddl_files.
+LIBERO_0_1_1_BDDL_DIGEST = "0f0298fb2fd8bb392a0d9559d68ffd04c11be152c7151fb5a308053bf52538fc"
 
 
 # --------------------------------------------------------------------------
-# The packaged files
+# LIBERO's files
 # --------------------------------------------------------------------------
 
 
 def test_check_all_counts_every_suite():
     assert bddl.check_all() == EXPECTED_COUNTS
+
+
+def test_files_are_byte_identical_to_libero_0_1_1():
+    lines = [
+        f"{hashlib.sha256(path.read_bytes()).hexdigest()}  {suite}/{path.name}"
+        for suite in bddl.SUITES
+        for path in bddl.suite_files(suite)
+    ]
+    assert hashlib.sha256("\n".join(lines).encode()).hexdigest() == LIBERO_0_1_1_BDDL_DIGEST
+
+
+def test_only_liberos_five_suites_are_listed():
+    folders = {entry.name for entry in bddl.bddl_root().iterdir() if entry.is_dir()}
+    assert set(bddl.SUITES) < folders
+    assert "libero_object_swap" in folders  # a LIBERO-PRO variant, beside the original
+    with pytest.raises(BDDLError, match="unknown suite 'libero_object_swap'"):
+        bddl.suite_files("libero_object_swap")
 
 
 def test_suite_files_sorted_and_only_bddl():
@@ -163,14 +184,20 @@ def test_parse_file_accepts_str_path():
     assert from_str.suite == "libero_object"
 
 
-def test_file_outside_package_has_no_suite(tmp_path):
+def test_file_outside_liberos_data_has_no_suite(tmp_path, monkeypatch):
     path = tmp_path / "libero_object" / "mine.bddl"
     path.parent.mkdir()
     path.write_text(VALID)
-    spec = bddl.parse_file(path)
+    with monkeypatch.context() as patch:  # parsing one's own file never fetches LIBERO's data
+        patch.setattr(libero_data, "data_dir", lambda: pytest.fail("fetched LIBERO's data"))
+        spec = bddl.parse_file(path)
     assert spec.suite is None
     assert spec.name == "mine"
     assert spec.path == str(path)
+    copy = tmp_path / "bddl_files" / "libero_object" / f"{SOUP_TASK}.bddl"
+    copy.parent.mkdir(parents=True)
+    copy.write_bytes(bddl.suite_files("libero_object")[0].read_bytes())
+    assert bddl.parse_file(copy).suite is None  # shaped like LIBERO's, but elsewhere
 
 
 def test_unknown_suite_lists_valid_ones():
