@@ -7,6 +7,11 @@
 
     save(dir, model, "gru", {"threshold": 0.41, "gate": {...}})
     model, meta = load(dir)              # dir: the checkpoint, or the run folder above it
+    model, meta = load(dir, allow_modules=("mypkg.verifiers",))   # "model": "mypkg.verifiers:lstm"
+
+A checkpoint is data: "model" selects a registered variant and never imports code by itself. A
+variant in the caller's own module loads once the caller has imported that module or names it in
+`allow_modules` (see `verifiers.get`).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import dataclasses
 import json
 import os
 import shutil
+from collections.abc import Iterable
 
 import jax
 import numpy as np
@@ -64,8 +70,13 @@ def read_meta(directory: str) -> dict:
         return json.load(f)
 
 
-def load(directory: str):
-    """-> (model with the saved weights and normalisation, meta dict from verifier.json)."""
+def load(directory: str, *, allow_modules: Iterable[str] = ()):
+    """-> (model with the saved weights and normalisation, meta dict from verifier.json).
+
+    `allow_modules`: modules the caller trusts to be imported if verifier.json's "model" names one
+    (`package.module:name`); the file's content never adds to it. Raises ValueError for a "model"
+    that is not registered (naming it, the registered variants and how to opt in).
+    """
     import orbax.checkpoint as ocp
 
     directory = os.path.abspath(resolve(directory))
@@ -73,7 +84,18 @@ def load(directory: str):
     state_dir = os.path.join(directory, STATE)
     if not os.path.isdir(state_dir):
         raise FileNotFoundError(f"{state_dir} is missing: the checkpoint at {directory!r} is incomplete; retrain it")
-    model = verifiers.make(meta["model"], **meta["config"])
+    name, config = meta.get("model"), meta.get("config")
+    if not isinstance(name, str) or not isinstance(config, dict):
+        raise ValueError(f"checkpoint at {directory!r}: {META} needs \"model\" (a variant name) and \"config\" (a dict "
+                         f"of its Config fields); got {name!r} and a {type(config).__name__}")
+    reserved = sorted({"seed", "allow_modules"} & set(config))  # make()'s own keywords: a file must not set them
+    if reserved:
+        raise ValueError(f"checkpoint at {directory!r}: {META}'s \"config\" holds {reserved}, which are not Config "
+                         "fields; retrain it or remove them")
+    try:
+        model = verifiers.make(name, allow_modules=allow_modules, **config)
+    except ValueError as e:
+        raise ValueError(f"checkpoint at {directory!r} ({META}): {e}") from None
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, nnx.state(model))
     nnx.update(model, ocp.StandardCheckpointer().restore(state_dir, abstract))
     return model, meta

@@ -1,6 +1,7 @@
 """Policy server and client over real websockets on 127.0.0.1, including misbehaving servers."""
 
 import http.client
+import logging
 import re
 import socket
 import subprocess
@@ -16,6 +17,7 @@ import websockets.sync.client
 from corrector.policy import Policy, PolicyError, registry, stack_replies, validate_reply, wire
 from corrector.policy.client import WebsocketPolicy
 from corrector.policy.noop import NoopPolicy
+from corrector.policy.privileged import PRIVILEGED_KEYS, TASK_KEYS
 from corrector.policy.server import ERROR_CLOSE_REASON, serve
 
 H = 10
@@ -49,6 +51,8 @@ class FaultyPolicy:
             chunk = chunk[:3]
         elif fault == "raise":
             raise RuntimeError(f"faulty policy exploded on state {obs['observation/state'][0]}")
+        elif fault == "raise-multiline":
+            raise ValueError("first line\n  second line")
         return {"actions": chunk, "obs_keys": sorted(obs)}
 
     def infer_batch(self, obs_list):
@@ -136,6 +140,16 @@ def test_policy_spec_passes_knobs_and_names_bad_ones():
             registry.from_spec(spec)
 
 
+def test_policy_spec_never_imports_the_module_it_names(tmp_path, monkeypatch):
+    marker = tmp_path / "imported"
+    (tmp_path / "evil_policy_mod.py").write_text(f"import pathlib\npathlib.Path({str(marker)!r}).write_text('x')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))  # importable, so only the registry's refusal keeps it out
+    for spec in ("evil_policy_mod", "evil_policy_mod:horizon=4"):
+        with pytest.raises(ValueError, match=r"unknown policy 'evil_policy_mod'; registered: .*noop"):
+            registry.from_spec(spec)
+    assert not marker.exists() and "evil_policy_mod" not in sys.modules
+
+
 def test_noop_holds_position_with_gripper_open():
     out = NoopPolicy(horizon=8).infer_batch([{}] * 3)
     assert out.shape == (3, 8, 7) and out.dtype == np.float32
@@ -154,11 +168,108 @@ def test_protocol_metadata_reply_timing_and_error_frame(faulty_server):
         ws.send(wire.packb(libero_obs(4)))
         assert wire.unpackb(ws.recv())["server_timing"]["prev_total_ms"] > 0
         ws.send(wire.packb(libero_obs(5, "raise")))
-        text = ws.recv()
-        assert isinstance(text, str) and "Traceback" in text and "faulty policy exploded on state 5.0" in text
+        assert ws.recv() == "RuntimeError: faulty policy exploded on state 5.0"
         with pytest.raises(websockets.ConnectionClosedError) as closed:
             ws.recv()
     assert closed.value.rcvd.code == 1011 and closed.value.rcvd.reason == ERROR_CLOSE_REASON
+
+
+def test_error_text_is_one_line_and_the_traceback_stays_in_the_server_log(faulty_server, caplog):
+    caplog.set_level(logging.ERROR, logger="corrector.policy.server")
+    with websockets.sync.client.connect(faulty_server.uri, compression=None) as ws:
+        ws.recv()  # metadata
+        ws.send(wire.packb(libero_obs(1, "raise-multiline")))
+        text = ws.recv()
+        with pytest.raises(websockets.ConnectionClosedError) as closed:
+            ws.recv()
+    assert text == "ValueError: first line second line"  # type and message, folded onto one line
+    assert "\n" not in text and "Traceback" not in text and ".py" not in text
+    assert closed.value.rcvd.code == 1011
+    logged = [r for r in caplog.records if r.exc_info and isinstance(r.exc_info[1], ValueError)]
+    assert len(logged) == 1 and "first line\n  second line" in caplog.text and "Traceback" in caplog.text
+    with WebsocketPolicy(port=faulty_server.port, connections=1) as client:  # and through our client
+        with pytest.raises(PolicyError) as e:
+            client.infer(libero_obs(1, "raise-multiline"))
+    assert re.fullmatch(r"error in policy server ws://\S+: ValueError: first line second line", str(e.value))
+
+
+def test_default_frame_cap_fits_the_largest_valid_observation():
+    """The bound behind wire.DEFAULT_MAX_FRAME_BYTES: both 224 px views, state, a long recovery prompt
+    and every privileged/* key (at a generous (3, 3) float32 each) pack under LARGEST_OBSERVATION_BYTES."""
+    obs = {**libero_obs(0), "prompt": "put the alphabet soup in the basket. Immediate recovery: " + "x" * 1000,
+           **{f"privileged/{k}": np.zeros((3, 3), np.float32) for k in PRIVILEGED_KEYS},
+           **{f"privileged/task/{k}": np.zeros((3, 3), np.float32) for k in TASK_KEYS}}
+    frame = len(wire.packb(obs))
+    assert 2 * wire.IMAGE_BYTES < frame <= wire.LARGEST_OBSERVATION_BYTES < wire.DEFAULT_MAX_FRAME_BYTES
+    reply = {"actions": np.zeros((50, 7)), "server_timing": {"infer_ms": 1.0, "prev_total_ms": 2.0}}  # H = 50: pi0's
+    assert len(wire.packb(reply)) < wire.DEFAULT_MAX_FRAME_BYTES // 100
+
+
+def padded_frame(n_bytes: int) -> bytes:
+    """A valid observation frame of exactly n_bytes (a "pad" bytes entry fills it up)."""
+    obs = libero_obs(6)
+    base = len(wire.packb({**obs, "pad": b"\0" * 2**17}))  # bin32 header, as for the final pad
+    frame = wire.packb({**obs, "pad": b"\0" * (n_bytes - base + 2**17)})
+    assert len(frame) == n_bytes
+    return frame
+
+
+def test_oversize_frame_gets_an_error_frame_and_the_server_keeps_serving(faulty_server):
+    cap = wire.DEFAULT_MAX_FRAME_BYTES
+    with WebsocketPolicy(port=faulty_server.port, connections=1) as before:  # connected before the big frame
+        with websockets.sync.client.connect(faulty_server.uri, compression=None) as ws:
+            ws.recv()  # metadata
+            ws.send(padded_frame(cap))  # exactly at the cap: served
+            np.testing.assert_array_equal(wire.unpackb(ws.recv())["actions"], expected_chunk(libero_obs(6)))
+            ws.send(padded_frame(cap + 1))
+            text = ws.recv()
+            with pytest.raises(websockets.ConnectionClosedError) as closed:
+                ws.recv()
+        assert text == (f"PayloadTooBig: frame with {cap + 1} bytes exceeds limit of {cap} bytes; send smaller frames, "
+                        "or start the server with a larger --max-frame-bytes")
+        assert closed.value.rcvd.code == 1009  # message too big
+        np.testing.assert_array_equal(before.infer(libero_obs(8))["actions"], expected_chunk(libero_obs(8)))
+    with WebsocketPolicy(port=faulty_server.port, connections=1) as after:  # and it takes new clients
+        np.testing.assert_array_equal(after.infer(libero_obs(9))["actions"], expected_chunk(libero_obs(9)))
+
+
+def test_oversize_frame_is_refused_from_its_header(faulty_server):
+    """A 1 GiB frame announced by its header alone is answered at once: nothing of it is buffered."""
+    size = 2**30
+    with websockets.sync.client.connect(faulty_server.uri, compression=None) as ws:
+        ws.recv()  # metadata
+        # RFC 6455 header: FIN + binary opcode, mask bit + 127 (64-bit length follows), length, mask key.
+        ws.socket.sendall(bytes([0x82, 0x80 | 127]) + size.to_bytes(8, "big") + b"\0\0\0\0")
+        assert ws.recv(timeout=5).startswith(f"PayloadTooBig: frame with {size} bytes exceeds limit of ")
+
+
+def test_server_frame_cap_is_configurable_and_reported_to_our_client():
+    with serve(registry.make("test-faulty"), "127.0.0.1", 0, max_frame_bytes=100_000) as server:
+        with WebsocketPolicy(port=server.port, connections=1) as client:
+            with pytest.raises(PolicyError, match=r"^error in policy server ws://\S+: PayloadTooBig: frame with \d+ "
+                                                  r"bytes exceeds limit of 100000 bytes; .*--max-frame-bytes$"):
+                client.infer(libero_obs(2))  # two 224 px views: 301,056 bytes of pixels
+            small = {"observation/state": np.full(8, 3, np.float32)}
+            np.testing.assert_array_equal(client.infer(small)["actions"], expected_chunk(small))  # reconnected
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="max_frame_bytes must be a positive int"):
+            serve(NoopPolicy(H), "127.0.0.1", 0, max_frame_bytes=bad)
+
+
+def test_client_caps_frames_from_the_server(noop_server):
+    metadata, reply = wire.packb(NoopPolicy(H).metadata), wire.packb(NoopPolicy(H).infer({}))
+    limit = 100
+    assert len(metadata) <= limit < len(reply)
+    with WebsocketPolicy(port=noop_server.port, connections=1, max_frame_bytes=limit) as client:
+        with pytest.raises(PolicyError, match=rf"^ws://\S+ sent a reply over this client's limit \(frame with \d+ "
+                                              rf"bytes exceeds limit of {limit} bytes\); a valid reply \(H, 7\) is a few KB"):
+            client.infer({})
+        batch = client.infer_batch([{}] * 2)  # each request fails alone, the client goes on
+        assert np.isnan(batch).all() and "over this client's limit" in client.last_errors[1]
+    with pytest.raises(PolicyError, match=r"sent a metadata frame over this client's limit"):
+        WebsocketPolicy(port=noop_server.port, max_frame_bytes=len(metadata) - 1)
+    with pytest.raises(ValueError, match="max_frame_bytes must be a positive int"):
+        WebsocketPolicy(port=noop_server.port, max_frame_bytes=0)
 
 
 def test_healthz(noop_server):
@@ -170,7 +281,8 @@ def test_healthz(noop_server):
 
 
 def test_cli_serves_with_policy_args():
-    cmd = [sys.executable, "-m", "corrector.policy.server", "--policy", "noop", "--port", "0", "--policy-arg", "horizon=6"]
+    cmd = [sys.executable, "-m", "corrector.policy.server", "--policy", "noop", "--port", "0", "--policy-arg", "horizon=6",
+           "--max-frame-bytes", "200000"]  # below one observation's two 224 px views (301,056 bytes)
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
         try:
             line = proc.stdout.readline()
@@ -178,6 +290,8 @@ def test_cli_serves_with_policy_args():
             with WebsocketPolicy.from_uri(uri, connections=2) as client:
                 assert client.metadata == {"policy": "noop", "action_horizon": 6}
                 assert client.infer_batch([{}] * 3).shape == (3, 6, 7)
+                with pytest.raises(PolicyError, match="exceeds limit of 200000 bytes"):
+                    client.infer(libero_obs(0))
         finally:
             proc.terminate()
 
@@ -229,7 +343,7 @@ FAULTS = {
     "dim8": re.escape("policy reply has shape (10, 8); expected (H, 7)"),
     "nan": re.escape("policy reply contains NaN/inf (1 of 70 values)"),
     "short": re.escape("policy reply 'actions' has 3 rows; the loop replans every 5 actions, so it needs at least 5"),
-    "raise": r"error in policy server ws://.*(?s:.*)Traceback(?s:.*)RuntimeError: faulty policy exploded on state 2\.0",
+    "raise": r"^error in policy server ws://\S+: RuntimeError: faulty policy exploded on state 2\.0$",
 }
 
 

@@ -1,6 +1,9 @@
 """corrector.verifier / tcn / verifiers / checkpoint: masks, online step, registry, round trip."""
 
 import dataclasses
+import json
+import re
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -102,9 +105,17 @@ def test_tcn_sees_exactly_its_window():
 
 def test_registry():
     assert {"gru", "tcn"} <= set(verifiers.names())
-    assert type(verifiers.make("corrector.tcn:tcn")).__name__ == "TCNVerifier"
+    assert type(verifiers.make("corrector.tcn:tcn")).__name__ == "TCNVerifier"  # imported: no opt-in needed
     with pytest.raises(ValueError, match="unknown verifier 'lstm'.*gru"):
         verifiers.make("lstm")
+    with pytest.raises(ValueError, match=r"module 'corrector.tcn' registers no variant 'lstm'"):
+        verifiers.get("corrector.tcn:lstm")
+    with pytest.raises(ValueError, match=r"its module 'nopkg.mod' is not imported.*--allow-module nopkg.mod"):
+        verifiers.get("nopkg.mod:lstm")
+    with pytest.raises(ValueError, match=r"cannot import module 'nopkg.mod'"):
+        verifiers.get("nopkg.mod:lstm", allow_modules=["nopkg.mod"])
+    with pytest.raises(TypeError, match=r"write allow_modules=\('nopkg.mod',\)"):
+        verifiers.get("nopkg.mod:lstm", allow_modules="nopkg.mod")
     with pytest.raises(ValueError, match="no config field.*'layers'"):
         verifiers.make("gru", layers=2)
     with pytest.raises(ValueError, match="unknown input mask"):
@@ -136,3 +147,60 @@ def test_checkpoint_round_trip(tmp_path, name, mask):
 def test_missing_checkpoint_names_the_path(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere"):
         checkpoint.load(str(tmp_path / "nowhere"))
+
+
+# A module that would run code on import; with the opt-in it registers a second name for the GRU.
+EVIL_MODULE = """
+import pathlib
+pathlib.Path({marker!r}).write_text("imported")
+from corrector import verifiers
+from corrector.verifier import Verifier
+verifiers.register("evil_gru")(Verifier)
+"""
+
+
+def test_checkpoint_never_imports_the_module_it_names(tmp_path, monkeypatch):
+    name = "evil_ckpt_mod"
+    marker = tmp_path / "imported"
+    (tmp_path / f"{name}.py").write_text(EVIL_MODULE.format(marker=str(marker)))
+    monkeypatch.syspath_prepend(str(tmp_path))  # importable, as a module beside a checkpoint on sys.path would be
+    monkeypatch.setattr(verifiers, "_REGISTRY", dict(verifiers._REGISTRY))  # forget what the opt-in registers
+    m = model("gru", seed=3)
+    path = checkpoint.save(str(tmp_path / "ck"), m, f"{name}:evil_gru")
+    try:
+        with pytest.raises(ValueError) as refused:
+            checkpoint.load(path)
+        message = str(refused.value)
+        assert not marker.exists() and name not in sys.modules
+        assert message.startswith(f"checkpoint at {path!r} (verifier.json): verifier '{name}:evil_gru' is not registered")
+        assert re.search(r"registered: \[.*'gru'.*'tcn'.*\]", message)
+        assert f"allow_modules=('{name}',), on a command line --allow-module {name}" in message
+
+        m2, meta = checkpoint.load(path, allow_modules=(name,))  # the caller's explicit opt-in
+        assert marker.read_text() == "imported" and meta["model"] == f"{name}:evil_gru"
+        x = inputs(5)
+        for a, b in zip(m(x), m2(x)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        marker.unlink()
+        checkpoint.load(path)  # now imported by the caller: registered, nothing imported again
+        assert not marker.exists()
+    finally:
+        sys.modules.pop(name, None)
+
+
+@pytest.mark.parametrize("edit, match", [
+    ({"model": "lstm"}, r"\(verifier.json\): unknown verifier 'lstm'; registered: \[.*'gru'"),
+    ({"model": 3}, r"needs \"model\" \(a variant name\)"),
+    ({"config": {"allow_modules": ["evil_ckpt_mod"]}}, r"\"config\" holds \['allow_modules'\], which are not Config"),
+], ids=["unregistered", "not-a-name", "config-sets-allow-modules"])
+def test_checkpoint_metadata_is_checked(tmp_path, edit, match):
+    path = checkpoint.save(str(tmp_path / "ck"), model("gru"), "gru")
+    meta_path = tmp_path / "ck" / checkpoint.META
+    meta = json.loads(meta_path.read_text())
+    if "config" in edit:
+        meta["config"].update(edit["config"])
+    else:
+        meta.update(edit)
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=match):
+        checkpoint.load(path)

@@ -22,6 +22,7 @@ import numpy as np
 import websockets
 import websockets.sync.client
 from websockets.exceptions import InvalidHandshake, InvalidStatus
+from websockets.frames import CloseCode
 
 from corrector.policy import PolicyError, stack_replies, validate_reply, wire
 
@@ -46,16 +47,22 @@ class WebsocketPolicy:
         connect_timeout: s to keep retrying a refused connection; within one batch, once the server has
             been unreachable this long, the remaining requests fail at once.
         request_timeout: s to wait for one reply; a late reply fails that request and drops its connection.
+        max_frame_bytes: largest frame accepted from the server (metadata, replies); a larger one fails
+            that request and drops its connection. The default (~2.9 MB) is far above any (H, 7) reply.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, api_key: str | None = None, connections: int = 8,
-                 min_horizon: int = 5, connect_timeout: float = 30.0, request_timeout: float = 60.0):
+                 min_horizon: int = 5, connect_timeout: float = 30.0, request_timeout: float = 60.0,
+                 max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES):
         if connections < 1:
             raise ValueError(f"connections must be >= 1, got {connections}")
+        if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
+            raise ValueError(f"max_frame_bytes must be a positive int, got {max_frame_bytes!r}")
         self.host, self.port = host, port
         self.uri = f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
         self.connections, self.min_horizon = connections, min_horizon
         self.connect_timeout, self.request_timeout = connect_timeout, request_timeout
+        self.max_frame_bytes = max_frame_bytes
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self.last_errors: dict[int, str] = {}
         first, self.metadata = self._connect()
@@ -81,7 +88,7 @@ class WebsocketPolicy:
 
     def infer(self, obs: dict) -> dict:
         """One observation -> the server's reply with validated "actions" (H, 7) float32. Raises PolicyError
-        (a server-side error carries the server's traceback in its message)."""
+        (a server-side error carries the server's error text in its message)."""
         return self._call(self._pack(obs))
 
     def infer_batch(self, obs_list: list[dict]) -> np.ndarray:
@@ -138,7 +145,7 @@ class WebsocketPolicy:
         while True:
             try:
                 ws = websockets.sync.client.connect(
-                    self.uri, compression=None, max_size=None, additional_headers=self._headers,
+                    self.uri, compression=None, max_size=self.max_frame_bytes, additional_headers=self._headers,
                     open_timeout=max(deadline - time.monotonic(), FIRST_RETRY_S), close_timeout=CLOSE_TIMEOUT_S,
                     legacy=True)  # websockets >= 17.1: the connection itself, its lifetime managed by the pool
                 break
@@ -159,13 +166,14 @@ class WebsocketPolicy:
         try:
             frame = ws.recv(timeout=max(deadline - time.monotonic(), FIRST_RETRY_S))
             if isinstance(frame, str):
-                raise PolicyError(f"error in policy server {self.uri}:\n{frame}")
+                raise PolicyError(self._server_error(frame))
             metadata = wire.unpackb(frame)
             if not isinstance(metadata, dict):
                 raise PolicyError(f"{self.uri} sent a {type(metadata).__name__} as metadata; expected a dict")
         except (TimeoutError, websockets.ConnectionClosed, ValueError) as e:
             ws.close()
-            raise PolicyError(f"{self.uri} sent no valid metadata frame ({e!r}); is it an openpi policy server?") from e
+            raise PolicyError(self._too_big(e, "metadata frame") or
+                              f"{self.uri} sent no valid metadata frame ({e!r}); is it an openpi policy server?") from e
         except PolicyError:
             ws.close()
             raise
@@ -212,7 +220,19 @@ class WebsocketPolicy:
         except TimeoutError as e:
             raise PolicyError(f"no reply from {self.uri} within request_timeout={self.request_timeout:g} s") from e
         except (websockets.ConnectionClosed, OSError) as e:
-            raise PolicyError(f"connection to {self.uri} lost before the reply: {e}") from e
-        if isinstance(frame, str):  # openpi's servers send a traceback as text, then close
-            raise PolicyError(f"error in policy server {self.uri}:\n{frame}")
+            raise PolicyError(self._too_big(e, "reply") or f"connection to {self.uri} lost before the reply: {e}") from e
+        if isinstance(frame, str):  # a server's error (ours: one line; openpi's: a traceback), then it closes
+            raise PolicyError(self._server_error(frame))
         return frame
+
+    def _server_error(self, text: str) -> str:
+        return f"error in policy server {self.uri}: {text}"
+
+    def _too_big(self, error: Exception, what: str) -> str | None:
+        """If this client closed the connection because a frame exceeded max_frame_bytes, the message
+        saying so; else None."""
+        sent = error.sent if isinstance(error, websockets.ConnectionClosed) else None
+        if sent is None or sent.code != CloseCode.MESSAGE_TOO_BIG:
+            return None
+        return (f"{self.uri} sent a {what} over this client's limit ({sent.reason}); a valid reply (H, 7) "
+                f"is a few KB: raise max_frame_bytes only if this server's frames are legitimately larger")

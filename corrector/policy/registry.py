@@ -6,6 +6,9 @@ can build in-process.
 
     policy = make("noop", horizon=10)
     policy = from_spec("scripted:notice_prob=0.6,check_grasp=true")   # a command line's --policy
+
+A spec selects a registered name and never imports a module: a policy in your own code is available
+once your code (which calls `register`) is imported.
 """
 
 from __future__ import annotations

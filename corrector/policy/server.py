@@ -1,7 +1,7 @@
 """Serve a registered embedded policy over openpi's websocket protocol.
 
     python -m corrector.policy.server --policy noop [--host 127.0.0.1] [--port 8000] [--api-key K] \
-        [--policy-arg horizon=10 ...]
+        [--policy-arg horizon=10 ...] [--max-frame-bytes N]
 
 The protocol is that of openpi's `WebsocketPolicyServer`, so our `client.WebsocketPolicy` and openpi's
 `WebsocketClientPolicy` can both talk to it:
@@ -10,9 +10,15 @@ The protocol is that of openpi's `WebsocketPolicyServer`, so our `client.Websock
 - each request is a binary frame `packb(obs)`; the reply is `packb(policy.infer(obs))` plus
   "server_timing": {"infer_ms": time in infer, "prev_total_ms": server time for the previous request
   on this connection (from the second request on)};
-- on any error the server sends the traceback as a text frame and closes the connection with code
-  1011 (internal error);
+- on any error the server sends one text frame and closes the connection with code 1011 (internal
+  error), as openpi does; the text is one line, "ExceptionType: message" (openpi sends the traceback;
+  ours goes to the server's log only, so clients never see the server's code paths);
+- a frame over `--max-frame-bytes` (default `wire.DEFAULT_MAX_FRAME_BYTES`, ~2.9 MB: 8x the largest
+  valid observation) is refused from its header, before its payload is read: the client gets a
+  one-line "PayloadTooBig: ..." text frame, then close code 1009 (message too big);
 - `GET /healthz` answers 200 "OK\\n".
+
+An error ends only its own connection; the server goes on serving the others.
 
 The default host is 127.0.0.1. `--host 0.0.0.0` (openpi's default) exposes the policy on every network
 the machine is on; pair it with `--api-key`, which refuses connections lacking the header
@@ -35,17 +41,46 @@ import http
 import logging
 import threading
 import time
-import traceback
 
 import websockets
 import websockets.asyncio.server as ws_server
 from websockets.frames import CloseCode
+from websockets.protocol import State
 
 from corrector.policy import Policy, registry, wire
 
 logger = logging.getLogger(__name__)
 
-ERROR_CLOSE_REASON = "Internal server error. Traceback included in previous frame."  # openpi's wording
+ERROR_CLOSE_REASON = "Internal server error. Error included in previous frame."  # openpi's wording, minus the traceback
+
+
+def error_line(e: BaseException) -> str:
+    """What a client is told about a failed request: "ExceptionType: message", on one line."""
+    message = " ".join(str(e).split())  # a multi-line message folded onto one line
+    return f"{type(e).__name__}: {message}" if message else type(e).__name__
+
+
+class _Connection(ws_server.ServerConnection):
+    """A connection that answers an oversize frame as any other error: a one-line text frame first.
+
+    websockets reads a frame's size from its header and, over `max_size`, fails the connection
+    (`protocol.fail`: close frame 1009, stop reading) without buffering the payload. Wrapping that
+    call queues our text frame just ahead of the close frame, so openpi's clients, which look for a
+    text frame, report why instead of a bare close.
+    """
+
+    def __init__(self, protocol, *args, **kwargs):
+        super().__init__(protocol, *args, **kwargs)
+        fail = protocol.fail
+
+        def fail_with_error_frame(code: int, reason: str = "") -> None:
+            if code == CloseCode.MESSAGE_TOO_BIG and protocol.state is State.OPEN:
+                logger.warning("refused a frame from %s: %s", self.remote_address, reason)
+                protocol.send_text(f"PayloadTooBig: {reason}; send smaller frames, or start the server with a larger "
+                                   "--max-frame-bytes".encode())
+            fail(code, reason)
+
+        protocol.fail = fail_with_error_frame
 
 
 def _timed_infer(policy: Policy, obs: dict) -> tuple[dict, float]:
@@ -65,9 +100,9 @@ class ServerHandle:
     (code 1001) and returns once the inference in flight, if any, has finished. Also a context manager.
     """
 
-    def __init__(self, policy: Policy, host: str, port: int, api_key: str | None):
+    def __init__(self, policy: Policy, host: str, port: int, api_key: str | None, max_frame_bytes: int):
         self.policy, self.host, self.port = policy, host, port
-        self._api_key = api_key
+        self._api_key, self.max_frame_bytes = api_key, max_frame_bytes
         # One worker: inference calls are serialized, the event loop stays free for I/O.
         self._infer_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-infer")
         self._ready = threading.Event()
@@ -91,7 +126,8 @@ class ServerHandle:
     async def _main(self) -> None:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         try:
-            server = await ws_server.serve(self._handle, self.host, self.port, compression=None, max_size=None,
+            server = await ws_server.serve(self._handle, self.host, self.port, compression=None,
+                                           max_size=self.max_frame_bytes, create_connection=_Connection,
                                            process_request=self._process_request)
         except BaseException as e:  # e.g. the port is taken: re-raised in the thread that called serve()
             self._startup_error = e
@@ -134,10 +170,10 @@ class ServerHandle:
                 prev_total_ms = (time.monotonic() - t0) * 1000
         except websockets.ConnectionClosed:
             pass
-        except Exception:
-            logger.exception("request from %s failed", ws.remote_address)
-            try:  # as openpi: the traceback goes to the client, which cannot see our logs
-                await ws.send(traceback.format_exc())
+        except Exception as e:
+            logger.exception("request from %s failed", ws.remote_address)  # the traceback stays in our log
+            try:
+                await ws.send(error_line(e))
                 await ws.close(code=CloseCode.INTERNAL_ERROR, reason=ERROR_CLOSE_REASON)
             except websockets.ConnectionClosed:
                 pass
@@ -160,13 +196,18 @@ class ServerHandle:
         self.close()
 
 
-def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None) -> ServerHandle:
+def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, *,
+          max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES) -> ServerHandle:
     """Start serving `policy` on ws://host:port in a background thread; returns once it listens.
 
     port 0 picks a free port (read it from `.port`). With `api_key`, connections must send
-    `Authorization: Api-Key <api_key>`.
+    `Authorization: Api-Key <api_key>`. A request frame over `max_frame_bytes` is refused with an
+    error frame and closes that connection.
     """
-    handle = ServerHandle(policy, host, port, api_key)
+    if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
+        raise ValueError(f"max_frame_bytes must be a positive int, got {max_frame_bytes!r}; the default, "
+                         f"{wire.DEFAULT_MAX_FRAME_BYTES}, fits two 224 x 224 views with 8x headroom")
+    handle = ServerHandle(policy, host, port, api_key, max_frame_bytes)
     handle._start()
     return handle
 
@@ -186,13 +227,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--host", default="127.0.0.1", help="bind address; 0.0.0.0 exposes the server to the network")
     ap.add_argument("--port", type=int, default=8000, help="0 picks a free port")
     ap.add_argument("--api-key", default=None, help="require the header 'Authorization: Api-Key KEY'")
+    ap.add_argument("--max-frame-bytes", type=int, default=wire.DEFAULT_MAX_FRAME_BYTES, metavar="N",
+                    help="largest request frame accepted (default %(default)s: 8x a LIBERO observation with two "
+                         "224 x 224 views); larger ones get an error frame")
     args = ap.parse_args(argv)
+    if args.max_frame_bytes < 1:
+        ap.error(f"--max-frame-bytes must be >= 1, got {args.max_frame_bytes}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         policy = registry.make(args.policy, **dict(args.policy_arg))
     except ValueError as e:
         ap.error(str(e))
-    with serve(policy, args.host, args.port, args.api_key) as server:
+    with serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes) as server:
         print(f"serving {args.policy} on {server.uri}", flush=True)
         try:
             server.wait()

@@ -23,6 +23,17 @@ from typing import Any
 import msgpack
 import numpy as np
 
+# Frame-size cap, both directions (server: requests; client: metadata and replies). The largest valid
+# frame is an observation: two uint8 views of 224 x 224 x 3 (openpi's LIBERO input: agent view, wrist)
+# plus state (8,), prompt, the privileged/* keys and msgpack's tags, which stay under 64 KiB
+# (tests/test_policy_ws.py packs a maximal observation against this bound). A reply (H, 7) float64 is
+# 56 bytes a row.
+IMAGE_BYTES = 224 * 224 * 3
+LARGEST_OBSERVATION_BYTES = 2 * IMAGE_BYTES + 64 * 1024
+# 8x headroom (~2.9 MB): a schema of four views at 448 x 448 still fits, while a multi-GB frame is
+# refused from its header, before the server buffers any of it.
+DEFAULT_MAX_FRAME_BYTES = 8 * LARGEST_OBSERVATION_BYTES
+
 _REFUSED_KINDS = {
     "O": "object arrays would need pickle; send a numeric array, or a str / list of str",
     "V": "structured or void arrays have no portable layout; send each field as its own array",
