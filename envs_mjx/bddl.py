@@ -58,7 +58,6 @@ Errors are raised as :class:`BDDLError` with ``path:line: message``.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import difflib
 import enum
@@ -73,7 +72,7 @@ from dataclasses import dataclass
 from importlib.resources.abc import Traversable
 from typing import Union
 
-from envs_mjx import libero_data
+from envs_mjx import cli, libero_data
 
 __all__ = [
     "BDDLError",
@@ -877,12 +876,10 @@ def _resolve(target: str) -> TaskSpec | list[str]:
     )
 
 
+@cli.command
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; returns the exit status."""
-    parser = argparse.ArgumentParser(
-        prog="python -m envs_mjx.bddl",
-        description="Parse LIBERO BDDL task files.",
-    )
+    """Command-line entry point; returns the exit status (2: a file that does not parse)."""
+    parser = cli.parser("Parse LIBERO BDDL task files.", prog="python -m envs_mjx.bddl")
     parser.add_argument(
         "target",
         nargs="?",
@@ -896,17 +893,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.check_all == (args.target is not None):
         parser.error("give exactly one of TARGET or --check-all")
-    try:
+    with cli.bad_input(BDDLError, OSError):
         if args.check_all:
             counts = check_all()
             for suite, count in counts.items():
                 print(f"{suite}: {count} files")
-            print(json.dumps({**counts, "total": sum(counts.values())}))
+            cli.emit({**counts, "total": sum(counts.values())})
             return 0
         result = _resolve(args.target)
-    except (BDDLError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     if isinstance(result, list):
         print("\n".join(result))
     else:

@@ -35,7 +35,6 @@ lock, so concurrent processes (pytest-xdist workers) download once and never see
 
 from __future__ import annotations
 
-import argparse
 import ast
 import contextlib
 import dataclasses
@@ -52,6 +51,8 @@ import zipfile
 from collections.abc import Iterator, Sequence
 
 import numpy as np
+
+from envs_mjx import cli
 
 __all__ = [
     "ASSETS",
@@ -485,21 +486,17 @@ def task_language(task: str) -> str:
 # --------------------------------------------------------------------------
 
 
+@cli.command
 def main(argv: Sequence[str] | None = None) -> int:
     """Fetches the data (or with ``--assets`` the assets) and prints the folder."""
-    parser = argparse.ArgumentParser(
-        prog="python -m envs_mjx.libero_data",
-        description=f"Fetch LIBERO's data into the cache (${CACHE_ENV}, default {cache_root()}).",
-    )
+    parser = cli.parser(f"Fetch LIBERO's data into the cache (${CACHE_ENV}, default {cache_root()}).",
+                        prog="python -m envs_mjx.libero_data")
     parser.add_argument(
         "--assets", action="store_true", help=f"fetch the asset models (~{ASSETS.size}) instead"
     )
     args = parser.parse_args(argv)
-    try:
+    with cli.bad_input(LiberoDataError):
         print(assets_dir() if args.assets else data_dir())
-    except LiberoDataError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
     return 0
 
 

@@ -31,7 +31,7 @@ import subprocess
 import sys
 import time
 
-from envs_mjx import images
+from envs_mjx import cli, images
 
 DEFAULT_ARCH = 90  # H100 and H200
 RENDER_RES = (images.VERIFIER_RES, images.POLICY_RENDER)  # the verifier's views, the policy cameras
@@ -136,10 +136,11 @@ def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
             "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
 
 
+@cli.command
 def main(argv=None) -> int:
     from envs_mjx import suites
 
-    ap = argparse.ArgumentParser(prog="python -m envs_mjx.precompile", description=__doc__.split("\n\n")[0])
+    ap = cli.parser(__doc__.split("\n\n")[0], prog="python -m envs_mjx.precompile")
     ap.add_argument("--suites", default="libero_object,libero_spatial")
     ap.add_argument("--tasks", default="all", help="comma-separated task indices, or all")
     ap.add_argument("--arch", type=int, default=DEFAULT_ARCH, help="CUDA compute capability x 10 (90: H100/H200)")
@@ -153,24 +154,22 @@ def main(argv=None) -> int:
     try:
         res = tuple(int(r) for r in args.res.split(","))
     except ValueError:
-        ap.error(f"--res {args.res!r}: expected comma-separated integers such as 112,256")
+        cli.fail(f"--res {args.res!r}: expected comma-separated integers such as 112,256")
     if args.arch < 50:
-        ap.error(f"--arch {args.arch}: expected a compute capability times ten, e.g. 90 for sm_90 (H100)")
+        cli.fail(f"--arch {args.arch}: expected a compute capability times ten, e.g. 90 for sm_90 (H100)")
     formats = FORMATS if args.format == "both" else (args.format,)
     if args.cache_dir:
         os.environ["WARP_CACHE_PATH"] = os.path.abspath(args.cache_dir)
     if args.one:
         suite, task = args.one.rsplit(":", 1)
-        print(json.dumps(_one(suite, int(task), args.arch, res, formats)))
+        cli.emit(_one(suite, int(task), args.arch, res, formats))
         return 0
 
     jobs = []
     for suite in args.suites.split(","):
-        try:
+        with cli.bad_input():
             suites.get_suite(suite)
             tasks = suites.parse_task_list(suite, None if args.tasks == "all" else args.tasks)
-        except ValueError as e:
-            ap.error(str(e))
         jobs += [(suite, t) for t in tasks]
 
     from tqdm import tqdm
@@ -191,8 +190,8 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     wp.init()
     cache = wp.config.kernel_cache_dir
-    print(json.dumps({"arch": args.arch, "tasks": len(done), "modules_compiled": sum(d["modules"] for d in done),
-                      "cache_dir": cache, "seconds": round(time.time() - t0, 1), "per_task": done}))
+    cli.emit({"arch": args.arch, "tasks": len(done), "modules_compiled": sum(d["modules"] for d in done),
+              "cache_dir": cache, "seconds": round(time.time() - t0, 1), "per_task": done})
     return 0
 
 

@@ -8,8 +8,6 @@ each image at the top). Prints one JSON line last.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 
@@ -18,9 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image, ImageDraw
 
+from envs_mjx import cli
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+@cli.command
+def main(argv=None) -> int:
+    ap = cli.parser(__doc__)
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--out", required=True)
     ap.add_argument("--res", type=int, default=128)
@@ -29,11 +30,8 @@ def main(argv=None):
     from envs_mjx import scene, suites
     from envs_mjx.env import Env
 
-    try:
+    with cli.bad_input():
         tasks = suites.parse_task_list(args.suite, args.tasks)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     label_w = 28
     rows = []
     for i in tasks:
@@ -48,7 +46,7 @@ def main(argv=None):
     sheet = Image.fromarray(np.concatenate(rows, axis=0))
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     sheet.save(args.out, optimize=True)
-    print(json.dumps({"suite": args.suite, "out": args.out, "tasks": tasks, "size": sheet.size}))
+    cli.emit({"suite": args.suite, "out": args.out, "tasks": tasks, "size": sheet.size})
     return 0
 
 

@@ -18,21 +18,31 @@ Tables:
               the episodes per condition, may be raised by a rerun to add seeds)
 
     store = Store.open("results/NAME", protocol)   # creates, or checks the protocol matches
-    store.done_keys("libero_object", 0)            # {(suite, task, config, condition, seed), ...}
+    with store.writer(shard="0/10"):               # one writer per folder (or per shard)
+        store.done_keys("libero_object", 0)        # {(suite, task, config, condition, seed), ...}
     store.insert(rows)                             # one transaction
     store.records(config="rule_prompt")            # [dict], JSON columns decoded
+
+A store is never overwritten: a file that is not a readable results store (0 bytes, truncated,
+another format) fails with `StoreError` naming it. Episodes whose policy failed are not stored as
+outcomes (`eval.run` leaves them out); rows of an older store that carry a `policy_error` are not
+counted as done, so a rerun runs them again and replaces them.
 
     python -m eval.store merge results/ALL results/host0 results/host1   # pool folders of one protocol
 """
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import datetime
+import fcntl
 import json
 import os
 import sqlite3
 import sys
+from collections.abc import Iterator
+
+from envs_mjx import cli
 
 FILENAME = "results.sqlite"
 SCHEMA_VERSION = 1
@@ -64,8 +74,16 @@ CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 """
 
 
-class ProtocolMismatch(ValueError):
+class StoreError(ValueError):
+    """A results folder that cannot be used as it is (not a store, corrupt, unwritable, busy). The
+    message names the file and what to do; nothing in it was changed."""
+
+
+class ProtocolMismatch(StoreError):
     """The folder holds results made under other settings."""
+
+
+LOCK_NAME = ".writer.lock"  # beside results.sqlite: held by every process writing the folder
 
 
 class Store:
@@ -83,12 +101,28 @@ class Store:
         once learned_prompt joins a run). Without `protocol` the store must exist (for reading).
         """
         path = os.path.join(folder, FILENAME)
+        if os.path.exists(folder) and not os.path.isdir(folder):
+            raise StoreError(f"{folder} is a file, not a results folder; pass a folder path to --out")
         if protocol is None and not os.path.exists(path):
             raise FileNotFoundError(f"no {FILENAME} in {folder}; write one with python -m eval.run --out {folder}")
-        os.makedirs(folder, exist_ok=True)
-        conn = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S)
-        with conn:
-            conn.executescript(_SCHEMA)
+        if os.path.exists(path):
+            _check_header(path)
+        try:
+            os.makedirs(folder, exist_ok=True)
+            conn = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S)
+        except (OSError, sqlite3.OperationalError) as e:
+            raise StoreError(f"cannot create {path} ({e}); pass an --out folder you can write") from e
+        try:
+            with conn:
+                conn.executescript(_SCHEMA)
+            _check_integrity(conn, path)
+        except sqlite3.DatabaseError as e:
+            conn.close()
+            raise StoreError(f"{path} is not a readable results store ({e}); it was left untouched: move it "
+                             "away (or restore a copy) and rerun") from e
+        except StoreError:
+            conn.close()
+            raise
         store = cls(folder, conn)
         if protocol is not None:
             try:
@@ -118,15 +152,43 @@ class Store:
         return {k: json.loads(v) for k, v in self.conn.execute("SELECT key, value FROM meta")}
 
     def done_keys(self, suite: str | None = None, task: int | None = None) -> set[tuple]:
-        """{(suite, task, config, condition, seed)} of the stored episodes (of one suite / task)."""
+        """{(suite, task, config, condition, seed)} of the stored outcomes (of one suite / task); rows
+        with a `policy_error` are not outcomes and are left for a rerun."""
         where, args = _where(suite=suite, task=task)
+        where = f"{where} AND policy_error IS NULL" if where else " WHERE policy_error IS NULL"
         return set(self.conn.execute(f"SELECT {', '.join(DONE_KEY)} FROM episodes{where}", args))
 
+    def errored(self) -> int:
+        """Rows that carry a `policy_error` (an older store's; a rerun replaces them)."""
+        return self.conn.execute("SELECT COUNT(*) FROM episodes WHERE policy_error IS NOT NULL").fetchone()[0]
+
     def insert(self, rows: list[dict]) -> None:
-        """All rows (see `row`) in one transaction: all are stored or, on any error, none."""
+        """All rows (see `row`) in one transaction: all are stored or, on any error, none. A row
+        replaces a stored row of its key only where that one carries a `policy_error`."""
         with self.conn:
+            keys = [tuple(r[c] for c in KEY) for r in rows]
+            self.conn.executemany(f"DELETE FROM episodes WHERE {' AND '.join(f'{c} = ?' for c in KEY)} "
+                                  "AND policy_error IS NOT NULL", keys)
             self.conn.executemany(f"INSERT INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
                                   [tuple(r[c] for c in COLUMNS) for r in rows])
+
+    @contextlib.contextmanager
+    def writer(self, shard: str | None = None) -> Iterator[None]:
+        """Holds the folder's writer lock while the block writes: a second writer of the same folder
+        (or of the same `shard`, "I/N") fails at once with StoreError. Shards of one folder write
+        side by side (their keys are disjoint); a run without a shard excludes every other writer.
+        The lock is an advisory `flock`, released when the process ends however it ends."""
+        path = os.path.join(self.folder, LOCK_NAME)
+        files = []
+        try:
+            files.append(_flock(path, shared=shard is not None, what=f"{self.folder} (a run without --shard)"))
+            if shard is not None:
+                tag = shard.replace("/", "-of-")
+                files.append(_flock(f"{path}.{tag}", shared=False, what=f"shard {shard} of {self.folder}"))
+            yield
+        finally:
+            for f in reversed(files):
+                f.close()
 
     def records(self, **filters) -> list[dict]:
         """Rows as dicts (success as bool, JSON columns decoded), in key order; filters are column=value."""
@@ -137,7 +199,12 @@ class Store:
             r = dict(zip(COLUMNS, values))
             r["success"] = bool(r["success"])
             for c in JSON_COLUMNS:
-                r[c] = json.loads(r[c])
+                try:
+                    r[c] = json.loads(r[c])
+                except (TypeError, ValueError) as e:
+                    key = ", ".join(f"{k}={r[k]}" for k in KEY)
+                    raise StoreError(f"{self.path}: episode ({key}) has unreadable {c} JSON ({e}); the store was "
+                                     "edited or damaged: delete that row (sqlite3) and rerun eval.run to redo it") from e
             out.append(r)
         return out
 
@@ -162,6 +229,43 @@ def row(suite: str, task: int, config: str, episode: int, record: dict, wall_s: 
             "triggers": json.dumps(record["triggers"], sort_keys=True),
             "batch_wall_s": wall_s, "batch_worlds": worlds, "device": device,
             "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+_SQLITE_MAGIC = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite 3 database file
+
+
+def _check_header(path: str) -> None:
+    """StoreError unless `path` starts like an SQLite database (a 0-byte file is refused too: SQLite
+    would silently make it a new, empty store)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_SQLITE_MAGIC))
+    except OSError as e:
+        raise StoreError(f"cannot read {path} ({e}); check its permissions") from e
+    if head != _SQLITE_MAGIC:
+        what = "is empty (0 bytes)" if not head else "is not an SQLite database"
+        raise StoreError(f"{path} {what}; it was left untouched: move it away (or restore a copy) and rerun")
+
+
+def _check_integrity(conn: sqlite3.Connection, path: str) -> None:
+    """StoreError naming what SQLite found if the file is damaged (e.g. truncated by a full disk)."""
+    found = [r[0] for r in conn.execute("PRAGMA quick_check")]
+    if found != ["ok"]:
+        raise StoreError(f"{path} is damaged ({'; '.join(found[:3])}); it was left untouched: move it away (or "
+                         "restore a copy) and rerun")
+
+
+def _flock(path: str, shared: bool, what: str):
+    """An open file holding an flock on `path` (shared or exclusive), or StoreError if another
+    process holds a conflicting one."""
+    f = open(path, "a+")  # held open for the lock's lifetime; the caller closes it
+    try:
+        fcntl.flock(f, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.close()
+        raise StoreError(f"another process is writing {what}; wait for it to finish (or stop it), or write to "
+                         "another --out folder") from None
+    return f
 
 
 def _canonical(value) -> str:
@@ -197,7 +301,7 @@ def merge(out: str, folders: list[str]) -> int:
         with Store.open(folder) as src:
             proto = {k: v for k, v in src.protocol().items() if k != "schema_version"}
             rows = [dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes")]
-        with Store.open(out, proto) as dst:
+        with Store.open(out, proto) as dst, dst.writer():
             have = {tuple(r[c] for c in KEY): r for r in
                     (dict(zip(COLUMNS, v)) for v in dst.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes"))}
             new = []
@@ -213,19 +317,17 @@ def merge(out: str, folders: list[str]) -> int:
     return added
 
 
+@cli.command
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Results store tools.")
+    ap = cli.parser("Results store tools.")
     sub = ap.add_subparsers(dest="what", required=True)
     m = sub.add_parser("merge", help="pool results folders of one protocol into OUT")
     m.add_argument("out")
     m.add_argument("folders", nargs="+")
     args = ap.parse_args(argv)
-    try:
+    with cli.bad_input():
         n = merge(args.out, args.folders)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps({"out": args.out, "added": n}))
+    cli.emit({"out": args.out, "added": n})
     return 0
 
 

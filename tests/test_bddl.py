@@ -393,10 +393,10 @@ def test_cli_prints_spec_json():
     assert spec["regions"]["floor_bin_region"]["ranges"] == [[-0.01, 0.25, 0.01, 0.27]]
 
 
-def test_cli_malformed_file_exits_1_without_traceback(tmp_path):
+def test_cli_malformed_file_exits_2_without_traceback(tmp_path):
     path = tmp_path / "bad.bddl"
     path.write_text(edit(19, None))
     result = run_cli(str(path))
-    assert result.returncode == 1
+    assert result.returncode == 2
     assert f"{path}:18: expected ')' to close '(define'" in result.stderr
     assert "Traceback" not in result.stderr

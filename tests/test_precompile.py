@@ -56,7 +56,5 @@ def test_a_launch_block_size_gets_its_own_variant():
     (["--format", "fatbin"], "invalid choice"),
 ])
 def test_bad_input_exits_2_and_says_what_to_change(argv, says, capsys):
-    with pytest.raises(SystemExit) as e:
-        precompile.main(argv)
-    assert e.value.code == 2
+    assert precompile.main(argv) == 2
     assert says in capsys.readouterr().err

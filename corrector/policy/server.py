@@ -39,6 +39,7 @@ import concurrent.futures
 import hmac
 import http
 import logging
+import sys
 import threading
 import time
 
@@ -48,6 +49,7 @@ from websockets.frames import CloseCode
 from websockets.protocol import State
 
 from corrector.policy import Policy, registry, wire
+from envs_mjx import cli
 
 logger = logging.getLogger(__name__)
 
@@ -219,8 +221,9 @@ def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+@cli.command
+def main(argv: list[str] | None = None) -> int:
+    ap = cli.parser(__doc__)
     ap.add_argument("--policy", default="noop", help=f"registered policy name ({', '.join(registry.names())})")
     ap.add_argument("--policy-arg", action="append", default=[], type=_parse_policy_arg, metavar="KEY=VALUE",
                     help="keyword argument for the policy factory; repeat for several")
@@ -234,17 +237,16 @@ def main(argv: list[str] | None = None) -> None:
     if args.max_frame_bytes < 1:
         ap.error(f"--max-frame-bytes must be >= 1, got {args.max_frame_bytes}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
+    with cli.bad_input():
         policy = registry.make(args.policy, **dict(args.policy_arg))
-    except ValueError as e:
-        ap.error(str(e))
     with serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes) as server:
         print(f"serving {args.policy} on {server.uri}", flush=True)
         try:
             server.wait()
         except KeyboardInterrupt:
-            pass
+            print("stopped", file=sys.stderr)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""The one command-line convention of every `python -m` entry point in this project.
+
+It lives in `envs_mjx`, the bottom layer, so that every package can use it without importing
+upward. A command is argparse with the module docstring as its help, and a `main(argv) -> int`
+under `@cli.command`, which applies the error convention (so tests calling `main([...])` get the
+exit status, never a traceback for bad input):
+
+    @cli.command
+    def main(argv=None) -> int:
+        args = cli.parser(__doc__).parse_args(argv)
+        with cli.bad_input():            # ValueError / FileNotFoundError here -> one line, exit 2
+            grid = parse(args)
+        ...
+        cli.emit({"suite": ..., ...})    # the JSON line every command prints last
+        return 0
+
+    if __name__ == "__main__":
+        sys.exit(main())
+
+Exit codes: 0 done, 1 a failure while working (a bug: its traceback is printed), 2 bad input
+(a flag, a file, a protocol mismatch: one line saying what was wrong and what to do; argparse's
+own errors exit 2 as well), 130 interrupted (Ctrl-C: one line, no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import json
+import sys
+from typing import Callable, Iterator, Sequence
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
+
+
+class UsageError(Exception):
+    """Bad input from the command line or a file it names. The message says what was wrong and
+    what to pass instead; `run` prints it as one line and exits 2."""
+
+
+def parser(doc: str | None, prog: str | None = None) -> argparse.ArgumentParser:
+    """An argument parser whose help is the module docstring, verbatim (examples keep their layout)."""
+    return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+@contextlib.contextmanager
+def bad_input(*kinds: type[BaseException]) -> Iterator[None]:
+    """Turns the validation errors raised inside into `UsageError` (exit 2 with their message).
+
+    Default kinds: ValueError and FileNotFoundError, which this project's validators raise with a
+    message meant for the user. Wrap validation only, not the work itself, so that a bug deeper in
+    never reads as bad input.
+    """
+    caught = kinds or (ValueError, FileNotFoundError)
+    try:
+        yield
+    except UsageError:
+        raise
+    except caught as e:
+        raise UsageError(str(e)) from e
+
+
+def fail(message: str) -> None:
+    """Stops the command for bad input: `message` says what was wrong and what to do."""
+    raise UsageError(message)
+
+
+def emit(result: dict) -> None:
+    """Prints the command's result as the one JSON line scripts read (the last line of stdout)."""
+    print(json.dumps(result), flush=True)
+
+
+def command(main: Callable[[Sequence[str] | None], int | None]) -> Callable[[Sequence[str] | None], int]:
+    """Decorates a command's `main(argv)` so that it returns its exit status under the convention."""
+
+    @functools.wraps(main)
+    def wrapped(argv: Sequence[str] | None = None) -> int:
+        return call(main, argv)
+
+    return wrapped
+
+
+def call(main: Callable[[Sequence[str] | None], int | None], argv: Sequence[str] | None = None) -> int:
+    """`main(argv)`'s exit status under the convention: bad input and Ctrl-C as one line on stderr;
+    argparse's own exits (bad flags: 2, `--help`: 0) are returned as statuses too."""
+    try:
+        return int(main(argv) or 0)
+    except SystemExit as e:  # argparse, or sys.exit(...) deep in a command
+        if e.code is None or isinstance(e.code, int):
+            return e.code or 0
+        print(f"error: {e.code}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED

@@ -1,0 +1,101 @@
+"""The results store refuses what it cannot use and never overwrites it; policy failures are not
+outcomes; one writer per folder (or shard)."""
+
+from __future__ import annotations
+
+import os
+import re
+import sqlite3
+
+import pytest
+
+from eval import store as store_mod
+from eval.store import Store, StoreError
+
+PROTOCOL = {"policy": "scripted", "episodes_per_condition": 2}
+
+
+def record(seed: int, success=True, policy_error=None) -> dict:
+    return {"condition": "clean", "seed": seed, "success": success, "steps": 10, "policy_error": policy_error,
+            "triggers": [], "recovery_actions": 0, "perturbation": {"target": None}}
+
+
+def rows(*recs) -> list[dict]:
+    return [store_mod.row("libero_object", 0, "no_assist", r["seed"], r) for r in recs]
+
+
+def make_store(folder, *recs) -> str:
+    with Store.open(str(folder), PROTOCOL) as s:
+        s.insert(rows(*recs))
+    return os.path.join(folder, store_mod.FILENAME)
+
+
+@pytest.mark.parametrize("content, says", [
+    (b"", "is empty (0 bytes)"),
+    (b"not a database at all" * 10, "is not an SQLite database"),
+])
+def test_a_store_that_is_not_one_is_refused_and_left_untouched(tmp_path, content, says):
+    path = tmp_path / store_mod.FILENAME
+    path.write_bytes(content)
+    for protocol in (PROTOCOL, None):
+        with pytest.raises(StoreError, match=re.escape(says)):
+            Store.open(str(tmp_path), protocol)
+    assert path.read_bytes() == content
+
+
+def test_a_truncated_store_is_refused_and_left_untouched(tmp_path):
+    path = make_store(tmp_path, *(record(i) for i in range(400)))
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:
+        f.truncate(size // 2)
+    damaged = open(path, "rb").read()
+    with pytest.raises(StoreError, match="left untouched"):
+        Store.open(str(tmp_path), PROTOCOL)
+    assert open(path, "rb").read() == damaged
+
+
+def test_out_naming_a_file_or_an_unwritable_place(tmp_path):
+    f = tmp_path / "results"
+    f.write_text("x")
+    with pytest.raises(StoreError, match="is a file, not a results folder"):
+        Store.open(str(f), PROTOCOL)
+    with pytest.raises(StoreError, match="cannot create"):
+        Store.open(str(f / "sub"), PROTOCOL)
+
+
+def test_corrupt_json_in_a_record_names_the_episode(tmp_path):
+    path = make_store(tmp_path, record(0), record(1))
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE episodes SET triggers = '[{broken' WHERE seed = 1")
+    with Store.open(str(tmp_path)) as s, pytest.raises(StoreError, match=r"seed=1.*unreadable triggers JSON"):
+        s.records()
+
+
+def test_policy_errors_are_not_done_and_a_rerun_replaces_them(tmp_path):
+    make_store(tmp_path, record(0), record(1, success=False, policy_error="server gone"))
+    with Store.open(str(tmp_path), PROTOCOL) as s:
+        assert {k[4] for k in s.done_keys()} == {0}
+        assert s.errored() == 1
+        s.insert(rows(record(1)))
+        assert s.errored() == 0
+        assert [r["success"] for r in s.records()] == [True, True]
+        with pytest.raises(sqlite3.IntegrityError):  # an outcome is never replaced
+            s.insert(rows(record(0, success=False)))
+
+
+def test_one_writer_per_folder_and_per_shard(tmp_path):
+    make_store(tmp_path, record(0))
+    with Store.open(str(tmp_path)) as a, Store.open(str(tmp_path)) as b:
+        with a.writer():
+            with pytest.raises(StoreError, match="another process is writing"):
+                with b.writer():
+                    pass
+            with pytest.raises(StoreError, match="another process is writing"):
+                with b.writer(shard="0/2"):
+                    pass
+        with a.writer(shard="0/2"), b.writer(shard="1/2"):  # shards write side by side
+            with pytest.raises(StoreError, match="shard 0/2"):
+                with Store.open(str(tmp_path)) as c, c.writer(shard="0/2"):
+                    pass
+        with b.writer():  # released
+            pass
