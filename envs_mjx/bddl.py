@@ -356,15 +356,23 @@ class _List:
     def label(self) -> str:
         """How errors quote the list: ``'(:regions'``."""
         if self.items and isinstance(self.items[0], _Atom):
-            return f"'({self.items[0].text}'"
+            return f"'({_clip(self.items[0].text)}'"
         return "'('"
 
 
 _Node = Union[_Atom, _List]
 
 
+_CLIP = 60  # characters of a token an error message quotes (a file may hold one of megabytes)
+
+
+def _clip(text: str) -> str:
+    """`text` as an error message quotes it: whole if short, else its start and its length."""
+    return text if len(text) <= _CLIP else f"{text[:_CLIP]}... ({len(text):,} characters)"
+
+
 def _describe(node: _Node) -> str:
-    return f"'{node.text}'" if isinstance(node, _Atom) else f"list {node.label()}"
+    return f"'{_clip(node.text)}'" if isinstance(node, _Atom) else f"list {node.label()}"
 
 
 def _tokens(text: str) -> Iterator[tuple[str, str, int]]:
@@ -391,7 +399,7 @@ def _read(text: str, path: str) -> _List:
         if top is not None:
             raise BDDLError(
                 f"expected end of file after {top.label()} opened at line {top.line}"
-                f" was closed, found '{value}'",
+                f" was closed, found '{_clip(value)}'",
                 path,
                 line,
             )
@@ -406,7 +414,7 @@ def _read(text: str, path: str) -> _List:
                 top = node
         else:
             if not stack:
-                raise BDDLError(f"expected '(' to start '(define ...', found '{value}'", path, line)
+                raise BDDLError(f"expected '(' to start '(define ...', found '{_clip(value)}'", path, line)
             stack[-1][0].append(_Atom(value, line))
     if stack:
         items, open_line = stack[-1]
@@ -542,7 +550,7 @@ class _Builder:
             raise self.error(section, f"expected '({_SEC_DOMAIN} {DOMAIN})'")
         value = self.atom(section.items[1], f"'{DOMAIN}' in '({_SEC_DOMAIN}'")
         if value.casefold() != DOMAIN:
-            raise self.error(section.items[1], f"expected domain '{DOMAIN}', found '{value}'")
+            raise self.error(section.items[1], f"expected domain '{DOMAIN}', found '{_clip(value)}'")
 
     def language(self, section: _List) -> str:
         words = [self.atom(node, "a word of the instruction") for node in section.items[1:]]
@@ -815,10 +823,14 @@ def parse_file(path: PathLike, suite: str | None = None) -> TaskSpec:
         BDDLError: the file is malformed.
         OSError: the file cannot be read.
     """
-    if isinstance(path, (str, os.PathLike)):
-        text = pathlib.Path(path).read_text(encoding="utf-8")
-    else:
-        text = path.read_text(encoding="utf-8")
+    try:
+        if isinstance(path, (str, os.PathLike)):
+            text = pathlib.Path(path).read_text(encoding="utf-8")
+        else:
+            text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise BDDLError(f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); BDDL files are "
+                        "plain text: pass a .bddl file", str(path)) from None
     if suite is None:
         suite = _suite_of(path)
     return parse_text(text, str(path), suite)

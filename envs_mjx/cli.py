@@ -41,7 +41,11 @@ class UsageError(Exception):
 
 
 def parser(doc: str | None, prog: str | None = None) -> argparse.ArgumentParser:
-    """An argument parser whose help is the module docstring, verbatim (examples keep their layout)."""
+    """An argument parser whose help is the module docstring, verbatim (examples keep their layout),
+    named as the user typed the command (`python -m package.module`)."""
+    if prog is None:
+        spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        prog = f"python -m {spec.name}" if spec is not None and spec.name else None
     return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
 
 

@@ -15,8 +15,8 @@ class NoopPolicy:
     """Every observation -> zero eef deltas, gripper open, for `horizon` steps. Ignores the observation."""
 
     def __init__(self, horizon: int = 10):
-        if horizon < 1:
-            raise ValueError(f"horizon must be >= 1 action, got {horizon}")
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1 (actions per chunk), got {horizon!r}")
         self.horizon = horizon
         self.metadata = {"policy": "noop", "action_horizon": horizon}
         self.last_errors: dict[int, str] = {}

@@ -14,6 +14,7 @@ once your code (which calls `register`) is imported.
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 
 from corrector.policy import Policy
@@ -48,7 +49,17 @@ def make(name: str, **kwargs) -> Policy:
     _load_builtins()
     if name not in _FACTORIES:
         raise ValueError(f"unknown policy {name!r}; registered: {', '.join(sorted(_FACTORIES))}")
-    return _FACTORIES[name](**kwargs)
+    factory = _FACTORIES[name]
+    try:
+        accepted = inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # a builtin without a signature: let the call say
+        accepted = None
+    if accepted is not None and not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
+        unknown = sorted(set(kwargs) - set(accepted))
+        if unknown:
+            raise ValueError(f"policy {name!r} takes no argument {', '.join(map(repr, unknown))}; its arguments: "
+                             f"{', '.join(accepted) or '(none)'}")
+    return factory(**kwargs)
 
 
 def _load_builtins() -> None:

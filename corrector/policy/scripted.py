@@ -73,6 +73,10 @@ class ScriptedConfig:
     def __post_init__(self):
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             raise ValueError(f"horizon must be an integer >= 1 (actions per chunk), got {self.horizon!r}")
+        for name in ("notice_prob", "track_ratio"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{name} must be a number, got {value!r}")
         if not 0.0 <= self.notice_prob <= 1.0:
             raise ValueError(f"notice_prob must be in [0, 1] (chance per query of perceiving target and goal), "
                              f"got {self.notice_prob!r}")

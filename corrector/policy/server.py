@@ -214,6 +214,17 @@ def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: st
     return handle
 
 
+def _port(text: str) -> int:
+    """`--port`: an integer in 0..65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a TCP port 0..65535 (0: any free port), got {text!r}")
+    return port
+
+
 def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
     try:
         return registry.parse_arg(item)
@@ -228,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy-arg", action="append", default=[], type=_parse_policy_arg, metavar="KEY=VALUE",
                     help="keyword argument for the policy factory; repeat for several")
     ap.add_argument("--host", default="127.0.0.1", help="bind address; 0.0.0.0 exposes the server to the network")
-    ap.add_argument("--port", type=int, default=8000, help="0 picks a free port")
+    ap.add_argument("--port", type=_port, default=8000, help="0 picks a free port")
     ap.add_argument("--api-key", default=None, help="require the header 'Authorization: Api-Key KEY'")
     ap.add_argument("--max-frame-bytes", type=int, default=wire.DEFAULT_MAX_FRAME_BYTES, metavar="N",
                     help="largest request frame accepted (default %(default)s: 8x a LIBERO observation with two "
@@ -239,7 +250,12 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     with cli.bad_input():
         policy = registry.make(args.policy, **dict(args.policy_arg))
-    with serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes) as server:
+    try:
+        server = serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes)
+    except OSError as e:  # the port is taken, the address is not this machine's, ...
+        cli.fail(f"cannot listen on {args.host}:{args.port} ({e.strerror or e}); pick a free --port (0: any) "
+                 "or another --host")
+    with server:
         print(f"serving {args.policy} on {server.uri}", flush=True)
         try:
             server.wait()
