@@ -1,0 +1,72 @@
+"""Bad input to every command: one line on stderr naming the file or flag, exit 2, nothing lost.
+
+Each case runs the command's `main` in-process (the commands validate before they build anything,
+so none of these compiles a scene)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+
+import pytest
+
+from eval import store as store_mod
+
+NOT_UTF8 = b"(define (problem LIBERO_Tabletop_Manipulation)\n \xff\xfe\n)"
+
+
+def corrupt_store(folder, content: bytes) -> str:
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, store_mod.FILENAME), "wb") as f:
+        f.write(content)
+    return str(folder)
+
+
+def run(module: str, argv: list[str], capsys) -> tuple[int, str]:
+    code = importlib.import_module(module).main(argv)
+    return code, capsys.readouterr().err
+
+
+CASES = [
+    # (module, argv built from tmp_path, what the message must say)
+    ("envs_mjx.bddl", lambda p: [str(p / "x.bddl")], "is neither a file nor SUITE/NAME"),
+    ("envs_mjx.bddl", lambda p: [_write(p / "bad.bddl", NOT_UTF8)], "not UTF-8 text"),
+    ("envs_mjx.bddl", lambda p: [_write(p / "bad.bddl", b"(define (problem x)")], "expected ')'"),
+    ("envs_mjx.bddl", lambda p: ["libero_nowhere/task"], "neither a file nor SUITE/NAME"),
+    ("envs_mjx.suites", lambda p: ["--bogus"], "unrecognized arguments"),
+    ("envs_mjx.sheet", lambda p: ["--suite", "libero_nowhere", "--out", str(p / "s.png")], "unknown suite"),
+    ("envs_mjx.precompile", lambda p: ["--arch", "7"], "compute capability"),
+    ("eval.store", lambda p: ["merge", str(p / "all"), str(p / "missing")], "no results.sqlite"),
+    ("eval.store", lambda p: ["merge", str(p / "all"), corrupt_store(p / "zero", b"")], "is empty (0 bytes)"),
+    ("eval.store", lambda p: ["merge", str(p / "all"), corrupt_store(p / "junk", b"x" * 100)], "not an SQLite"),
+    ("eval.report", lambda p: [corrupt_store(p / "zero", b"")], "is empty (0 bytes)"),
+    ("eval.report", lambda p: [str(p / "missing")], "no results.sqlite"),
+    ("eval.report", lambda p: [corrupt_store(p / "junk", b"y" * 100)], "not an SQLite"),
+    ("corrector.policy.server", lambda p: ["--port", "99999"], "--port"),
+    ("corrector.policy.server", lambda p: ["--policy", "nope"], "unknown policy 'nope'"),
+    ("corrector.policy.server", lambda p: ["--policy", "scripted", "--policy-arg", "horizon=abc"], "horizon"),
+    ("corrector.policy.server", lambda p: ["--policy", "noop", "--policy-arg", "hz=3"], "takes no argument 'hz'"),
+    ("corrector.policy.server", lambda p: ["--max-frame-bytes", "0"], "--max-frame-bytes"),
+]
+
+
+def _write(path, content: bytes) -> str:
+    path.write_bytes(content)
+    return str(path)
+
+
+@pytest.mark.parametrize("module, argv, says", CASES, ids=[f"{m}-{i}" for i, (m, _, _) in enumerate(CASES)])
+def test_bad_input_is_one_line_exit_2(module, argv, says, tmp_path, capsys):
+    args = argv(tmp_path)
+    before = {f: open(f, "rb").read() for f in _files(tmp_path)}
+    code, err = run(module, args, capsys)
+    assert code == 2, err
+    assert says in err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if not line.startswith(("usage:", " "))]
+    assert len(lines) == 1, err  # argparse adds its usage lines; ours are one line
+    assert {f: open(f, "rb").read() for f in before} == before  # nothing the user had was changed
+
+
+def _files(root) -> list[str]:
+    return [os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs]
