@@ -24,13 +24,17 @@ from flax import struct
 
 from corrector.stages import PREDICTED, Stage
 
+#: Env steps between monitor samples: the paper's verifier stride, gate interval, collection and
+#: video-frame stride. The one definition; everything that samples every few steps reads it.
+SAMPLE_EVERY = 2
+
 
 @dataclasses.dataclass(frozen=True)
 class GateConfig:
     tau: float = 0.40  # risk threshold
     k: int = 4  # consecutive samples at or above tau
     cooldown: int = 10  # samples ignored after a trigger
-    interval: int = 2  # env steps between samples
+    interval: int = SAMPLE_EVERY  # env steps between samples
     route_confidence: float = 0.9625  # below this max stage probability -> UNKNOWN_FAILURE
 
     def __post_init__(self):

@@ -3,12 +3,12 @@
     mon = LearnedMonitor.load("runs/object/checkpoint", env)        # gate params chosen on validation
     loop.run_episodes(env, policy, seeds, conds, monitor=mon)
 
-A loop monitor like `teacher.RuleMonitor`. Every call (every 2 env steps, the stride the verifier
-was trained at) it renders the 112 px verifier views, featurizes them, runs one online step of the
-verifier per world (the carry is per world, so no window is recomputed) and feeds risk and stage
-probabilities to `corrector.gate`, which is updated every `gate_cfg.interval` env steps. The step
-needs the action executed in the last env step, which the loop hands to `on_step(env, state,
-success, executed)`.
+A loop monitor (`corrector.hooks.Monitor`) like `teacher.RuleMonitor`. Every call (every
+`gate.SAMPLE_EVERY` = 2 env steps, the stride the verifier was trained at) it renders the 112 px
+verifier views, featurizes them, runs one online step of the verifier per world (the carry is per
+world, so no window is recomputed) and feeds risk and stage probabilities to `corrector.gate`,
+which is updated every `gate_cfg.interval` env steps. The step needs the action executed in the
+last env step, which the loop hands to `on_step(env, state, success, executed)`.
 
 `online_step(model)` is the compiled single-sample step used here, by `train.verifier`'s latency
 figure and by `eval.bench verifier`.
@@ -25,6 +25,7 @@ from flax import nnx
 
 from corrector import checkpoint, gate, prompts
 from corrector.features import featurize
+from corrector.hooks import Monitor
 from corrector.stages import Stage
 from corrector.verifier import FIELDS, Inputs
 from envs_mjx.env import select_worlds
@@ -82,13 +83,13 @@ def step_latency(model, batch: int = 1, calls: int = 1000, warmup: int = 50, fro
             "batch": batch, "calls": calls, "from_images": from_images, "device": jax.devices()[0].device_kind}
 
 
-class LearnedMonitor:
-    """Learned + Prompt. `reset` / `on_step` / `__call__` as `corrector.loop.Monitor`."""
+class LearnedMonitor(Monitor):
+    """Learned + Prompt: the verifier drives the gate; the hooks of `corrector.hooks.Monitor`."""
 
     def __init__(self, model, meta: dict, env, gate_cfg: gate.GateConfig | None = None):
         self.model, self.meta = model, meta
         self.gate_cfg = gate_cfg or gate.GateConfig(**meta.get("gate", {}))
-        self.sample_every = int(meta.get("sample_every", 2))
+        self.sample_every = int(meta.get("sample_every", gate.SAMPLE_EVERY))
         if self.gate_cfg.interval % self.sample_every:
             raise ValueError(f"gate interval {self.gate_cfg.interval} is not a multiple of the verifier's sample "
                              f"stride {self.sample_every} env steps")
@@ -99,7 +100,7 @@ class LearnedMonitor:
         self.risk = self.stage_probs = None  # the latest verifier outputs (N,), (N, 5), for logging
 
     @classmethod
-    def load(cls, ckpt_dir: str, env, gate_cfg: gate.GateConfig | None = None) -> "LearnedMonitor":
+    def load(cls, ckpt_dir: str, env, gate_cfg: gate.GateConfig | None = None) -> LearnedMonitor:
         """From a `train.verifier` checkpoint directory; gate parameters default to the ones chosen
         on validation (stored with it). Raises FileNotFoundError naming a missing checkpoint."""
         model, meta = checkpoint.load(ckpt_dir)

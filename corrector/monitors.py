@@ -3,10 +3,11 @@
     monitor = PerWorld({"rule_prompt": RuleMonitor(env), "learned_prompt": learned}, configs)
     loop.run_episodes(env, policy, seeds, conditions, cfg, monitor=monitor)
 
-`configs` (N,) names each world's configuration. Every inner monitor sees the whole batch (MJX
-batches over worlds, so a monitor costs the same for one world as for all) but only its own worlds'
-triggers pass; `no_assist` worlds (no monitor) never trigger, so their records are those of a
-`monitor=None` run. `reset` and `on_step` are forwarded to each inner monitor.
+`configs` (N,) names each world's configuration. Every inner monitor (a `hooks.Monitor`) sees the
+whole batch (MJX batches over worlds, so a monitor costs the same for one world as for all) but only
+its own worlds' triggers pass; `no_assist` worlds (no monitor) never trigger, so their records are
+those of a `monitor=None` run. `reset`, `reset_worlds` and `on_step` are forwarded to each inner
+monitor; `period` is the least common multiple of theirs.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import math
 
 import numpy as np
 
+from corrector.hooks import Monitor
 from corrector.stages import Stage
 
 CONFIGS = ("no_assist", "rule_prompt", "learned_prompt")  # the paper's three, in its row order
@@ -47,18 +49,26 @@ def build(config: str, env, verifier: str | None = None):
     return learned.LearnedMonitor.load(verifier, env)
 
 
-class PerWorld:
+class PerWorld(Monitor):
     """A loop monitor that runs one monitor per configuration, each masked to its own worlds.
 
     Args:
-        monitors: configuration name -> monitor (None or absent for no_assist).
+        monitors: configuration name -> `hooks.Monitor` (None or absent for no_assist).
         configs: (N,) configuration name of each world; `assign` changes it for refilled worlds.
     """
 
     def __init__(self, monitors: dict, configs):
         self.configs = np.array(configs, dtype=object)
         self.monitors = {name: m for name, m in monitors.items() if m is not None}
-        self.period = math.lcm(1, *(int(getattr(m, "period", 1) or 1) for m in self.monitors.values()))
+        wrong = {name: type(m).__name__ for name, m in self.monitors.items() if not isinstance(m, Monitor)}
+        if wrong:
+            raise TypeError(f"monitors {wrong} do not subclass corrector.hooks.Monitor; subclass it (its hooks "
+                            "default to no-ops)")
+
+    @property
+    def period(self) -> int:
+        """Env steps of one cycle of every inner monitor: the least common multiple of their periods."""
+        return math.lcm(1, *(m.period for m in self.monitors.values()))
 
     @property
     def parts(self):
@@ -74,8 +84,7 @@ class PerWorld:
 
     def reset(self, env, state) -> None:
         for m in self.monitors.values():
-            if hasattr(m, "reset"):
-                m.reset(env, state)
+            m.reset(env, state)
 
     def reset_worlds(self, env, state, mask) -> None:
         for m in self.monitors.values():
@@ -83,8 +92,7 @@ class PerWorld:
 
     def on_step(self, env, state, success, executed=None) -> None:
         for m in self.monitors.values():
-            if hasattr(m, "on_step"):
-                m.on_step(env, state, success, executed)
+            m.on_step(env, state, success, executed)
 
     def __call__(self, env, state, t):
         n = env.nworld

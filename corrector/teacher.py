@@ -34,7 +34,7 @@ import numpy as np
 from flax import struct
 
 from corrector import gate, prompts
-
+from corrector.hooks import Monitor
 from corrector.stages import Stage
 from envs_mjx.env import Privileged, select_worlds
 
@@ -104,7 +104,7 @@ class Teacher:
         self.step = jax.jit(self._step)
 
     @classmethod
-    def for_env(cls, env, cfg: TeacherConfig = TeacherConfig()) -> "Teacher":
+    def for_env(cls, env, cfg: TeacherConfig = TeacherConfig()) -> Teacher:
         return cls(env.scene.movable.index(env.scene.target), cfg)
 
     def init(self, priv: Privileged) -> TeacherState:
@@ -185,7 +185,7 @@ class Teacher:
         return new, out
 
 
-class RuleMonitor:
+class RuleMonitor(Monitor):
     """Rule + Prompt: the teacher drives the gate (p in {0, 1}, certain stages). A loop monitor:
     `on_step` every env step (the stage machine), `__call__` every `gate_cfg.interval` steps."""
 

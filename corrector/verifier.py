@@ -11,7 +11,7 @@ Every variant (see `corrector.verifiers` and docs/verifiers.md) has the same int
     carry, risk_prob, stage_probs = model.step(carry, x_t)   # (B,), (B, 5); online, one sample
 
 Output t of the sequence call depends on inputs 0..t only, and stepping from `init_carry(x[:, 0])`
-reproduces it exactly. Samples are `train.collect.SAMPLE_EVERY` (2) env steps apart.
+reproduces it exactly. Samples are `corrector.gate.SAMPLE_EVERY` (2) env steps apart.
 
 `InputEncoder` is shared by all variants: it holds the input normalisation (mean / std of the
 training split, `Normalization` variables, so a checkpoint carries them; not trained) and the

@@ -10,11 +10,12 @@ Pure, jittable functions over a pytree `EnvState` holding a batch of `nworld` wo
     env.success(state)                 # (N,) bool, the BDDL goal
     env.privileged(state)              # `Privileged` for the teacher and the expert
     data = env.forward(data)           # kinematics and contacts again after editing qpos / mocap
+    env.tables                         # `SceneTables`: body / qpos / dof / mocap indices, site frames
 
 Per-world maths (placement sampling, the controller) are written for one world and `vmap`ped;
 contacts are a global buffer in MJX-Warp (`contact__worldid`), so contact-based quantities are
-computed batch-wide by scattering into per-world tables. `HostEnv` wraps an `Env` with the
-host-side validation that jitted code cannot do (action shape, NaN/inf).
+computed batch-wide by scattering into per-world tables (`Env.touching`). `HostEnv` wraps an `Env`
+with the host-side validation that jitted code cannot do (action shape, NaN/inf).
 
 Several devices: `Env(scene, nworld, devices=jax.local_devices())` splits the worlds evenly over a
 one-axis `jax.sharding.Mesh` ("worlds"). Every method that touches MJX-Warp (reset, step, success,
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,7 +110,7 @@ class Env:
         self.mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
         self.ids = robot.robot_ids(m)
         self.cfg = scene.config.controller
-        self._tables = _Tables.build(scene)
+        self._tables = SceneTables.build(scene)
         self._render_ctx: dict = {}
         self._to_openpi = jax.jit(images_mod.openpi_image)
         self.reset = self._per_device(self._reset)
@@ -131,6 +133,12 @@ class Env:
                                  check_vma=False)(*args)
 
         return jax.jit(call)
+
+    @property
+    def tables(self) -> SceneTables:
+        """The scene's index tables and site frames (NumPy; what `predicates`, `perturb` and
+        `expert` index the state with)."""
+        return self._tables
 
     @property
     def sharding(self):
@@ -274,8 +282,11 @@ class Env:
         return {c: img[:, i] for i, c in enumerate(cameras)}
 
     # --- privileged state, success ----------------------------------------------------------
-    def _touching(self, d) -> jax.Array:
-        """(N, B, B) bool contact table between tracked bodies (see `Privileged.touching`)."""
+    def touching(self, d: mjx.Data) -> jax.Array:
+        """(n, B, B) bool: which tracked bodies touch (`Privileged.touching`), from the contact
+        buffer of one device's n = `local_nworld` worlds. Call it inside a per-device function
+        (`success`, `privileged` and what they call, e.g. `predicates`); elsewhere read
+        `privileged(state).touching`."""
         tb = self._tables
         impl = d._impl
         nacon = impl.nacon[0]
@@ -302,7 +313,7 @@ class Env:
             goal_pos=self._goal_pos(d),
             eef_pos=d.site_xpos[:, self.ids.tcp_site], eef_mat=d.site_xmat[:, self.ids.tcp_site],
             eef_vel=_site_vel(d, self.ids, int(self.mj_model.body_rootid[self.ids.hand_body])), fingers=d.qpos[:, self.ids.finger_qpos],
-            touching=self._touching(d),
+            touching=self.touching(d),
         )
 
     def _goal_pos(self, d):
@@ -325,25 +336,36 @@ def _site_vel(d, ids, root_body):
     return cvel[:, 3:] + jnp.cross(cvel[:, :3], arm)
 
 
-@dataclasses.dataclass(frozen=True)
-class _Tables:
-    """Index tables and placement data derived once from the scene (NumPy, closed over by jit)."""
+class SiteFrame(NamedTuple):
+    """Where an object's or fixture's site sits on it (read at qpos0, the owner unrotated at the origin)."""
 
-    obj_body: np.ndarray
+    owner: str  # the instance the site belongs to
+    local: np.ndarray  # (3,) site centre in the owner's frame [m]
+    half: np.ndarray  # (3,) the site's half size [m]
+    joint_qpos: int  # qpos address of the drawer slide joint the site rides on; -1: none
+    axis: np.ndarray  # (3,) that joint's axis in the owner's frame (zeros without one)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneTables:
+    """Index tables and placement data derived once from the scene (NumPy, closed over by jit),
+    `Env.tables`. K movable objects in `Scene.movable` order, F fixtures in `Scene.fixtures` order."""
+
+    obj_body: np.ndarray  # (K,) body id of each movable object
     obj_qpos: np.ndarray  # (K,) qpos address of each free joint
     obj_dof: np.ndarray  # (K, 3) linear dof indices
-    fix_body: np.ndarray
-    fix_mocap: np.ndarray
-    geom_track: np.ndarray  # (ngeom,) tracked body index or -1
-    ntrack: int
-    site_local: dict  # site name -> (owner instance, local pos (3,), half size (3,), drawer joint qpos adr or -1, axis (3,))
+    fix_body: np.ndarray  # (F,) body id of each fixture
+    fix_mocap: np.ndarray  # (F,) mocap index of each fixture
+    geom_track: np.ndarray  # (ngeom,) tracked body index (`Privileged.touching` order) or -1
+    ntrack: int  # tracked bodies: K + F + 2 fingers
+    site_local: dict  # site name -> `SiteFrame`, for the sites of objects and fixtures
     joint_qpos: dict  # drawer joint name -> qpos address
-    qpos0: np.ndarray
-    goal_site: int
-    goal_body: int
+    qpos0: np.ndarray  # (nq,) qpos before placement: the arm at home, the fingers open
+    goal_site: int  # site id of the goal region, or -1 when the goal is a body
+    goal_body: int  # body id of the goal object, or -1 when the goal is a site
 
     @staticmethod
-    def build(scene: Scene) -> "_Tables":
+    def build(scene: Scene) -> SceneTables:
         m = scene.model
         obj_body = np.array([m.body(n).id for n in scene.movable], np.int32)
         obj_qpos = np.array([m.joint(f"{n}_joint").qposadr[0] for n in scene.movable], np.int32)
@@ -369,7 +391,7 @@ class _Tables:
         for f in scene.fixtures:
             d.mocap_pos[m.body_mocapid[m.body(f).id]] = 0
             d.mocap_quat[m.body_mocapid[m.body(f).id]] = (1, 0, 0, 0)
-        for n, adr in zip(scene.movable, obj_qpos):
+        for adr in obj_qpos:
             d.qpos[adr:adr + 7] = (0, 0, 0, 1, 0, 0, 0)
         mujoco.mj_kinematics(m, d)
         site_local, joint_qpos = {}, {}
@@ -381,7 +403,7 @@ class _Tables:
                 if m.body_jntnum[sbody] == 1 and m.jnt_type[m.body_jntadr[sbody]] == mujoco.mjtJoint.mjJNT_SLIDE:
                     j = m.body_jntadr[sbody]
                     jadr, axis = int(m.jnt_qposadr[j]), d.xaxis[j].copy()
-                site_local[f"{inst}_{s}"] = (inst, d.site_xpos[sid].copy(), m.site_size[sid].copy(), jadr, axis)
+                site_local[f"{inst}_{s}"] = SiteFrame(inst, d.site_xpos[sid].copy(), m.site_size[sid].copy(), jadr, axis)
         for j in range(m.njnt):
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE and m.joint(j).name.endswith("_level"):
                 joint_qpos[m.joint(j).name] = int(m.jnt_qposadr[j])
@@ -390,8 +412,8 @@ class _Tables:
         qpos0[ids.finger_qpos] = (robot.FINGER_RANGE, -robot.FINGER_RANGE)
         goal_site = m.site(scene.goal).id if _has_site(m, scene.goal) else -1
         goal_body = m.body(scene.goal).id if goal_site < 0 else -1
-        return _Tables(obj_body, obj_qpos, obj_dof, fix_body, fix_mocap, geom_track, len(track_bodies),
-                       site_local, joint_qpos, qpos0, goal_site, goal_body)
+        return SceneTables(obj_body, obj_qpos, obj_dof, fix_body, fix_mocap, geom_track, len(track_bodies),
+                           site_local, joint_qpos, qpos0, goal_site, goal_body)
 
     def sample(self, key, scene: Scene):
         """One world's (qpos, mocap_pos, mocap_quat) from the placement plan."""

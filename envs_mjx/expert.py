@@ -80,11 +80,13 @@ class ExpertState:
 
 
 @dataclasses.dataclass(frozen=True)
-class _TaskConsts:
+class TaskConsts:
+    """What the expert needs of a task besides the privileged state (`task_consts`)."""
+
     target: int  # index into Scene.movable
-    half: tuple[float, float, float]
-    grasp: str
-    goal_is_site: bool
+    half: tuple[float, float, float]  # the target's half extents [m]
+    grasp: str  # the target's grasp style (`objects.ObjectInfo.grasp`: "body" or "rim")
+    goal_is_site: bool  # the goal is a region site (else an object)
     goal_half_z: float  # site half height, or the goal object's top above its origin
     rim_dir: tuple[float, float] | None  # fixed rim direction (bowl in a drawer), else toward robot
     robot_xy: tuple[float, float]
@@ -94,7 +96,8 @@ class _TaskConsts:
 _R_DOWN = np.diag([1.0, -1.0, -1.0])  # hand z down, hand x = world x (rotation pi about x)
 
 
-def _consts(env: Env) -> _TaskConsts:
+def task_consts(env: Env) -> TaskConsts:
+    """The task constants of `env`'s scene: target, its grasp, goal geometry, rim direction."""
     sc = env.scene
     info = sc.infos[sc.target]
     goal_is_site = sc.goal not in sc.infos
@@ -105,7 +108,8 @@ def _consts(env: Env) -> _TaskConsts:
     rim_dir = None
     for step in sc.plan:
         if step.name == sc.target and step.kind == "inside":
-            owner, _, _, jadr, axis = env._tables.site_local[step.ref]
+            frame = env.tables.site_local[step.ref]
+            owner, axis = frame.owner, frame.axis
             place = [p for p in sc.plan if p.name == owner][0]
             yaw = float(np.mean(place.yaw))
             c, s = np.cos(yaw), np.sin(yaw)
@@ -115,7 +119,7 @@ def _consts(env: Env) -> _TaskConsts:
             side = np.array([-out[1], out[0]]) / np.linalg.norm(out)
             to_robot = np.asarray(sc.layout.robot_base[:2]) - (np.add(place.lo, place.hi) / 2)[:2]
             rim_dir = tuple(side if side @ to_robot >= 0 else -side)
-    return _TaskConsts(sc.movable.index(sc.target), info.half_extents, info.grasp, goal_is_site, goal_half_z,
+    return TaskConsts(sc.movable.index(sc.target), info.half_extents, info.grasp, goal_is_site, goal_half_z,
                        rim_dir, tuple(sc.layout.robot_base[:2]), sc.layout.surface_z)
 
 
@@ -126,8 +130,8 @@ def init_state(n: int) -> ExpertState:
 
 def make_policy(env: Env, cfg: ExpertConfig = ExpertConfig()):
     """Returns a jitted `act(priv, expert_state) -> (actions (N, 7), expert_state)`."""
-    k = _consts(env)
-    fn = jax.vmap(lambda p, s: _act_one(p, s, k, cfg))
+    k = task_consts(env)
+    fn = jax.vmap(lambda p, s: act_one(p, s, k, cfg))
 
     @jax.jit
     def act(priv: Privileged, state: ExpertState):
@@ -145,7 +149,7 @@ def _yaw_for_axis(u, current_yaw):
     return jnp.where(d0 <= d1, psi, alt)
 
 
-def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, sees: jax.Array = True):
+def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, sees: jax.Array = True):
     """One world: privileged state (unbatched) -> (action (7,), new ExpertState).
 
     `sees=False` freezes the transitions that need to see a position reached (the open-loop steps
@@ -252,6 +256,10 @@ def _act_one(p: Privileged, s: ExpertState, k: _TaskConsts, cfg: ExpertConfig, s
     action = jnp.concatenate([dpos, drot, grip[None]])
     return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset,
                                grasp_z=grasp_z)
+
+
+# The names corrector.policy (privileged, scripted) still reads; drop once it uses the public ones.
+_TaskConsts, _consts, _act_one = TaskConsts, task_consts, act_one
 
 
 def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig(),

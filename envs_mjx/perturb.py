@@ -243,7 +243,7 @@ class Perturber:
                     move = do_g & ((j == self.goal_obj) | riders[:, j])
                     qpos, qvel = self._move_object(qpos, qvel, j, delta_g, move)
                 if self.goal_fix >= 0:
-                    mid = self.env._tables.fix_mocap[self.goal_fix]
+                    mid = self.env.tables.fix_mocap[self.goal_fix]
                     step = jnp.where(do_g[:, None], jnp.pad(delta_g, ((0, 0), (0, 1))), 0.0)
                     mocap_pos = mocap_pos.at[:, mid].add(step)
                 outcome_g = jnp.where(ok_g, Shift.APPLIED, Shift.SKIPPED_BLOCKED)
@@ -259,7 +259,7 @@ class Perturber:
 
     def _move_object(self, qpos, qvel, j, delta, mask):
         """Moves movable object j by delta (N, 2) [m] in XY where mask (N,), at rest."""
-        tb = self.env._tables
+        tb = self.env.tables
         adr, dof = int(tb.obj_qpos[j]), int(tb.obj_dof[j][0])
         pos = qpos[:, adr:adr + 2]
         qpos = qpos.at[:, adr:adr + 2].set(jnp.where(mask[:, None], pos + delta, pos))

@@ -45,7 +45,7 @@ def on_site(pos, site_pos, site_mat, size, touching):
 def evaluate(env, state, name: str, args: tuple[str, ...]):
     """One BDDL predicate over the batch -> (N,) bool."""
     scene, m, d = env.scene, env.mj_model, state.data
-    tb = env._tables
+    tb = env.tables
     track = list(scene.movable) + list(scene.fixtures)
 
     def pos_of(inst):
@@ -60,10 +60,10 @@ def evaluate(env, state, name: str, args: tuple[str, ...]):
         return in_box(pos_of(a), *site(region))
     if name == "on":
         a, b = args
-        touching = env._touching(d)
+        touching = env.touching(d)
         if b in scene.infos:
             return on_object(pos_of(a), pos_of(b), touching[:, track.index(a), track.index(b)])
-        owner = tb.site_local[b][0] if b in tb.site_local else None
+        owner = tb.site_local[b].owner if b in tb.site_local else None
         if owner is None:  # an arena region: In with LIBERO's margin on the thin surface site
             p, r, s = site(b)
             return in_box(pos_of(a), p, r, s + jnp.array([0.0, 0.0, 0.1]))

@@ -5,11 +5,10 @@
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
+import sys
 
-from envs_mjx import bddl
+from envs_mjx import bddl, cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +53,16 @@ def get_suite(name: str) -> Suite:
         raise ValueError(f"unknown suite {name!r}; available: {', '.join(SUITES)}") from None
 
 
+def step_cap(suite: str, max_steps: int | None = None) -> int:
+    """An episode's cap on normal control steps: `max_steps`, or the suite's own (openpi's) for None.
+    The one place a command's `--max-steps` default is resolved. ValueError for an unknown suite or
+    a cap below 1."""
+    cap = get_suite(suite).max_steps if max_steps is None else int(max_steps)
+    if cap < 1:
+        raise ValueError(f"max_steps must be >= 1 (None: the suite's cap), got {max_steps}")
+    return cap
+
+
 def load(suite: str, task: int | str) -> bddl.TaskSpec:
     """The BDDL spec of a suite's task, by index (LIBERO's order) or file stem."""
     s = get_suite(suite)
@@ -79,8 +88,9 @@ def parse_task_list(suite: str, spec: str | None) -> list[int]:
     return out
 
 
-def main(argv=None):
-    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
+@cli.command
+def main(argv=None) -> int:
+    cli.parser(__doc__).parse_args(argv)
     listing = {}
     for s in SUITES.values():
         print(f"{s.name} (max {s.max_steps} steps)")
@@ -90,8 +100,9 @@ def main(argv=None):
             print(f"  {i}: {spec.language}")
             rows.append({"index": i, "name": stem, "language": spec.language})
         listing[s.name] = {"max_steps": s.max_steps, "tasks": rows}
-    print(json.dumps(listing))
+    cli.emit(listing)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -34,8 +34,10 @@ import time
 import jax
 import jax.numpy as jnp
 
+from corrector.gate import SAMPLE_EVERY
+
 POLICY_RES, POLICY_EVERY = 256, 5  # openpi renders 256 and replans every 5 actions
-VERIFIER_RES, VERIFIER_EVERY = 112, 2  # verifier windows are sampled every 2 env steps
+VERIFIER_RES, VERIFIER_EVERY = 112, SAMPLE_EVERY  # verifier windows are sampled every 2 env steps
 
 
 def overflow_names(data) -> dict:

@@ -34,11 +34,11 @@ def main(argv=None):
 
     try:
         g = grid.parse(args)
+        steps = suites.step_cap(args.suite, args.max_steps)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     suite, tasks, conditions = g.suite, g.tasks, g.conditions
-    steps = args.max_steps or suite.max_steps
     result = {"suite": args.suite, "conditions": conditions, "seeds": args.seeds, "max_steps": steps,
               "device": str(jax.devices()[0]), "tasks": {}}
     totals = {c: 0 for c in conditions}

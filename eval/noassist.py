@@ -43,6 +43,7 @@ def main(argv=None):
 
     from corrector import loop, monitors
     from corrector.policy import registry
+    from envs_mjx import suites
     from eval import run
 
     try:
@@ -53,9 +54,9 @@ def main(argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     suite, tasks, conditions = g.suite, g.tasks, g.conditions
-    cfg = loop.LoopConfig(max_steps=suite.max_steps)
+    cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite))
     result = {"suite": args.suite, "policy": args.policy, "config": args.config, "conditions": conditions, "seeds": args.seeds,
-              "max_steps": suite.max_steps, "arm_kp_scale": args.arm_kp_scale, "device": str(jax.devices()[0]),
+              "max_steps": cfg.max_steps, "arm_kp_scale": args.arm_kp_scale, "device": str(jax.devices()[0]),
               "tasks": {}}
     totals = {c: 0 for c in conditions}
     n_seed = args.seeds

@@ -221,7 +221,7 @@ def loop_config(proto: dict, suite: str):
     from envs_mjx import suites
 
     fields = dict(proto["loop"])
-    fields["max_steps"] = fields["max_steps"] or suites.get_suite(suite).max_steps
+    fields["max_steps"] = suites.step_cap(suite, fields["max_steps"])
     return loop.LoopConfig(**fields)
 
 

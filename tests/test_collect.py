@@ -5,6 +5,7 @@ import os
 
 import h5py
 import numpy as np
+import pytest
 
 from train import collect
 
@@ -12,6 +13,7 @@ ARGS = ["--suite", "libero_object", "--tasks", "0", "--episodes", "4", "--shard-
         "--conditions", "clean,combined", "--max-steps", "12"]
 
 
+@pytest.mark.slow
 def test_collect_writes_shards_and_resumes(tmp_path, capsys):
     out = str(tmp_path / "ds")
     assert collect.main(ARGS + ["--out", out]) == 0

@@ -1,10 +1,11 @@
 """The closed loop with the embedded stand-in VLA: in-process and over a real loopback websocket,
-and policy failures that end one episode while the rest of the batch finishes."""
+policy failures that end one episode while the rest of the batch finishes, and the `Monitor`
+base class's contract (a monitor with only `__call__` runs with refill)."""
 
 import numpy as np
 import pytest
 
-from corrector import loop, prompts
+from corrector import hooks, loop, prompts
 from corrector.policy.client import WebsocketPolicy
 from corrector.policy.scripted import ScriptedConfig, ScriptedPolicy
 from corrector.policy.server import serve
@@ -62,7 +63,7 @@ def test_scripted_policy_misses_a_target_moved_mid_stage_and_recovers_when_told(
     stand-in closes on nothing and carries on; a recovery prompt naming the grasp makes it
     re-perceive and succeed."""
 
-    class Once:
+    class Once(hooks.Monitor):
         """Monitor that fires once, at step `at`, routing to GRASP."""
 
         def __init__(self, at):
@@ -102,6 +103,7 @@ def test_scripted_policy_without_privileged_state_is_a_clear_error():
         ScriptedPolicy().infer_batch([{"observation/state": np.zeros(8, np.float32), "prompt": "x"}])
 
 
+@pytest.mark.slow  # eval.bench's privileged keys come from a built env
 def test_scripted_policy_compiles_once_per_batch_bucket():
     """Batches of 3, 5 and 7 requests share the 8-row bucket (one plan compilation), and a
     request's chunk does not depend on the batch it came in."""
@@ -130,9 +132,61 @@ def test_refill_refuses_what_it_cannot_restart():
     env = types.SimpleNamespace(nworld=2)
     with pytest.raises(ValueError, match="observers need one episode per world"):
         loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, observers=[object()])
-    with pytest.raises(ValueError, match="has no reset_worlds"):
+    with pytest.raises(TypeError, match="is not a corrector.hooks.Monitor"):
         loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, monitor=lambda env, state, t: None)
     with pytest.raises(ValueError, match=r"expected \(2,\) or more"):
         loop_mod.run_episodes(env, None, [0], ["clean"])
     assert loop_mod.refill_period(loop_mod.LoopConfig(), types.SimpleNamespace(period=4)) == 4
     assert loop_mod.refill_period(loop_mod.LoopConfig(monitor_every=2), types.SimpleNamespace(period=3)) == 6
+
+
+class _Still:
+    """A policy that holds still (zero chunks, no images or privileged keys) and keeps the prompts it saw."""
+
+    metadata = {"needs_images": False}
+    last_errors: dict = {}
+
+    def __init__(self):
+        self.prompts = []
+
+    def infer_batch(self, obs_list):
+        self.prompts += [o["prompt"] for o in obs_list]
+        return np.zeros((len(obs_list), 10, 7), np.float32)
+
+
+def test_the_monitor_base_class_defaults_every_hook_but_call():
+    mon = hooks.Monitor()
+    assert mon.period == 1
+    assert mon.reset(None, None) is None and mon.reset_worlds(None, None, np.ones(2, bool)) is None
+    assert mon.on_step(None, None, np.zeros(2, bool), np.zeros((2, 7))) is None
+    with pytest.raises(NotImplementedError, match=r"Monitor must implement __call__\(env, state, t\)"):
+        mon(None, None, 2)
+
+
+@pytest.mark.slow
+def test_a_monitor_with_only_call_refills_in_phase(object_env):
+    """A stateless monitor that triggers at every call: the base class supplies reset, reset_worlds,
+    on_step and period, so it runs with refill; the refilled episode's trigger lands at its own
+    step 2 (its sampling in phase) and, without a context, the recovery prompt is the routed
+    stage's directive with the scene's names."""
+
+    class Always(hooks.Monitor):
+        def __call__(self, env, state, t):
+            n = env.nworld
+            return np.ones(n, bool), np.full(n, int(Stage.UNKNOWN_FAILURE)), None
+
+    # Per episode: steps 1-2 normal, trigger at step 2, steps 3-4 recovery, steps 5-7 normal: the
+    # cap of 5 normal steps ends it at step 7. Episode 2 starts in world 0 at the refill at t = 8.
+    cfg = loop.LoopConfig(max_steps=5, recovery_budget=2, max_interventions=1)
+    policy, refills, timing = _Still(), [], {}
+    recs = loop.run_episodes(object_env, policy, [0, 1, 2], ["clean"] * 3, cfg, monitor=Always(), timing=timing,
+                             on_refill=lambda worlds, episodes: refills.append((worlds.tolist(), episodes.tolist())))
+    assert refills == [([0], [2])]
+    assert [r.seed for r in recs] == [0, 1, 2]
+    for r in recs:
+        assert (r.success, r.steps, r.recovery_actions, r.policy_error) == (False, 7, 2, None)
+        assert r.triggers == [{"step": 2, "stage": "UNKNOWN_FAILURE"}]
+    assert timing["steps"] == 15
+    q = object_env.scene.task.language
+    recovery = prompts.recovery_prompt(q, prompts.RecoveryRecord(Stage.UNKNOWN_FAILURE, "alphabet soup", "basket"))
+    assert policy.prompts.count(recovery) == 3 and set(policy.prompts) == {q, recovery}

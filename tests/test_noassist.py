@@ -7,6 +7,7 @@ from envs_mjx import robot
 from eval import noassist, run
 
 
+@pytest.mark.slow
 def test_arm_kp_scale_scales_the_arm_servos_only():
     assert noassist.arm_scene_config(1.0) is None  # the default scene, as every stored protocol assumes
     cfg = noassist.arm_scene_config(0.25)

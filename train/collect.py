@@ -7,10 +7,10 @@
 `--episodes` in all, spread evenly over the selected tasks (120 over LIBERO-Object's 10 tasks = 12
 per task, the paper's dataset size); a task's episode e runs seed e under condition
 `conditions[e % len(conditions)]`.
-Every `SAMPLE_EVERY` (2) env steps it stores: agent-view and wrist RGB at 112x112 uint8, the 8-D
-state, the 7-D action actually executed (after noise), the teacher's stage and any teacher failure
-event in the last 2 steps. Rollouts are No Assistance; `--mix-recovery F` runs a fraction F of
-the episodes as Rule + Prompt, so recovery behaviour is in the data too.
+Every `corrector.gate.SAMPLE_EVERY` (2) env steps it stores: agent-view and wrist RGB at 112x112
+uint8, the 8-D state, the 7-D action actually executed (after noise), the teacher's stage and any
+teacher failure event since the last sample. Rollouts are No Assistance; `--mix-recovery F` runs a
+fraction F of the episodes as Rule + Prompt, so recovery behaviour is in the data too.
 
 Layout (robomimic / LIBERO-like), one HDF5 shard per batch of episodes:
 
@@ -41,12 +41,14 @@ import time
 
 import numpy as np
 
-SAMPLE_EVERY = 2  # env steps between stored samples (the verifier's window stride)
+from corrector.gate import SAMPLE_EVERY  # env steps between stored samples (the verifier's window stride)
+from corrector.hooks import Observer
+
 GOLDEN = 0.6180339887  # low-discrepancy sequence for choosing the Rule + Prompt share
 _ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
 
 
-class Recorder:
+class Recorder(Observer):
     """Loop observer: buffers samples per world until the episode ends (host memory, uint8)."""
 
     def __init__(self, teacher_cfg=None):
@@ -135,12 +137,12 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from corrector import loop, monitors, teacher
+    from corrector.policy.registry import from_spec
     from envs_mjx import perturb, scene, suites
     from envs_mjx.env import Env, pick_devices
-    from corrector.policy.registry import from_spec
 
     try:
-        suite = suites.get_suite(args.suite)
+        cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite, args.max_steps))
         tasks = suites.parse_task_list(args.suite, args.tasks)
         conditions = perturb.parse_conditions(args.conditions)
         if args.episodes < 1 or args.shard_size < 1:
@@ -168,7 +170,6 @@ def main(argv=None) -> int:
             print(f"error: {args.out} holds a collection made with other arguments ({manifest['args']}); "
                   "use another --out or the same arguments to resume", file=sys.stderr)
             return 2
-    cfg = loop.LoopConfig(max_steps=args.max_steps or suite.max_steps)
     per_task = args.episodes // len(tasks)
     plan = [(i, e0) for i in tasks for e0 in range(0, per_task, args.shard_size)]
     total = args.episodes

@@ -4,9 +4,9 @@
     data = make_splits(eps, WindowConfig())                # episode-disjoint 60/20/20
     data.train.windows.index   # (M, 8) rows of data.train.table, one window per sample
 
-Samples are `SAMPLE_EVERY` (2) env steps apart (`labels/t`). Sample i of an episode is the end of
-the window of samples i - 7 .. i; the first samples of an episode repeat sample 0 in front (edge
-padding), which is also what the online verifier sees at an episode's start.
+Samples are `corrector.gate.SAMPLE_EVERY` (2) env steps apart (`labels/t`). Sample i of an episode
+is the end of the window of samples i - 7 .. i; the first samples of an episode repeat sample 0 in
+front (edge padding), which is also what the online verifier sees at an episode's start.
 
 Risk label of sample i at env step t_i (`labels/failure[j]` is an event in env steps
 (t_j - 2, t_j], read as happening at t_j): with d the distance t_j - t_i >= 0 to the nearest such
@@ -31,8 +31,8 @@ import os
 
 import numpy as np
 
+from corrector.gate import SAMPLE_EVERY  # env steps between samples (checked against each manifest)
 from corrector.stages import NUM_PREDICTED
-from train.collect import SAMPLE_EVERY  # env steps between samples (checked against each manifest)
 
 FEATURIZE_CHUNK = 64  # frames per featurizer call; one fixed shape, so it compiles once
 STD_FLOOR = 1e-3  # normalisation std floor: a constant input (e.g. a colour that never changes) has std 0

@@ -43,9 +43,9 @@ from flax import nnx
 from tqdm import tqdm
 
 from corrector import checkpoint, gate, learned, metrics, verifiers
-from corrector.gate import GateConfig
+from corrector.gate import SAMPLE_EVERY, GateConfig
 from corrector.verifier import MASK_TITLES, MASKS, Inputs, mask_named, probabilities
-from train.dataset import SAMPLE_EVERY, DatasetError, Part, Splits, WindowConfig, make_splits, read_collection
+from train.dataset import DatasetError, Part, Splits, WindowConfig, make_splits, read_collection
 
 EVAL_BATCH = 1024  # windows per evaluation call (fixed, so it compiles once)
 

@@ -1,0 +1,14 @@
+"""envs_mjx.suites.step_cap: the one place a command's `--max-steps` default becomes the suite's cap."""
+
+import pytest
+
+from envs_mjx import suites
+
+
+def test_step_cap_is_the_suites_own_unless_given():
+    assert suites.step_cap("libero_object") == 280 and suites.step_cap("libero_spatial") == 220  # openpi's caps
+    assert suites.step_cap("libero_spatial", 30) == 30
+    with pytest.raises(ValueError, match=r"max_steps must be >= 1 \(None: the suite's cap\), got 0"):
+        suites.step_cap("libero_object", 0)
+    with pytest.raises(ValueError, match="unknown suite 'libero_goal'"):
+        suites.step_cap("libero_goal")
