@@ -1,7 +1,7 @@
 """eval.run on CPU: a small grid killed after its first batch and resumed gives the records of an
 uninterrupted run; the same grid over a loopback websocket gives the same records; a no_assist
 world in a mixed batch equals the same episode in a no_assist-only batch; bad inputs exit 2 before
-any env is built; the per-world monitor masks and forwards; eval.report's video of a stored episode
+any env is built; the per-world monitor masks and forwards; eval.video's replay of a stored episode
 reproduces it."""
 
 import json
@@ -101,6 +101,7 @@ def test_raising_episodes_per_condition_adds_seeds_to_a_folder(tmp_path, uninter
         assert s.protocol()["episodes_per_condition"] == 2
 
 
+@pytest.mark.slow
 def test_refilling_worlds_gives_the_records_of_separate_batches(tmp_path, uninterrupted, capsys):
     """The grid's 8 episodes streamed through 3 worlds (each finished world takes the next episode)
     give the records of two separate batches of 4."""
@@ -111,6 +112,7 @@ def test_refilling_worlds_gives_the_records_of_separate_batches(tmp_path, uninte
     assert what_happened(out) == uninterrupted
 
 
+@pytest.mark.slow
 def test_a_refilled_stream_commits_as_it_goes_and_resumes(tmp_path, uninterrupted, capsys, monkeypatch):
     """Killed at its first commit (the first episodes to end), a refilled stream keeps those
     episodes; the rerun runs only the rest and the folder then holds the uninterrupted records."""
@@ -158,6 +160,7 @@ def test_the_grid_over_a_loopback_websocket_gives_the_same_records(tmp_path, uni
     assert what_happened(out) == uninterrupted
 
 
+@pytest.mark.slow
 def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
     """A checkpoint whose risk is always high fires at the 4th monitor call (step 8) of its worlds;
     the no_assist worlds of the same batch never see a trigger."""
@@ -201,36 +204,37 @@ def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
 
 
 def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path):
-    """eval.report re-simulates a Rule + Prompt episode of the run into a GIF with its alarm strip."""
+    """eval.video re-simulates a Rule + Prompt episode of the run into a GIF with its alarm strip."""
     from PIL import Image
 
     from corrector.policy.scripted import ScriptedPolicy
-    from eval import report
+    from eval import video
 
     fired = [r for r in uninterrupted if r["config"] == "rule_prompt" and r["triggers"]]
     assert fired, "the combined perturbations should make the teacher fire in some Rule + Prompt episode"
     stored = fired[0]
     env = run.get_env("libero_object", 0, 4)  # the run's env; padding fills the other worlds
-    v = report.video(str(full_run), f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
+    v = video.replay(str(full_run), f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
                      str(tmp_path), ScriptedPolicy(), env)
     assert v["matches_store"]
-    md = report.videos_markdown([v])
+    assert v["tau"] == run.task_monitor(env, "rule_prompt", None).gate_cfg.tau  # the rule gate's threshold
+    md = video.videos_markdown([v])
     assert f"![{os.path.basename(v['path'])}]" in md and "the replay matches the stored record" in md
     steps = f"step {stored['steps']}" if stored["success"] else f"after {stored['steps']} steps"
     assert md.count(steps) == 2 and md.count(f"step {stored['triggers'][0]['step']}, ") == 2  # stored and replay
     gif = Image.open(v["path"])
-    assert gif.n_frames == stored["steps"] // report.FRAME_EVERY
-    assert gif.size == (2 * 112 * report.VIDEO_SCALE, 112 * report.VIDEO_SCALE + 14 + report.STRIP_HEIGHT)
+    assert gif.n_frames == stored["steps"] // video.FRAME_EVERY
+    assert gif.size == (2 * 112 * video.VIDEO_SCALE, 112 * video.VIDEO_SCALE + video.CAPTION_HEIGHT + video.STRIP_HEIGHT)
     with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
-        report.parse_video("libero_object:0:rule_prompt")
+        video.parse_video("libero_object:0:rule_prompt")
 
 
 def test_report_videos_section_says_when_a_replay_differs():
-    from eval import report
+    from eval import video
 
     stored = {"success": True, "steps": 81, "triggers": [{"step": 40, "stage": "GRASP"}], "device": "cuda:0"}
     replay = {"success": False, "steps": 280, "triggers": []}
-    md = report.videos_markdown([{"path": "out/video_x.gif", "matches_store": False, "stored": stored,
+    md = video.videos_markdown([{"path": "out/video_x.gif", "matches_store": False, "stored": stored,
                                   "record": replay, "replay_device": "cpu"}])
     assert "- stored: success at step 81, 1 trigger (step 40, GRASP), on cuda:0" in md
     assert "- replay: failure after 280 steps, 0 triggers, on cpu; the replay differs from the stored record" in md
@@ -284,9 +288,11 @@ def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monk
 
 
 def test_per_world_monitor_masks_triggers_and_forwards_on_step():
+    from corrector.hooks import Monitor
+
     seen = []
 
-    class Rule:
+    class Rule(Monitor):
         def reset(self, env, state):
             seen.append(("reset", state))
 
@@ -296,7 +302,9 @@ def test_per_world_monitor_masks_triggers_and_forwards_on_step():
         def __call__(self, env, state, t):
             return np.ones(env.nworld, bool), np.full(env.nworld, 2), [f"rule{i}" for i in range(env.nworld)]
 
-    class Learned:
+    class Learned(Monitor):
+        period = 4  # a class attribute overrides Monitor's property
+
         def on_step(self, env, state, success, executed=None):
             seen.append(("learned", success, executed))
 
@@ -313,6 +321,9 @@ def test_per_world_monitor_masks_triggers_and_forwards_on_step():
     assert trig.tolist() == [False, True, True, True]
     assert route[1:].tolist() == [2, 3, 2]
     assert ctx == [None, "rule1", None, "rule3"]
+    assert mon.period == 4
+    with pytest.raises(TypeError, match="do not subclass corrector.hooks.Monitor"):
+        monitors.PerWorld({"rule_prompt": lambda env, state, t: None}, ["rule_prompt"])
 
 
 def _no_envs(monkeypatch):

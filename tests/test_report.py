@@ -1,5 +1,7 @@
-"""eval.report: Wilson intervals against known values; the robustness table and the gate
-diagnostics of a hand-built store; the figure. (The video of a stored episode: tests/test_eval_run.py.)"""
+"""eval.report and the modules it composes (eval.stats, eval.tables, eval.compare): Wilson intervals
+against known values; the robustness table and the gate diagnostics of a hand-built store; the
+figure; --compare. (Videos: tests/test_video.py, and a replay of a stored episode in
+tests/test_eval_run.py.)"""
 
 import csv
 import json
@@ -7,7 +9,7 @@ import os
 
 import pytest
 
-from eval import report, store
+from eval import compare, report, stats, store, tables
 
 # (suite, config, condition) -> per seed (success, triggers); no_assist seeds pair with the others.
 HAND = {
@@ -41,32 +43,32 @@ def hand_store(tmp_path):
 
 
 def test_wilson_interval_known_values():
-    assert report.wilson(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-6)
-    assert report.wilson(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
-    assert report.wilson(10, 10) == pytest.approx((0.722467, 1.0), abs=1e-6)
-    assert report.wilson(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-6)
-    lo, hi = report.wilson(0, 0)
+    assert stats.wilson(5, 10) == pytest.approx((0.236593, 0.763407), abs=1e-6)
+    assert stats.wilson(0, 10) == pytest.approx((0.0, 0.277533), abs=1e-6)
+    assert stats.wilson(10, 10) == pytest.approx((0.722467, 1.0), abs=1e-6)
+    assert stats.wilson(81, 100) == pytest.approx((0.722212, 0.874852), abs=1e-6)
+    lo, hi = stats.wilson(0, 0)
     assert lo != lo and hi != hi  # nan: no episodes, no interval
     for n in range(1, 200):  # the interval always holds the observed rate (bar-chart error bars >= 0)
         for k in (0, n):
-            lo, hi = report.wilson(k, n)
+            lo, hi = stats.wilson(k, n)
             assert lo <= k / n <= hi
 
 
 def test_robustness_table_of_known_records(hand_store):
     with store.Store.open(hand_store) as s:
-        table = report.robustness(s.records())
+        table = stats.robustness(s.records())
     obj = table["libero_object"]["cells"]
     assert obj[("no_assist", "clean")]["success"] == 50.0 and obj[("rule_prompt", "clean")]["success"] == 75.0
     assert obj[("rule_prompt", "clean")]["delta"] == 25.0 and obj[("no_assist", "clean")]["delta"] is None
     assert obj[("rule_prompt", "average")]["success"] == 50.0 and obj[("rule_prompt", "average")]["delta"] == 25.0
     assert (obj[("rule_prompt", "clean")]["lo"], obj[("rule_prompt", "clean")]["hi"]) == pytest.approx(
-        [100 * x for x in report.wilson(3, 4)])
-    everything = table[report.ALL]["cells"]
+        [100 * x for x in stats.wilson(3, 4)])
+    everything = table[stats.ALL]["cells"]
     assert everything[("no_assist", "clean")]["episodes"] == 6
     assert everything[("rule_prompt", "clean")]["success"] == pytest.approx(400 / 6)
     assert everything[("rule_prompt", "clean")]["delta"] == pytest.approx(0.0)
-    md = report.robustness_markdown(table, "libero_object")
+    md = tables.robustness_markdown(table, "libero_object")
     assert "| Rule + Prompt | 75.0 (+25.0) | 25.0 (+25.0) | 50.0 (+25.0) |" in md
     assert "| No Assistance | 50.0 | 0.0 | 25.0 |" in md
     assert md.splitlines()[0] == "| configuration | Clean | Combined | Average |"
@@ -74,7 +76,7 @@ def test_robustness_table_of_known_records(hand_store):
 
 def test_gate_diagnostics_of_known_records(hand_store):
     with store.Store.open(hand_store) as s:
-        rows = report.gate_diagnostics(s.records())
+        rows = stats.gate_diagnostics(s.records())
     by = {(r["scope"], r["config"], r["condition"]): r for r in rows}
     clean = by[("libero_object", "rule_prompt", "clean")]
     # triggers 1, 0, 2, 1 on seeds whose No Assistance episode succeeded, succeeded, failed, failed
@@ -88,7 +90,7 @@ def test_gate_diagnostics_of_known_records(hand_store):
     assert (clean["rescued"], clean["broken"]) == (1, 0)
     spatial = by[("libero_spatial", "rule_prompt", "clean")]
     assert spatial["trigger_precision"] == 0.0 and (spatial["rescued"], spatial["broken"]) == (0, 1)
-    pooled = by[(report.ALL, "rule_prompt", "clean")]
+    pooled = by[(stats.ALL, "rule_prompt", "clean")]
     assert pooled["episodes"] == 6 and pooled["trigger_precision"] == 0.6 and pooled["false_triggers"] == 2
     assert not any(r["config"] == "no_assist" for r in rows)
 
@@ -116,11 +118,11 @@ def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
 def test_coverage_names_tasks_and_flags_an_incomplete_grid(hand_store):
     with store.Store.open(hand_store) as s:
         records, proto = s.records(), s.protocol()
-    lines = report.coverage(records, proto)
+    lines = tables.coverage(records, proto)
     obj, spatial = [ln for ln in lines if ln]
     assert obj.startswith("- libero_object: tasks 0; 4 episodes") and "incomplete" not in obj
     assert spatial.startswith("- libero_spatial: tasks 0; 2 episodes") and "**incomplete**: the protocol asks for 4" in spatial
-    assert report._ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
+    assert tables._ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
 
 
 def test_per_task_table_splits_a_suite_by_task(hand_store):
@@ -130,12 +132,12 @@ def test_per_task_table_splits_a_suite_by_task(hand_store):
     for r in records:
         if r["suite"] == "libero_object" and r["seed"] >= 2:
             r["task"] = 4
-    cells = report.per_task(records)
+    cells = stats.per_task(records)
     assert cells[("libero_object", 0, "no_assist", "clean")] == (2, 2)
     assert cells[("libero_object", 4, "no_assist", "clean")] == (0, 2)
     assert cells[("libero_object", 4, "rule_prompt", "clean")] == (1, 2)
     assert cells[("libero_spatial", 0, "rule_prompt", "clean")] == (1, 2)
-    md = report.per_task_markdown(cells, "libero_object").splitlines()
+    md = tables.per_task_markdown(cells, "libero_object").splitlines()
     assert md[0] == "Success % per task: No Assistance / Rule + Prompt."
     assert md[2] == "| task | Clean | Combined |"
     assert md[4:] == ["| 0 | 100 / 100 | 0 / 50 |", "| 4 | 0 / 50 | 0 / 0 |"]
@@ -167,7 +169,7 @@ def test_compare_counts_agreement_and_cell_differences(hand_store, tmp_path, cap
     folder_b = str(tmp_path / "other")
     with store.Store.open(folder_b, {"policy": "scripted"}) as s:
         s.insert(other)
-    result = report.compare(hand_store, folder_b)
+    result = compare.compare(hand_store, folder_b)
     n = len(rows)
     assert result["episodes"] == [n, n - 1] and result["shared"] == n - 1
     assert (result["only_a"], result["only_b"]) == (1, 0)
@@ -188,3 +190,9 @@ def test_compare_of_folders_without_shared_episodes_is_a_clear_error(hand_store,
         s.insert([{**r, "seed": r["seed"] + 100} for r in hand_records()])
     assert report.main([hand_store, "--compare", folder_b]) == 2
     assert "share no episode" in capsys.readouterr().err
+
+
+def test_a_bad_video_spec_fails_before_anything_is_written(hand_store, capsys):
+    assert report.main([hand_store, "--video", "libero_object:0:rule_prompt"]) == 2
+    assert "suite:task:config:condition:seed" in capsys.readouterr().err
+    assert not os.path.exists(os.path.join(hand_store, "report"))
