@@ -45,9 +45,12 @@ def save(directory: str, model, name: str, meta: dict | None = None) -> str:
     ckptr.save(state_dir, nnx.state(model))
     ckptr.wait_until_finished()
     enc = model.encoder
-    info = {"model": name, "config": dataclasses.asdict(model.cfg),
-            "normalization": {"mean": np.asarray(enc.mean[...]).tolist(), "std": np.asarray(enc.std[...]).tolist()},
-            **(meta or {})}
+    info = {
+        "model": name,
+        "config": dataclasses.asdict(model.cfg),
+        "normalization": {"mean": np.asarray(enc.mean[...]).tolist(), "std": np.asarray(enc.std[...]).tolist()},
+        **(meta or {}),
+    }
     with open(os.path.join(directory, META), "w") as f:
         json.dump(info, f, indent=1)
     return directory
@@ -64,8 +67,10 @@ def resolve(directory: str) -> str:
 def read_meta(directory: str) -> dict:
     path = os.path.join(resolve(directory), META)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no verifier checkpoint at {directory!r} ({path} does not exist); train one with "
-                                f"`python -m train.verifier --data DIR --out RUN` and pass RUN/checkpoint")
+        raise FileNotFoundError(
+            f"no verifier checkpoint at {directory!r} ({path} does not exist); train one with "
+            f"`python -m train.verifier --data DIR --out RUN` and pass RUN/checkpoint"
+        )
     with open(path) as f:
         return json.load(f)
 
@@ -86,12 +91,16 @@ def load(directory: str, *, allow_modules: Iterable[str] = ()):
         raise FileNotFoundError(f"{state_dir} is missing: the checkpoint at {directory!r} is incomplete; retrain it")
     name, config = meta.get("model"), meta.get("config")
     if not isinstance(name, str) or not isinstance(config, dict):
-        raise ValueError(f"checkpoint at {directory!r}: {META} needs \"model\" (a variant name) and \"config\" (a dict "
-                         f"of its Config fields); got {name!r} and a {type(config).__name__}")
+        raise ValueError(
+            f'checkpoint at {directory!r}: {META} needs "model" (a variant name) and "config" (a dict '
+            f"of its Config fields); got {name!r} and a {type(config).__name__}"
+        )
     reserved = sorted({"seed", "allow_modules"} & set(config))  # make()'s own keywords: a file must not set them
     if reserved:
-        raise ValueError(f"checkpoint at {directory!r}: {META}'s \"config\" holds {reserved}, which are not Config "
-                         "fields; retrain it or remove them")
+        raise ValueError(
+            f'checkpoint at {directory!r}: {META}\'s "config" holds {reserved}, which are not Config '
+            "fields; retrain it or remove them"
+        )
     try:
         model = verifiers.make(name, allow_modules=allow_modules, **config)
     except ValueError as e:

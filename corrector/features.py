@@ -16,10 +16,9 @@ Bins follow `AdaptiveAvgPool2d`: row bin i spans floor(i * H / 4) .. ceil((i + 1
 
 from __future__ import annotations
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 GRID = 4  # pooled bins per side
 NUM_FEATURES = 3 * GRID * GRID + 3 + 3  # pool + mean + std per view = 54

@@ -41,8 +41,10 @@ class GateConfig:
         if not 0.0 <= self.tau <= 1.0:
             raise ValueError(f"tau={self.tau} is not a probability in [0, 1]")
         if self.k < 1 or self.cooldown < 0 or self.interval < 1:
-            raise ValueError(f"need k >= 1, cooldown >= 0, interval >= 1; got k={self.k}, "
-                             f"cooldown={self.cooldown}, interval={self.interval}")
+            raise ValueError(
+                f"need k >= 1, cooldown >= 0, interval >= 1; got k={self.k}, "
+                f"cooldown={self.cooldown}, interval={self.interval}"
+            )
 
 
 @struct.dataclass
@@ -81,4 +83,8 @@ def _update(state, risk, stage_probs, tau, k, cooldown, confidence):
     fire = (streak >= k) & ~cooling
     streak = jnp.where(fire, 0, streak)
     left = jnp.where(fire, cooldown, jnp.maximum(state.cooldown - 1, 0))
-    return GateState(streak=streak.astype(jnp.int32), cooldown=left.astype(jnp.int32)), fire, route(stage_probs, confidence)
+    return (
+        GateState(streak=streak.astype(jnp.int32), cooldown=left.astype(jnp.int32)),
+        fire,
+        route(stage_probs, confidence),
+    )

@@ -43,8 +43,12 @@ def online_step(model):
 @jax.jit
 def observation_inputs(agent_images, wrist_images, state, action) -> Inputs:
     """(B, 112, 112, 3) uint8 views, (B, 8) state, (B, 7) executed action -> Inputs (B, ...)."""
-    return Inputs(agent=featurize(agent_images), wrist=featurize(wrist_images),
-                  state=state.astype(jnp.float32), action=action.astype(jnp.float32))
+    return Inputs(
+        agent=featurize(agent_images),
+        wrist=featurize(wrist_images),
+        state=state.astype(jnp.float32),
+        action=action.astype(jnp.float32),
+    )
 
 
 def random_inputs(batch: int, seed: int = 0) -> Inputs:
@@ -79,8 +83,15 @@ def step_latency(model, batch: int = 1, calls: int = 1000, warmup: int = 50, fro
         lat[i] = time.perf_counter() - t0
         carry = out[0]
     ms = 1000 * lat
-    return {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95)), "mean_ms": float(ms.mean()),
-            "batch": batch, "calls": calls, "from_images": from_images, "device": jax.devices()[0].device_kind}
+    return {
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "mean_ms": float(ms.mean()),
+        "batch": batch,
+        "calls": calls,
+        "from_images": from_images,
+        "device": jax.devices()[0].device_kind,
+    }
 
 
 class LearnedMonitor(Monitor):
@@ -91,8 +102,10 @@ class LearnedMonitor(Monitor):
         self.gate_cfg = gate_cfg or gate.GateConfig(**meta.get("gate", {}))
         self.sample_every = int(meta.get("sample_every", gate.SAMPLE_EVERY))
         if self.gate_cfg.interval % self.sample_every:
-            raise ValueError(f"gate interval {self.gate_cfg.interval} is not a multiple of the verifier's sample "
-                             f"stride {self.sample_every} env steps")
+            raise ValueError(
+                f"gate interval {self.gate_cfg.interval} is not a multiple of the verifier's sample "
+                f"stride {self.sample_every} env steps"
+            )
         self.uses_actions = model.encoder.mask.state_action
         self.init, self.step = online_step(model)
         self.object, self.goal = prompts.context_names(env.scene)
@@ -128,14 +141,18 @@ class LearnedMonitor(Monitor):
 
     def __call__(self, env, state, t):
         if self.last_t is not None and t - self.last_t != self.sample_every:
-            raise ValueError(f"LearnedMonitor called at env step {t}, {t - self.last_t} steps after the last call; the "
-                             f"verifier was trained on samples every {self.sample_every} steps: run the loop with "
-                             f"monitor_every={self.sample_every}")
+            raise ValueError(
+                f"LearnedMonitor called at env step {t}, {t - self.last_t} steps after the last call; the "
+                f"verifier was trained on samples every {self.sample_every} steps: run the loop with "
+                f"monitor_every={self.sample_every}"
+            )
         self.last_t = t
         if self.executed is None:
             if self.uses_actions:
-                raise RuntimeError("LearnedMonitor has no executed actions: drive it with corrector.loop.run_episodes "
-                                   "(or call on_step(env, state, success, executed) after every env step)")
+                raise RuntimeError(
+                    "LearnedMonitor has no executed actions: drive it with corrector.loop.run_episodes "
+                    "(or call on_step(env, state, success, executed) after every env step)"
+                )
             self.executed = jnp.zeros((env.nworld, FIELDS["action"]), jnp.float32)
         obs = env.observe(state, images="verifier")
         x = observation_inputs(obs["agentview"], obs["wrist"], obs["state"], jnp.asarray(self.executed))
@@ -150,7 +167,8 @@ class LearnedMonitor(Monitor):
             return np.zeros(env.nworld, bool), route, [None] * env.nworld
         self.gate, trig, route = gate.update(self.gate_cfg, self.gate, self.risk, self.stage_probs)
         trig, route = np.asarray(trig), np.asarray(route)
-        ctx = [prompts.RecoveryRecord(Stage(int(route[i])), self.object, self.goal) if trig[i] else None
-               for i in range(env.nworld)]
+        ctx = [
+            prompts.RecoveryRecord(Stage(int(route[i])), self.object, self.goal) if trig[i] else None
+            for i in range(env.nworld)
+        ]
         return trig, route, ctx
-

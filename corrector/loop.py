@@ -80,13 +80,22 @@ class EpisodeRecord:
         return dataclasses.asdict(self)
 
 
-def run_episodes(env: Env, policy, seeds, conditions, cfg: LoopConfig = LoopConfig(),
-                 monitor: Monitor | None = None, episode_ids=None,
-                 perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
-                 progress: Callable[[int, int], None] | None = None, observers=(),
-                 timing: dict | None = None, on_refill: Callable[[np.ndarray, np.ndarray], None] | None = None,
-                 refill_at: float = REFILL_AT,
-                 on_end: Callable[[list[tuple[int, EpisodeRecord]]], None] | None = None) -> list[EpisodeRecord]:
+def run_episodes(
+    env: Env,
+    policy,
+    seeds,
+    conditions,
+    cfg: LoopConfig = LoopConfig(),
+    monitor: Monitor | None = None,
+    episode_ids=None,
+    perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
+    progress: Callable[[int, int], None] | None = None,
+    observers=(),
+    timing: dict | None = None,
+    on_refill: Callable[[np.ndarray, np.ndarray], None] | None = None,
+    refill_at: float = REFILL_AT,
+    on_end: Callable[[list[tuple[int, EpisodeRecord]]], None] | None = None,
+) -> list[EpisodeRecord]:
     """Runs the episodes of seeds (K,), conditions (K,) names. Returns K records, in that order.
 
     K == env.nworld: one episode per world. K > env.nworld (refill): the first nworld episodes
@@ -163,19 +172,25 @@ class _Episodes:
         seeds = np.asarray(seeds)
         k = len(seeds)
         if seeds.ndim != 1 or k < nworld:
-            raise ValueError(f"seeds has shape {seeds.shape}; expected ({nworld},) or more (K,) with K > {nworld} "
-                             "to refill worlds as episodes end")
+            raise ValueError(
+                f"seeds has shape {seeds.shape}; expected ({nworld},) or more (K,) with K > {nworld} "
+                "to refill worlds as episodes end"
+            )
         if len(conditions) != k:
             raise ValueError(f"{len(conditions)} conditions for {k} seeds; pass one per episode")
         if k > nworld and observers:
             raise ValueError("observers need one episode per world; pass as many seeds as env.nworld")
         if monitor is not None and not isinstance(monitor, Monitor):
-            raise TypeError(f"{type(monitor).__name__} is not a corrector.hooks.Monitor; subclass it (every hook "
-                            "but __call__(env, state, t) has a no-op default)")
+            raise TypeError(
+                f"{type(monitor).__name__} is not a corrector.hooks.Monitor; subclass it (every hook "
+                "but __call__(env, state, t) has a no-op default)"
+            )
         cond = np.array([perturb.condition_index(c) for c in conditions], np.int32)
         ids = np.asarray(episode_ids if episode_ids is not None else np.arange(k), np.int64)
         if ids.shape != (k,) or len(np.unique(ids)) != k:
-            raise ValueError("episode_ids must be distinct, one per episode (stateful policies key their memory on them)")
+            raise ValueError(
+                "episode_ids must be distinct, one per episode (stateful policies key their memory on them)"
+            )
         return cls(seeds, tuple(conditions), cond, seeds.astype(np.int64) * len(perturb.CONDITIONS) + cond, ids)
 
 
@@ -208,18 +223,40 @@ class _Worlds:
         def zeros(dtype=np.int32):
             return np.zeros(n, dtype)
 
-        w = cls(slot=np.full(n, -1), seed=seeds.copy(), queue=np.zeros((n, 1, ACTION_DIM), np.float32),
-                pos=zeros(), left=zeros(), active=zeros(bool), success=zeros(bool), steps=zeros(),
-                normal_steps=zeros(), recovering=zeros(bool), budget=zeros(), spent=zeros(), n_triggers=zeros(),
-                prompt=[None] * n, error=[None] * n, triggers=[None] * n)
+        w = cls(
+            slot=np.full(n, -1),
+            seed=seeds.copy(),
+            queue=np.zeros((n, 1, ACTION_DIM), np.float32),
+            pos=zeros(),
+            left=zeros(),
+            active=zeros(bool),
+            success=zeros(bool),
+            steps=zeros(),
+            normal_steps=zeros(),
+            recovering=zeros(bool),
+            budget=zeros(),
+            spent=zeros(),
+            n_triggers=zeros(),
+            prompt=[None] * n,
+            error=[None] * n,
+            triggers=[None] * n,
+        )
         w.reset(np.arange(n), np.arange(n), seeds, instruction)
         return w
 
     def reset(self, worlds: np.ndarray, episodes: np.ndarray, seeds: np.ndarray, instruction: str) -> None:
         """Worlds (M,) start episodes (M,) of seeds (M,): empty queue, counters at zero, prompt `instruction`."""
         self.slot[worlds], self.seed[worlds] = episodes, seeds
-        for a in (self.queue, self.pos, self.left, self.steps, self.normal_steps, self.budget, self.spent,
-                  self.n_triggers):
+        for a in (
+            self.queue,
+            self.pos,
+            self.left,
+            self.steps,
+            self.normal_steps,
+            self.budget,
+            self.spent,
+            self.n_triggers,
+        ):
             a[worlds] = 0
         self.active[worlds], self.success[worlds], self.recovering[worlds] = True, False, False
         for i in worlds:
@@ -268,8 +305,13 @@ class _Worlds:
         fire[list(records)] = True
         for i, rec in records.items():
             self.prompt[i] = prompts.recovery_prompt(instruction, rec)
-            self.triggers[i].append({"step": int(self.steps[i]), "stage": rec.stage.name,
-                                     **({"failure": rec.failure} if rec.failure else {})})
+            self.triggers[i].append(
+                {
+                    "step": int(self.steps[i]),
+                    "stage": rec.stage.name,
+                    **({"failure": rec.failure} if rec.failure else {}),
+                }
+            )
         self.recovering |= fire
         self.n_triggers += fire
         self.budget[fire] = budget
@@ -280,8 +322,19 @@ class _Loop:
     """One `run_episodes` call: the batch's device state (EnvState, perturbation schedule and
     events), its `_Worlds`, and one method per phase of a control step."""
 
-    def __init__(self, env: Env, policy, episodes: _Episodes, cfg: LoopConfig, monitor: Monitor | None,
-                 perturb_cfg: perturb.PerturbConfig, observers, on_refill, on_end, refill_at: float):
+    def __init__(
+        self,
+        env: Env,
+        policy,
+        episodes: _Episodes,
+        cfg: LoopConfig,
+        monitor: Monitor | None,
+        perturb_cfg: perturb.PerturbConfig,
+        observers,
+        on_refill,
+        on_end,
+        refill_at: float,
+    ):
         self.env, self.policy, self.episodes, self.cfg = env, policy, episodes, cfg
         self.mon, self.observers = monitor, list(observers)  # mon: the Monitor (None: no assistance)
         self.on_refill, self.on_end = on_refill, on_end
@@ -294,7 +347,7 @@ class _Loop:
         self.wants_images = bool(meta.get("needs_images", True))
         self.period = refill_period(cfg, monitor)
         self.refill_want = max(1, math.ceil(refill_at * env.nworld))  # idle worlds that make a refill worth it
-        self.worlds = _Worlds.start(episodes.seeds[:env.nworld], self.instruction)
+        self.worlds = _Worlds.start(episodes.seeds[: env.nworld], self.instruction)
         self.next_episode = env.nworld  # index of the next episode to start
         self.t = 0  # env steps since the batch began
         self.records: list[EpisodeRecord | None] = [None] * len(episodes)
@@ -336,8 +389,9 @@ class _Loop:
         mask = np.zeros(self.env.nworld, bool)
         mask[idle] = True
         m = jnp.asarray(mask)
-        self.state, self.sched, self.events = (select_worlds(m, f, o) for f, o in
-                                               zip(self._fresh(), (self.state, self.sched, self.events)))
+        self.state, self.sched, self.events = (
+            select_worlds(m, f, o) for f, o in zip(self._fresh(), (self.state, self.sched, self.events))
+        )
         if self.mon is not None:
             self.mon.reset_worlds(self.env, self.state, mask)
         if self.on_refill is not None:
@@ -352,8 +406,17 @@ class _Loop:
         if not len(idx):
             return
         ep = np.maximum(w.slot, 0)
-        obs = _observations(self.env, self.state, idx, w.prompt, self.episodes.ids[ep], self.episodes.scenario[ep],
-                            w.steps, self.wants_priv, self.wants_images)
+        obs = _observations(
+            self.env,
+            self.state,
+            idx,
+            w.prompt,
+            self.episodes.ids[ep],
+            self.episodes.scenario[ep],
+            w.steps,
+            self.wants_priv,
+            self.wants_images,
+        )
         chunks = self.policy.infer_batch(obs)
         w.load(idx, chunks, np.where(w.recovering[idx], cfg.recovery_replan_steps, cfg.replan_steps))
         for j in np.nonzero(~np.isfinite(chunks).all(axis=(1, 2)))[0]:
@@ -366,8 +429,9 @@ class _Loop:
         -> (success (N,) bool on device, executed actions (N, 7), active before the step (N,) bool)."""
         w = self.worlds
         actions, was_active = w.actions(), w.active.copy()
-        self.state, self.events, success, executed = self.step_fn(self.state, self.sched, self.events,
-                                                                  jnp.asarray(actions))
+        self.state, self.events, success, executed = self.step_fn(
+            self.state, self.sched, self.events, jnp.asarray(actions)
+        )
         w.advance(np.asarray(success), self.cfg.max_steps, self.instruction)
         self.t += 1
         return success, executed, was_active
@@ -392,8 +456,11 @@ class _Loop:
         records = {}
         for i in np.nonzero(fire)[0]:
             given = ctx[i] if ctx is not None else None
-            records[int(i)] = given if given is not None else prompts.RecoveryRecord(
-                Stage(int(stage[i])), *prompts.context_names(self.env.scene))
+            records[int(i)] = (
+                given
+                if given is not None
+                else prompts.RecoveryRecord(Stage(int(stage[i])), *prompts.context_names(self.env.scene))
+            )
         w.intervene(records, self.instruction, self.cfg.recovery_budget)
 
     def finish(self) -> None:
@@ -407,9 +474,15 @@ class _Loop:
         for i in ended:
             e = int(w.slot[i])
             self.records[e] = EpisodeRecord(
-                seed=int(self.episodes.seeds[e]), condition=self.episodes.conditions[e], success=bool(w.success[i]),
-                steps=int(w.steps[i]), perturbation=events.record(i), triggers=w.triggers[i],
-                recovery_actions=int(w.spent[i]), policy_error=w.error[i])
+                seed=int(self.episodes.seeds[e]),
+                condition=self.episodes.conditions[e],
+                success=bool(w.success[i]),
+                steps=int(w.steps[i]),
+                perturbation=events.record(i),
+                triggers=w.triggers[i],
+                recovery_actions=int(w.spent[i]),
+                policy_error=w.error[i],
+            )
             out.append((e, self.records[e]))
             w.slot[i] = -1
         if self.on_end is not None:
@@ -468,8 +541,9 @@ def summarize(records: list[EpisodeRecord]) -> dict:
     """Per condition: success rate, triggers, recovery actions, policy errors."""
     out: dict = {}
     for r in records:
-        c = out.setdefault(r.condition, {"episodes": 0, "success": 0, "policy_errors": 0, "triggers": 0,
-                                         "recovery_actions": 0})
+        c = out.setdefault(
+            r.condition, {"episodes": 0, "success": 0, "policy_errors": 0, "triggers": 0, "recovery_actions": 0}
+        )
         c["episodes"] += 1
         c["triggers"] += len(r.triggers)
         c["recovery_actions"] += r.recovery_actions
@@ -478,4 +552,3 @@ def summarize(records: list[EpisodeRecord]) -> dict:
     for c in out.values():
         c["success_rate"] = c["success"] / c["episodes"]
     return out
-

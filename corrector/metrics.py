@@ -113,6 +113,14 @@ def binary_report(y, score, threshold: float) -> dict:
     the counts (n, positives)."""
     y = np.asarray(y).reshape(-1)
     pred = np.asarray(score).reshape(-1) >= threshold
-    return {"accuracy": accuracy(y, pred), "precision": precision(y, pred), "recall": recall(y, pred),
-            "f1": f1(y, pred), "auroc": roc_auc(y, score), "auprc": average_precision(y, score),
-            "threshold": float(threshold), "n": int(y.size), "positives": int(np.sum(y == 1))}
+    return {
+        "accuracy": accuracy(y, pred),
+        "precision": precision(y, pred),
+        "recall": recall(y, pred),
+        "f1": f1(y, pred),
+        "auroc": roc_auc(y, score),
+        "auprc": average_precision(y, score),
+        "threshold": float(threshold),
+        "n": int(y.size),
+        "positives": int(np.sum(y == 1)),
+    }

@@ -28,8 +28,9 @@ def check_configs(names) -> list[str]:
     names = list(names)
     bad = [c for c in names if c not in CONFIGS]
     if bad or not names:
-        raise ValueError(f"unknown configuration(s) {', '.join(map(repr, bad)) or '(none given)'}; "
-                         f"choose from {', '.join(CONFIGS)}")
+        raise ValueError(
+            f"unknown configuration(s) {', '.join(map(repr, bad)) or '(none given)'}; choose from {', '.join(CONFIGS)}"
+        )
     return names
 
 
@@ -62,8 +63,9 @@ class PerWorld(Monitor):
         self.monitors = {name: m for name, m in monitors.items() if m is not None}
         wrong = {name: type(m).__name__ for name, m in self.monitors.items() if not isinstance(m, Monitor)}
         if wrong:
-            raise TypeError(f"monitors {wrong} do not subclass corrector.hooks.Monitor; subclass it (its hooks "
-                            "default to no-ops)")
+            raise TypeError(
+                f"monitors {wrong} do not subclass corrector.hooks.Monitor; subclass it (its hooks default to no-ops)"
+            )
 
     @property
     def period(self) -> int:

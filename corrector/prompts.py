@@ -39,8 +39,9 @@ class RecoveryRecord:
 
 def directive(record: RecoveryRecord) -> str:
     if record.stage not in DIRECTIVES:
-        raise ValueError(f"no recovery directive for stage {record.stage!r}; stages with one: "
-                         f"{[s.name for s in DIRECTIVES]}")
+        raise ValueError(
+            f"no recovery directive for stage {record.stage!r}; stages with one: {[s.name for s in DIRECTIVES]}"
+        )
     return DIRECTIVES[record.stage].format(object=record.object, goal=record.goal)
 
 

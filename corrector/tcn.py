@@ -41,8 +41,9 @@ class TCNVerifier(nnx.Module):
         self.mix = nnx.Linear(cfg.hidden, cfg.hidden, rngs=rngs)
         self.heads = Heads(cfg.hidden, rngs=rngs)
         # Single frame: only the last (current-sample) tap of the kernel is used.
-        self.taps = tuple(1.0 if (self.encoder.mask.temporal or k == cfg.window - 1) else 0.0
-                          for k in range(cfg.window))
+        self.taps = tuple(
+            1.0 if (self.encoder.mask.temporal or k == cfg.window - 1) else 0.0 for k in range(cfg.window)
+        )
 
     def _features(self, e_padded):
         """(B, T + window - 1, width) -> (B, T, hidden)."""

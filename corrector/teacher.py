@@ -50,8 +50,13 @@ class Failure(enum.IntEnum):
 
 
 # The stage a recovery for each failure re-enters.
-RECOVERY_STAGE = {Failure.TARGET_MOVED: Stage.APPROACH, Failure.EMPTY_GRASP: Stage.GRASP,
-                  Failure.DROPPED: Stage.MOVE, Failure.MISPLACED: Stage.PLACE, Failure.GOAL_MOVED: Stage.PLACE}
+RECOVERY_STAGE = {
+    Failure.TARGET_MOVED: Stage.APPROACH,
+    Failure.EMPTY_GRASP: Stage.GRASP,
+    Failure.DROPPED: Stage.MOVE,
+    Failure.MISPLACED: Stage.PLACE,
+    Failure.GOAL_MOVED: Stage.PLACE,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,9 +115,16 @@ class Teacher:
     def init(self, priv: Privileged) -> TeacherState:
         n = priv.eef_pos.shape[0]
         tgt = priv.obj_pos[:, self.target]
-        return TeacherState(stage=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), target_ref=tgt,
-                            goal_ref=priv.goal_pos, rest_z=tgt[:, 2], lost=jnp.zeros(n, jnp.int32),
-                            alarm=jnp.zeros(n, bool), alarm_stage=jnp.full(n, int(Stage.UNKNOWN_FAILURE), jnp.int32))
+        return TeacherState(
+            stage=jnp.zeros(n, jnp.int32),
+            timer=jnp.zeros(n, jnp.int32),
+            target_ref=tgt,
+            goal_ref=priv.goal_pos,
+            rest_z=tgt[:, 2],
+            lost=jnp.zeros(n, jnp.int32),
+            alarm=jnp.zeros(n, bool),
+            alarm_stage=jnp.full(n, int(Stage.UNKNOWN_FAILURE), jnp.int32),
+        )
 
     def _step(self, s: TeacherState, p: Privileged, success: jax.Array):
         c, k = self.cfg, self.target
@@ -130,32 +142,45 @@ class Teacher:
         st = s.stage
 
         # Failure rules, on the stage before this step's transition.
-        target_moved = ((st == Stage.APPROACH) | (st == Stage.ALIGN)) & \
-            (jnp.linalg.norm(tgt - s.target_ref, axis=-1) > c.moved_dist)
+        target_moved = ((st == Stage.APPROACH) | (st == Stage.ALIGN)) & (
+            jnp.linalg.norm(tgt - s.target_ref, axis=-1) > c.moved_dist
+        )
         empty = (st == Stage.GRASP) & (gap < c.empty_gap) & ~both
         lost = jnp.where((st == Stage.MOVE) & ~both, s.lost + 1, 0)
         dropped = (st == Stage.MOVE) & (lost >= c.lost_steps) & ~lifted
         misplaced = (st == Stage.PLACE) & ~any_finger & (gap > c.closing_gap) & resting & (to_goal > c.place_xy)
-        goal_moved = ((st == Stage.MOVE) | (st == Stage.PLACE)) & \
-            (jnp.linalg.norm(p.goal_pos - s.goal_ref, axis=-1) > c.moved_dist)
+        goal_moved = ((st == Stage.MOVE) | (st == Stage.PLACE)) & (
+            jnp.linalg.norm(p.goal_pos - s.goal_ref, axis=-1) > c.moved_dist
+        )
         timeout = s.timer >= jnp.asarray(c.timeouts)[jnp.clip(st, 0, 4)]
         timeout = timeout & (st <= Stage.PLACE)
         failure = jnp.full_like(st, Failure.NONE)
-        for cond, f in ((timeout, Failure.TIMEOUT), (goal_moved, Failure.GOAL_MOVED), (misplaced, Failure.MISPLACED),
-                        (dropped, Failure.DROPPED), (empty, Failure.EMPTY_GRASP), (target_moved, Failure.TARGET_MOVED)):
+        for cond, f in (
+            (timeout, Failure.TIMEOUT),
+            (goal_moved, Failure.GOAL_MOVED),
+            (misplaced, Failure.MISPLACED),
+            (dropped, Failure.DROPPED),
+            (empty, Failure.EMPTY_GRASP),
+            (target_moved, Failure.TARGET_MOVED),
+        ):
             failure = jnp.where(cond, f, failure)  # later rules take precedence
         failure = jnp.where(success, Failure.NONE, failure)
 
         # Stage transitions: forward by evidence, back to where the evidence says the robot is.
         nxt = st
-        nxt = jnp.where((st == Stage.APPROACH) & (d_xy < c.align_xy) & (eef[:, 2] - tgt[:, 2] < c.align_height),
-                        Stage.ALIGN, nxt)
+        nxt = jnp.where(
+            (st == Stage.APPROACH) & (d_xy < c.align_xy) & (eef[:, 2] - tgt[:, 2] < c.align_height), Stage.ALIGN, nxt
+        )
         nxt = jnp.where((st <= Stage.ALIGN) & closing & (d < c.grasp_dist), Stage.GRASP, nxt)
         nxt = jnp.where((st <= Stage.GRASP) & both & lifted, Stage.MOVE, nxt)
         nxt = jnp.where((st == Stage.MOVE) & lifted & (to_goal < c.place_xy), Stage.PLACE, nxt)
         # Evidence of going back: a target out of the hand and resting means reaching for it again.
-        back = ((st == Stage.MOVE) & dropped) | ((st == Stage.GRASP) & empty) | \
-            ((st == Stage.PLACE) & misplaced) | ((st <= Stage.ALIGN) & target_moved)
+        back = (
+            ((st == Stage.MOVE) & dropped)
+            | ((st == Stage.GRASP) & empty)
+            | ((st == Stage.PLACE) & misplaced)
+            | ((st <= Stage.ALIGN) & target_moved)
+        )
         nxt = jnp.where(back & ~both, Stage.APPROACH, nxt)
         nxt = jnp.where(success, Stage.SUCCESS, nxt)
         nxt = jnp.where(st == Stage.SUCCESS, Stage.SUCCESS, nxt)
@@ -177,11 +202,23 @@ class Teacher:
         forward = changed & (nxt > st)
         alarm = (s.alarm | fired) & ~(forward & ~fired) & ~success
         alarm_stage = jnp.where(fired, rec, s.alarm_stage)
-        new = TeacherState(stage=nxt.astype(jnp.int32), timer=timer.astype(jnp.int32), target_ref=target_ref,
-                           goal_ref=goal_ref, rest_z=rest_z, lost=jnp.where(dropped, 0, lost).astype(jnp.int32),
-                           alarm=alarm, alarm_stage=alarm_stage.astype(jnp.int32))
-        out = TeacherOutput(stage=new.stage, failure=failure.astype(jnp.int32), recovery_stage=rec.astype(jnp.int32),
-                            risk=alarm.astype(jnp.float32), route_stage=new.alarm_stage)
+        new = TeacherState(
+            stage=nxt.astype(jnp.int32),
+            timer=timer.astype(jnp.int32),
+            target_ref=target_ref,
+            goal_ref=goal_ref,
+            rest_z=rest_z,
+            lost=jnp.where(dropped, 0, lost).astype(jnp.int32),
+            alarm=alarm,
+            alarm_stage=alarm_stage.astype(jnp.int32),
+        )
+        out = TeacherOutput(
+            stage=new.stage,
+            failure=failure.astype(jnp.int32),
+            recovery_stage=rec.astype(jnp.int32),
+            risk=alarm.astype(jnp.float32),
+            route_stage=new.alarm_stage,
+        )
         return new, out
 
 
@@ -217,6 +254,12 @@ class RuleMonitor(Monitor):
         onehot = jnp.where((self.out.route_stage == Stage.UNKNOWN_FAILURE)[:, None], 0.2, onehot)
         self.gate, trig, route = gate.update(self.gate_cfg, self.gate, self.out.risk, onehot)
         trig, route = np.asarray(trig), np.asarray(route)
-        ctx = [prompts.RecoveryRecord(Stage(int(route[i])), self.object, self.goal, Failure(int(self.failures[i])).name.lower())
-               if trig[i] else None for i in range(env.nworld)]
+        ctx = [
+            prompts.RecoveryRecord(
+                Stage(int(route[i])), self.object, self.goal, Failure(int(self.failures[i])).name.lower()
+            )
+            if trig[i]
+            else None
+            for i in range(env.nworld)
+        ]
         return trig, route, ctx

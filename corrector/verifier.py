@@ -45,7 +45,7 @@ class Inputs:
         return jnp.concatenate([getattr(self, k) for k in FIELDS], axis=-1)
 
     @classmethod
-    def split(cls, flat) -> "Inputs":
+    def split(cls, flat) -> Inputs:
         """Inverse of `concat`: (..., 123) -> Inputs."""
         edges = [0]
         for k in FIELDS:
@@ -81,8 +81,13 @@ MASKS = {
     "state_action_only": Mask(agent=False, wrist=False),
     "full": Mask(),
 }
-MASK_TITLES = {"single_frame": "Single frame", "agent_view_only": "Agent view only", "vision_only": "Vision only",
-               "state_action_only": "State-action only", "full": "Temporal + fusion"}
+MASK_TITLES = {
+    "single_frame": "Single frame",
+    "agent_view_only": "Agent view only",
+    "vision_only": "Vision only",
+    "state_action_only": "State-action only",
+    "full": "Temporal + fusion",
+}
 
 
 def mask_named(name: str) -> Mask:
@@ -127,8 +132,10 @@ class InputEncoder(nnx.Module):
     def __call__(self, x: Inputs) -> jax.Array:
         z = self.normalized(x)
         # ReLU after each projection: without it Proj64 / Proj32 would fold into the GRU's input weights.
-        return jnp.concatenate([jax.nn.relu(self.visual(z[..., :VISUAL_DIM])),
-                                jax.nn.relu(self.state_action(z[..., VISUAL_DIM:]))], axis=-1)
+        return jnp.concatenate(
+            [jax.nn.relu(self.visual(z[..., :VISUAL_DIM])), jax.nn.relu(self.state_action(z[..., VISUAL_DIM:]))],
+            axis=-1,
+        )
 
     def set_normalization(self, mean, std) -> None:
         """mean, std (123,) in `FIELDS` order (the training split's statistics)."""

@@ -39,7 +39,9 @@ def register(name: str):
     def add(cls):
         old = _REGISTRY.get(name)
         if old is not None and old.__qualname__ != cls.__qualname__:
-            raise ValueError(f"verifier name {name!r} is taken by {old.__module__}.{old.__qualname__}; pick another name")
+            raise ValueError(
+                f"verifier name {name!r} is taken by {old.__module__}.{old.__qualname__}; pick another name"
+            )
         for attr in ("Config", "__call__", "init_carry", "step"):
             if not hasattr(cls, attr):
                 raise TypeError(f"verifier {name!r} ({cls.__qualname__}) has no `{attr}`; see docs/verifiers.md")
@@ -67,29 +69,35 @@ def get(name: str, *, allow_modules: Iterable[str] = ()) -> type:
     Raises ValueError naming the variant, the registered ones and how to opt in.
     """
     if isinstance(allow_modules, str):  # a bare str would be read as its characters
-        raise TypeError(f"allow_modules takes a sequence of module names, got the str {allow_modules!r}; "
-                        f"write allow_modules=({allow_modules!r},)")
+        raise TypeError(
+            f"allow_modules takes a sequence of module names, got the str {allow_modules!r}; "
+            f"write allow_modules=({allow_modules!r},)"
+        )
     _load_builtins()
     module, sep, short = name.partition(":")
     if not sep:
         if name not in _REGISTRY:
-            raise ValueError(f"unknown verifier {name!r}; registered: {sorted(_REGISTRY)} (a variant in your own "
-                             "module: name it package.module:NAME and allow that module, allow_modules="
-                             "('package.module',), on a command line --allow-module package.module)")
+            raise ValueError(
+                f"unknown verifier {name!r}; registered: {sorted(_REGISTRY)} (a variant in your own "
+                "module: name it package.module:NAME and allow that module, allow_modules="
+                "('package.module',), on a command line --allow-module package.module)"
+            )
         return _REGISTRY[name]
     if module not in sys.modules:
         if module not in set(allow_modules):
             raise ValueError(
                 f"verifier {name!r} is not registered: its module {module!r} is not imported, and importing it would "
                 f"run its code; registered: {sorted(_REGISTRY)}. If you trust {module!r}, allow it explicitly: "
-                f"allow_modules=({module!r},), on a command line --allow-module {module}")
+                f"allow_modules=({module!r},), on a command line --allow-module {module}"
+            )
         try:
             importlib.import_module(module)
         except ImportError as e:
             raise ValueError(f"verifier {name!r}: cannot import module {module!r} ({e})") from e
     if short not in _REGISTRY:
-        raise ValueError(f"verifier {name!r}: module {module!r} registers no variant {short!r}; "
-                         f"registered: {sorted(_REGISTRY)}")
+        raise ValueError(
+            f"verifier {name!r}: module {module!r} registers no variant {short!r}; registered: {sorted(_REGISTRY)}"
+        )
     return _REGISTRY[short]
 
 

@@ -54,7 +54,7 @@ DROP_CLEARANCE = 0.002  # m, objects start this far above their support and sett
 # far rim sits under the carcass top).
 DRAWER_OPEN_END = 0.025
 GRIP_RATE = 0.25  # gripper command change per control step (robosuite: 0.01 per 2 ms substep x 25)
-NACON_PER_WORLD = 128 # contact slots per world (MJX-Warp sizes this across all worlds)
+NACON_PER_WORLD = 128  # contact slots per world (MJX-Warp sizes this across all worlds)
 NJMAX = 512  # constraint rows per world
 NACCD_PER_WORLD = 32  # convex (GJK/EPA) contact slots per world; the default (= naconmax) needs 2 GB at 8192 worlds
 
@@ -96,8 +96,10 @@ class Env:
             raise ValueError(f"nworld must be >= 1, got {nworld}")
         devices = list(devices) if devices is not None else None
         if devices is not None and (not devices or nworld % len(devices)):
-            raise ValueError(f"nworld {nworld} does not split evenly over {len(devices or [])} devices; "
-                             f"pass a multiple of the device count")
+            raise ValueError(
+                f"nworld {nworld} does not split evenly over {len(devices or [])} devices; "
+                f"pass a multiple of the device count"
+            )
         self.scene, self.nworld = scene, nworld
         self.devices = devices if devices is not None and len(devices) > 1 else None
         # Worlds per device: what the warp-level functions below see.
@@ -129,8 +131,9 @@ class Env:
         def call(*args):
             n = len(args) - replicated
             specs = (PartitionSpec("worlds"),) * n + (PartitionSpec(),) * replicated
-            return jax.shard_map(fn, mesh=self.mesh, in_specs=specs, out_specs=PartitionSpec("worlds"),
-                                 check_vma=False)(*args)
+            return jax.shard_map(
+                fn, mesh=self.mesh, in_specs=specs, out_specs=PartitionSpec("worlds"), check_vma=False
+            )(*args)
 
         return jax.jit(call)
 
@@ -149,9 +152,11 @@ class Env:
     def _reset(self, keys: jax.Array) -> EnvState:
         """keys (N, 2) -> settled state. Same key, same initial state."""
         m, n = self.mj_model, self.local_nworld
-        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=NACON_PER_WORLD * n,
-                                              naccdmax=NACCD_PER_WORLD * n, njmax=NJMAX))(
-            jnp.arange(n))
+        d = jax.vmap(
+            lambda _: mjx.make_data(
+                m, impl="warp", naconmax=NACON_PER_WORLD * n, naccdmax=NACCD_PER_WORLD * n, njmax=NJMAX
+            )
+        )(jnp.arange(n))
         qpos, mocap_pos, mocap_quat = jax.vmap(self._sample_world)(keys)
         ctrl = jnp.tile(self._home_ctrl(), (n, 1))
         d = d.replace(qpos=qpos, mocap_pos=mocap_pos, mocap_quat=mocap_quat, ctrl=ctrl)
@@ -255,10 +260,16 @@ class Env:
             # that stand in for GPUs in CPU tests are all one Warp CPU device: their shards would
             # share one context's buffers concurrently. So there the shards render one by one.
             gpus = self.devices is not None and any(d.platform != "cpu" for d in self.devices)
-            rc = mjx.create_render_context(self.mj_model, nworld=self.local_nworld, cam_res=(res, res),
-                                           devices=_warp_devices(self.devices) if gpus else None,
-                                           render_rgb=on, render_depth=[False] * self.mj_model.ncam,
-                                           use_textures=False, use_shadows=False)
+            rc = mjx.create_render_context(
+                self.mj_model,
+                nworld=self.local_nworld,
+                cam_res=(res, res),
+                devices=_warp_devices(self.devices) if gpus else None,
+                render_rgb=on,
+                render_depth=[False] * self.mj_model.ncam,
+                use_textures=False,
+                use_shadows=False,
+            )
             if self.devices is None or gpus:
                 fn = self._per_device(render, replicated=1)
             else:
@@ -308,11 +319,16 @@ class Env:
         obj = tb.obj_body
         fix = tb.fix_body
         return Privileged(
-            obj_pos=d.xpos[:, obj], obj_quat=d.xquat[:, obj], obj_vel=d.qvel[:, tb.obj_dof],
-            fixture_pos=d.xpos[:, fix], fixture_yaw=rotations.quat_yaw(d.xquat[:, fix]),
+            obj_pos=d.xpos[:, obj],
+            obj_quat=d.xquat[:, obj],
+            obj_vel=d.qvel[:, tb.obj_dof],
+            fixture_pos=d.xpos[:, fix],
+            fixture_yaw=rotations.quat_yaw(d.xquat[:, fix]),
             goal_pos=self._goal_pos(d),
-            eef_pos=d.site_xpos[:, self.ids.tcp_site], eef_mat=d.site_xmat[:, self.ids.tcp_site],
-            eef_vel=_site_vel(d, self.ids, int(self.mj_model.body_rootid[self.ids.hand_body])), fingers=d.qpos[:, self.ids.finger_qpos],
+            eef_pos=d.site_xpos[:, self.ids.tcp_site],
+            eef_mat=d.site_xmat[:, self.ids.tcp_site],
+            eef_vel=_site_vel(d, self.ids, int(self.mj_model.body_rootid[self.ids.hand_body])),
+            fingers=d.qpos[:, self.ids.finger_qpos],
             touching=self.touching(d),
         )
 
@@ -392,7 +408,7 @@ class SceneTables:
             d.mocap_pos[m.body_mocapid[m.body(f).id]] = 0
             d.mocap_quat[m.body_mocapid[m.body(f).id]] = (1, 0, 0, 0)
         for adr in obj_qpos:
-            d.qpos[adr:adr + 7] = (0, 0, 0, 1, 0, 0, 0)
+            d.qpos[adr : adr + 7] = (0, 0, 0, 1, 0, 0, 0)
         mujoco.mj_kinematics(m, d)
         site_local, joint_qpos = {}, {}
         for inst, info in scene.infos.items():
@@ -403,7 +419,9 @@ class SceneTables:
                 if m.body_jntnum[sbody] == 1 and m.jnt_type[m.body_jntadr[sbody]] == mujoco.mjtJoint.mjJNT_SLIDE:
                     j = m.body_jntadr[sbody]
                     jadr, axis = int(m.jnt_qposadr[j]), d.xaxis[j].copy()
-                site_local[f"{inst}_{s}"] = SiteFrame(inst, d.site_xpos[sid].copy(), m.site_size[sid].copy(), jadr, axis)
+                site_local[f"{inst}_{s}"] = SiteFrame(
+                    inst, d.site_xpos[sid].copy(), m.site_size[sid].copy(), jadr, axis
+                )
         for j in range(m.njnt):
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE and m.joint(j).name.endswith("_level"):
                 joint_qpos[m.joint(j).name] = int(m.jnt_qposadr[j])
@@ -412,8 +430,20 @@ class SceneTables:
         qpos0[ids.finger_qpos] = (robot.FINGER_RANGE, -robot.FINGER_RANGE)
         goal_site = m.site(scene.goal).id if _has_site(m, scene.goal) else -1
         goal_body = m.body(scene.goal).id if goal_site < 0 else -1
-        return SceneTables(obj_body, obj_qpos, obj_dof, fix_body, fix_mocap, geom_track, len(track_bodies),
-                           site_local, joint_qpos, qpos0, goal_site, goal_body)
+        return SceneTables(
+            obj_body,
+            obj_qpos,
+            obj_dof,
+            fix_body,
+            fix_mocap,
+            geom_track,
+            len(track_bodies),
+            site_local,
+            joint_qpos,
+            qpos0,
+            goal_site,
+            goal_body,
+        )
 
     def sample(self, key, scene: Scene):
         """One world's (qpos, mocap_pos, mocap_quat) from the placement plan."""
@@ -438,8 +468,9 @@ class SceneTables:
             ky, kp = jax.random.split(k)
             yaw = jax.random.uniform(ky, (), minval=step.yaw[0], maxval=step.yaw[1])
             if step.kind == "region":
-                cand = jax.random.uniform(kp, (PLACE_CANDIDATES, 2), minval=jnp.array(step.lo),
-                                          maxval=jnp.array(step.hi))
+                cand = jax.random.uniform(
+                    kp, (PLACE_CANDIDATES, 2), minval=jnp.array(step.lo), maxval=jnp.array(step.hi)
+                )
                 clearance = jnp.full(PLACE_CANDIDATES, jnp.inf)
                 for xy, r in on_surface:
                     clearance = jnp.minimum(clearance, jnp.linalg.norm(cand - xy, axis=-1) - (r + info.radius))
@@ -464,7 +495,7 @@ class SceneTables:
             quat = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
             if info.movable:
                 adr = self.obj_qpos[scene.movable.index(step.name)]
-                qpos = qpos.at[adr:adr + 3].set(pos).at[adr + 3:adr + 7].set(quat)
+                qpos = qpos.at[adr : adr + 3].set(pos).at[adr + 3 : adr + 7].set(quat)
             else:
                 i = scene.fixtures.index(step.name)
                 mocap_pos = mocap_pos.at[i].set(pos)
@@ -509,8 +540,10 @@ def pick_devices(spec: str) -> list:
     except ValueError:
         raise ValueError(f"--devices takes a count or 'all', got {spec!r}") from None
     if not 1 <= n <= len(local):
-        raise ValueError(f"--devices {n}: this process sees {len(local)} local device(s) ({local[0].platform}); "
-                         f"pass 1..{len(local)} or all")
+        raise ValueError(
+            f"--devices {n}: this process sees {len(local)} local device(s) ({local[0].platform}); "
+            f"pass 1..{len(local)} or all"
+        )
     return local[:n]
 
 
@@ -520,8 +553,9 @@ def _shard_by_shard(fn, devices, data, *args):
     n = len(devices)
 
     def piece(i):
-        return jax.device_put(jax.tree.map(lambda x: x[i * (x.shape[0] // n):(i + 1) * (x.shape[0] // n)], data),
-                              devices[i])
+        return jax.device_put(
+            jax.tree.map(lambda x: x[i * (x.shape[0] // n) : (i + 1) * (x.shape[0] // n)], data), devices[i]
+        )
 
     return jnp.concatenate([jax.device_put(fn(piece(i), *args), devices[0]) for i in range(n)])
 
@@ -548,8 +582,10 @@ class HostEnv:
         a = np.asarray(actions)
         expected = (self.env.nworld, 7)
         if a.shape != expected:
-            raise ValueError(f"actions have shape {a.shape}; expected {expected} (one LIBERO 7-D action per world: "
-                             "dx dy dz [x0.05 m], droll dpitch dyaw [x0.5 rad], gripper -1 open / +1 close)")
+            raise ValueError(
+                f"actions have shape {a.shape}; expected {expected} (one LIBERO 7-D action per world: "
+                "dx dy dz [x0.05 m], droll dpitch dyaw [x0.5 rad], gripper -1 open / +1 close)"
+            )
         if not np.all(np.isfinite(a)):
             bad = np.argwhere(~np.isfinite(a).all(axis=1)).ravel()
             raise ValueError(f"actions for worlds {bad.tolist()[:10]} contain NaN or inf; refusing to step")

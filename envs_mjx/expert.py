@@ -119,13 +119,22 @@ def task_consts(env: Env) -> TaskConsts:
             side = np.array([-out[1], out[0]]) / np.linalg.norm(out)
             to_robot = np.asarray(sc.layout.robot_base[:2]) - (np.add(place.lo, place.hi) / 2)[:2]
             rim_dir = tuple(side if side @ to_robot >= 0 else -side)
-    return TaskConsts(sc.movable.index(sc.target), info.half_extents, info.grasp, goal_is_site, goal_half_z,
-                       rim_dir, tuple(sc.layout.robot_base[:2]), sc.layout.surface_z)
+    return TaskConsts(
+        sc.movable.index(sc.target),
+        info.half_extents,
+        info.grasp,
+        goal_is_site,
+        goal_half_z,
+        rim_dir,
+        tuple(sc.layout.robot_base[:2]),
+        sc.layout.surface_z,
+    )
 
 
 def init_state(n: int) -> ExpertState:
-    return ExpertState(phase=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), offset=jnp.zeros((n, 3)),
-                       grasp_z=jnp.zeros(n))
+    return ExpertState(
+        phase=jnp.zeros(n, jnp.int32), timer=jnp.zeros(n, jnp.int32), offset=jnp.zeros((n, 3)), grasp_z=jnp.zeros(n)
+    )
 
 
 def make_policy(env: Env, cfg: ExpertConfig = ExpertConfig()):
@@ -201,17 +210,19 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     held_err = jnp.linalg.norm(obj - (eef + s.offset))
     rot_err = jnp.linalg.norm(rotations.rot_error(rot_goal, rot))
 
-    targets = jnp.stack([
-        grasp + jnp.array([0.0, 0.0, cfg.hover]),  # APPROACH
-        grasp,  # DESCEND
-        grasp,  # CLOSE
-        jnp.array([eef[0], eef[1], carry_z]),  # LIFT
-        jnp.array([place_xy[0], place_xy[1], carry_z]),  # MOVE
-        jnp.array([place_xy[0], place_xy[1], place_z]),  # LOWER
-        eef,  # RELEASE
-        jnp.array([eef[0], eef[1], place_z + 0.12]),  # RETREAT
-        eef,  # DONE
-    ])
+    targets = jnp.stack(
+        [
+            grasp + jnp.array([0.0, 0.0, cfg.hover]),  # APPROACH
+            grasp,  # DESCEND
+            grasp,  # CLOSE
+            jnp.array([eef[0], eef[1], carry_z]),  # LIFT
+            jnp.array([place_xy[0], place_xy[1], carry_z]),  # MOVE
+            jnp.array([place_xy[0], place_xy[1], place_z]),  # LOWER
+            eef,  # RELEASE
+            jnp.array([eef[0], eef[1], place_z + 0.12]),  # RETREAT
+            eef,  # DONE
+        ]
+    )
     target = targets[phase]
     err = target - eef
     dist = jnp.linalg.norm(err)
@@ -221,9 +232,13 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     reach_tol, descend_tol, rot_tol = grow * cfg.reach_tol, grow * cfg.descend_tol, grow * cfg.rot_tol
 
     nxt = phase
-    nxt = jnp.where(sees & (phase == Phase.APPROACH) & (((xy_err < reach_tol) & (jnp.abs(err[2]) < 2 * reach_tol)
-                                                   & (rot_err < rot_tol) & (gap > 0.07)) | timeout),
-                    Phase.DESCEND, nxt)
+    nxt = jnp.where(
+        sees
+        & (phase == Phase.APPROACH)
+        & (((xy_err < reach_tol) & (jnp.abs(err[2]) < 2 * reach_tol) & (rot_err < rot_tol) & (gap > 0.07)) | timeout),
+        Phase.DESCEND,
+        nxt,
+    )
     nxt = jnp.where(sees & (phase == Phase.DESCEND) & ((dist < descend_tol) | timeout), Phase.CLOSE, nxt)
     closed = timer >= cfg.close_steps
     empty = closed & (gap < cfg.empty_gap)
@@ -254,16 +269,23 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     close = (phase >= Phase.CLOSE) & (phase <= Phase.LOWER)
     grip = jnp.where(close, 1.0, -1.0)
     action = jnp.concatenate([dpos, drot, grip[None]])
-    return action, ExpertState(phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset,
-                               grasp_z=grasp_z)
+    return action, ExpertState(
+        phase=nxt.astype(jnp.int32), timer=new_timer.astype(jnp.int32), offset=offset, grasp_z=grasp_z
+    )
 
 
 # The names corrector.policy (privileged, scripted) still reads; drop once it uses the public ones.
 _TaskConsts, _consts, _act_one = TaskConsts, task_consts, act_one
 
 
-def rollout(env: Env, keys: jax.Array, max_steps: int, cfg: ExpertConfig = ExpertConfig(),
-            conditions: jax.Array | None = None, perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig()):
+def rollout(
+    env: Env,
+    keys: jax.Array,
+    max_steps: int,
+    cfg: ExpertConfig = ExpertConfig(),
+    conditions: jax.Array | None = None,
+    perturb_cfg: perturb.PerturbConfig = perturb.PerturbConfig(),
+):
     """Runs the expert from `env.reset(keys)` for `max_steps` control steps in one jitted scan,
     under the perturbation protocol (`conditions` (N,) indices into `perturb.CONDITIONS`; default
     all clean; schedules from `perturb.schedule_keys(keys)`).

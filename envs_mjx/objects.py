@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import mujoco
 
@@ -84,13 +84,23 @@ def build(category: str, body: mujoco.MjsBody, name: str) -> ObjectInfo:
 
 def _col(body, name, type_, size, pos=(0, 0, 0), rgba=(0.5, 0.5, 0.5, 1), quat=(1, 0, 0, 0), **kw):
     kw.setdefault("density", DENSITY)
-    return body.add_geom(name=name, type=type_, size=list(size) + [0] * (3 - len(size)), pos=list(pos),
-                         quat=list(quat), rgba=list(rgba), friction=list(FRICTION), condim=3, **kw)
+    return body.add_geom(
+        name=name,
+        type=type_,
+        size=list(size) + [0] * (3 - len(size)),
+        pos=list(pos),
+        quat=list(quat),
+        rgba=list(rgba),
+        friction=list(FRICTION),
+        condim=3,
+        **kw,
+    )
 
 
 def _vis(body, type_, size, pos=(0, 0, 0), rgba=(0.5, 0.5, 0.5, 1), quat=(1, 0, 0, 0)):
-    return body.add_geom(type=type_, size=list(size) + [0] * (3 - len(size)), pos=list(pos),
-                         quat=list(quat), rgba=list(rgba), **VISUAL)
+    return body.add_geom(
+        type=type_, size=list(size) + [0] * (3 - len(size)), pos=list(pos), quat=list(quat), rgba=list(rgba), **VISUAL
+    )
 
 
 # --- grocery items (HOPE objects in LIBERO-Object) -------------------------------------------
@@ -122,10 +132,24 @@ def _can(body, name, category):
     # Collision: an octagonal prism of two boxes (apothem r). MJX-Warp's box-cylinder contacts
     # squirt a squeezed cylinder out of the jaws; box-box contacts hold it.
     for i, yaw in enumerate((0.0, math.pi / 4)):
-        _col(body, f"{name}_g{i}", GEOM.mjGEOM_BOX, (r, r * math.tan(math.pi / 8) * 1.0 + 1e-4, hz),
-             quat=(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)), rgba=rgba, group=3)
-        _col(body, f"{name}_g{i + 2}", GEOM.mjGEOM_BOX, (r * math.tan(math.pi / 8) + 1e-4, r, hz),
-             quat=(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)), rgba=rgba, group=3)
+        _col(
+            body,
+            f"{name}_g{i}",
+            GEOM.mjGEOM_BOX,
+            (r, r * math.tan(math.pi / 8) * 1.0 + 1e-4, hz),
+            quat=(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)),
+            rgba=rgba,
+            group=3,
+        )
+        _col(
+            body,
+            f"{name}_g{i + 2}",
+            GEOM.mjGEOM_BOX,
+            (r * math.tan(math.pi / 8) + 1e-4, r, hz),
+            quat=(math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)),
+            rgba=rgba,
+            group=3,
+        )
     _vis(body, GEOM.mjGEOM_CYLINDER, (r, hz), rgba=rgba)
     _vis(body, GEOM.mjGEOM_CYLINDER, (r + 0.0005, hz * 0.45), rgba=accent)  # label band
     return ObjectInfo(category, (r, r, hz), radius=r, grasp_width=2 * r, top=hz)
@@ -136,8 +160,9 @@ def _box(body, name, category):
     half, rgba, accent = _BOXES[category]
     _col(body, f"{name}_g0", GEOM.mjGEOM_BOX, half, rgba=rgba)
     _vis(body, GEOM.mjGEOM_BOX, (half[0] * 0.6, half[1] * 0.6, 0.0005), pos=(0, 0, half[2]), rgba=accent)
-    return ObjectInfo(category, half, radius=math.hypot(half[0], half[1]),
-                      grasp_width=2 * min(half[0], half[1]), top=half[2])
+    return ObjectInfo(
+        category, half, radius=math.hypot(half[0], half[1]), grasp_width=2 * min(half[0], half[1]), top=half[2]
+    )
 
 
 @_register(*_BOTTLES)
@@ -147,8 +172,7 @@ def _bottle(body, name, category):
     _col(body, f"{name}_g0", GEOM.mjGEOM_BOX, (hx, hy, body_h), pos=(0, 0, -hz + body_h), rgba=rgba)
     cap_r, cap_h = 0.6 * min(hx, hy), hz - body_h
     _col(body, f"{name}_g1", GEOM.mjGEOM_CYLINDER, (cap_r, cap_h), pos=(0, 0, hz - cap_h), rgba=accent)
-    return ObjectInfo(category, (hx, hy, hz), radius=math.hypot(hx, hy),
-                      grasp_width=2 * min(hx, hy), top=hz)
+    return ObjectInfo(category, (hx, hy, hz), radius=math.hypot(hx, hy), grasp_width=2 * min(hx, hy), top=hz)
 
 
 @_register(*_CARTONS)
@@ -167,8 +191,16 @@ def _ring(body, name, radius, wall, half_h, z, n, rgba, extra_kw=None):
     for i in range(n):
         a = 2 * math.pi * i / n
         quat = (math.cos(a / 2), 0, 0, math.sin(a / 2))
-        _col(body, f"{name}_w{i}", GEOM.mjGEOM_BOX, (wall, half_len, half_h),
-             pos=(radius * math.cos(a), radius * math.sin(a), z), quat=quat, rgba=rgba, **(extra_kw or {}))
+        _col(
+            body,
+            f"{name}_w{i}",
+            GEOM.mjGEOM_BOX,
+            (wall, half_len, half_h),
+            pos=(radius * math.cos(a), radius * math.sin(a), z),
+            quat=quat,
+            rgba=rgba,
+            **(extra_kw or {}),
+        )
 
 
 _BOWLS = {  # outer radius, half height, wall half-thickness [m], colour
@@ -203,14 +235,27 @@ def _basket(body, name, category):
     wall = 0.006
     rgba = (0.60, 0.45, 0.30, 1)
     _col(body, f"{name}_floor", GEOM.mjGEOM_BOX, (hx, hy, 0.004), pos=(0, 0, -hz + 0.004), rgba=rgba)
-    for i, (px, py, sx, sy) in enumerate([(hx - wall, 0, wall, hy), (-hx + wall, 0, wall, hy),
-                                          (0, hy - wall, hx, wall), (0, -hy + wall, hx, wall)]):
+    for i, (px, py, sx, sy) in enumerate(
+        [(hx - wall, 0, wall, hy), (-hx + wall, 0, wall, hy), (0, hy - wall, hx, wall), (0, -hy + wall, hx, wall)]
+    ):
         _col(body, f"{name}_w{i}", GEOM.mjGEOM_BOX, (sx, sy, hz), pos=(px, py, 0), rgba=rgba)
     # LIBERO's contain_region: half-size (0.061, 0.061, 0.069), centred 0.072 m above the bottom.
-    body.add_site(name=f"{name}_contain_region", type=GEOM.mjGEOM_BOX, size=[0.061, 0.061, 0.069],
-                  pos=[0, 0, -hz + 0.072], rgba=[0, 1, 0, 0])
-    return ObjectInfo(category, (hx, hy, hz), radius=math.hypot(hx, hy), grasp="rim", grasp_width=0.03,
-                      top=-hz + 0.008, sites=("contain_region",))
+    body.add_site(
+        name=f"{name}_contain_region",
+        type=GEOM.mjGEOM_BOX,
+        size=[0.061, 0.061, 0.069],
+        pos=[0, 0, -hz + 0.072],
+        rgba=[0, 1, 0, 0],
+    )
+    return ObjectInfo(
+        category,
+        (hx, hy, hz),
+        radius=math.hypot(hx, hy),
+        grasp="rim",
+        grasp_width=0.03,
+        top=-hz + 0.008,
+        sites=("contain_region",),
+    )
 
 
 # --- fixtures -----------------------------------------------------------------------------------
@@ -218,14 +263,17 @@ def _basket(body, name, category):
 def _flat_stove(body, name, category):
     """Origin at the knob end, bottom of the stove; the burner plate is 0.15 m along +x."""
     metal, dark = (0.42, 0.42, 0.42, 1), (0.08, 0.08, 0.08, 1)
-    _col(body, f"{name}_plate", GEOM.mjGEOM_BOX, (0.095, 0.095, 0.0125), pos=(0.15, 0, 0.0125), rgba=metal,
-         density=0)
+    _col(body, f"{name}_plate", GEOM.mjGEOM_BOX, (0.095, 0.095, 0.0125), pos=(0.15, 0, 0.0125), rgba=metal, density=0)
     _vis(body, GEOM.mjGEOM_CYLINDER, (0.06, 0.001), pos=(0.15, 0, 0.0255), rgba=(0.55, 0.1, 0.05, 1))
     _vis(body, GEOM.mjGEOM_CYLINDER, (0.015, 0.01), pos=(0.04, 0, 0.01), rgba=dark)
-    body.add_site(name=f"{name}_cook_region", type=GEOM.mjGEOM_BOX, size=[0.075, 0.075, 0.0025],
-                  pos=[0.15, 0, 0.025], rgba=[1, 0, 0, 0])
-    return ObjectInfo(category, (0.25, 0.095, 0.0125), radius=0.2, top=0.025, sites=("cook_region",),
-                      movable=False)
+    body.add_site(
+        name=f"{name}_cook_region",
+        type=GEOM.mjGEOM_BOX,
+        size=[0.075, 0.075, 0.0025],
+        pos=[0.15, 0, 0.025],
+        rgba=[1, 0, 0, 0],
+    )
+    return ObjectInfo(category, (0.25, 0.095, 0.0125), radius=0.2, top=0.025, sites=("cook_region",), movable=False)
 
 
 # Wooden cabinet: three drawers sliding along local +y (opening is negative q, toward -y).
@@ -250,22 +298,59 @@ def _wooden_cabinet(body, name, category):
     dx, dy = hx - 2 * w - 0.002, hy - w - 0.004  # drawer half extents inside the carcass
     for level, z0 in _LEVELS.items():
         drawer = body.add_body(name=f"{name}_{level}_drawer", pos=[0, -0.002, z0])
-        drawer.add_joint(name=f"{name}_{level}_level", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
-                         range=list(CABINET_DRAWER_RANGE), damping=50.0, armature=0.5)
+        drawer.add_joint(
+            name=f"{name}_{level}_level",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[0, 1, 0],
+            range=list(CABINET_DRAWER_RANGE),
+            damping=50.0,
+            armature=0.5,
+        )
         dkw = dict(density=200.0)
         _col(drawer, f"{name}_{level}_floor", GEOM.mjGEOM_BOX, (dx, dy, 0.003), pos=(0, 0, 0.003), rgba=wood, **dkw)
-        _col(drawer, f"{name}_{level}_front", GEOM.mjGEOM_BOX, (dx + w, 0.006, _LEVEL_H / 2),
-             pos=(0, -dy - 0.006, _LEVEL_H / 2), rgba=dark, **dkw)
-        _col(drawer, f"{name}_{level}_rear", GEOM.mjGEOM_BOX, (dx, 0.004, _LEVEL_H / 2 - 0.01),
-             pos=(0, dy - 0.004, _LEVEL_H / 2 - 0.01), rgba=wood, **dkw)
+        _col(
+            drawer,
+            f"{name}_{level}_front",
+            GEOM.mjGEOM_BOX,
+            (dx + w, 0.006, _LEVEL_H / 2),
+            pos=(0, -dy - 0.006, _LEVEL_H / 2),
+            rgba=dark,
+            **dkw,
+        )
+        _col(
+            drawer,
+            f"{name}_{level}_rear",
+            GEOM.mjGEOM_BOX,
+            (dx, 0.004, _LEVEL_H / 2 - 0.01),
+            pos=(0, dy - 0.004, _LEVEL_H / 2 - 0.01),
+            rgba=wood,
+            **dkw,
+        )
         for s in (-1, 1):
-            _col(drawer, f"{name}_{level}_side{s + 1}", GEOM.mjGEOM_BOX, (0.004, dy, _LEVEL_H / 2 - 0.01),
-                 pos=(s * (dx - 0.004), 0, _LEVEL_H / 2 - 0.01), rgba=wood, **dkw)
+            _col(
+                drawer,
+                f"{name}_{level}_side{s + 1}",
+                GEOM.mjGEOM_BOX,
+                (0.004, dy, _LEVEL_H / 2 - 0.01),
+                pos=(s * (dx - 0.004), 0, _LEVEL_H / 2 - 0.01),
+                rgba=wood,
+                **dkw,
+            )
         _vis(drawer, GEOM.mjGEOM_BOX, (0.03, 0.006, 0.006), pos=(0, -dy - 0.018, _LEVEL_H / 2), rgba=(0.7, 0.7, 0.7, 1))
         # LIBERO's {level}_region: the drawer's interior, moving with the drawer.
-        drawer.add_site(name=f"{name}_{level}_region", type=GEOM.mjGEOM_BOX,
-                        size=[dx - 0.01, dy - 0.01, 0.03], pos=[0, 0, 0.036], rgba=[0, 0, 1, 0])
-    body.add_site(name=f"{name}_top_side", type=GEOM.mjGEOM_BOX, size=[hx - 0.005, hy - 0.015, 0.0015],
-                  pos=[0, 0, 2 * hz], rgba=[0, 0, 1, 0])
+        drawer.add_site(
+            name=f"{name}_{level}_region",
+            type=GEOM.mjGEOM_BOX,
+            size=[dx - 0.01, dy - 0.01, 0.03],
+            pos=[0, 0, 0.036],
+            rgba=[0, 0, 1, 0],
+        )
+    body.add_site(
+        name=f"{name}_top_side",
+        type=GEOM.mjGEOM_BOX,
+        size=[hx - 0.005, hy - 0.015, 0.0015],
+        pos=[0, 0, 2 * hz],
+        rgba=[0, 0, 1, 0],
+    )
     sites = tuple(f"{lv}_region" for lv in _LEVELS) + ("top_side",)
     return ObjectInfo(category, (hx, hy, hz), radius=math.hypot(hx, hy), top=2 * hz, sites=sites, movable=False)

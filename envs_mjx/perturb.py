@@ -117,7 +117,7 @@ def schedule_keys(reset_keys: jax.Array) -> jax.Array:
 
 
 def parse_conditions(text: str) -> list[str]:
-    """"clean,combined" or "all" -> condition names, validated."""
+    """ "clean,combined" or "all" -> condition names, validated."""
     names = list(CONDITIONS) if text == "all" else [c.strip() for c in text.split(",") if c.strip()]
     if not names:
         raise ValueError("no condition given; pass e.g. clean, combined or all")
@@ -174,24 +174,38 @@ class Perturber:
             return ts, gs, jax.random.uniform(k3, (2,), maxval=2 * jnp.pi), k4
 
         ts, gs, a0, nk = jax.vmap(one)(keys)
-        return Schedule(condition=condition.astype(jnp.int32), noise=flags[:, 0], target_on=flags[:, 1],
-                        goal_on=flags[:, 2] & self.can_shift_goal, target_step=ts.astype(jnp.int32),
-                        goal_step=gs.astype(jnp.int32), angle0=a0, key=nk)
+        return Schedule(
+            condition=condition.astype(jnp.int32),
+            noise=flags[:, 0],
+            target_on=flags[:, 1],
+            goal_on=flags[:, 2] & self.can_shift_goal,
+            target_step=ts.astype(jnp.int32),
+            goal_step=gs.astype(jnp.int32),
+            angle0=a0,
+            key=nk,
+        )
 
     def check(self, conditions) -> None:
         """Raises ValueError for conditions this task cannot run (host side, before a run)."""
         for name in conditions:
             if _FLAGS[condition_index(name)][2] and not self.can_shift_goal:
-                raise ValueError(f"{self.env.scene.task.name}: goal {self.env.scene.goal!r} is an arena region "
-                                 f"with no receptacle to move, so {name!r} cannot shift it; use a condition "
-                                 "without goal_shift for this task")
+                raise ValueError(
+                    f"{self.env.scene.task.name}: goal {self.env.scene.goal!r} is an arena region "
+                    f"with no receptacle to move, so {name!r} cannot shift it; use a condition "
+                    "without goal_shift for this task"
+                )
 
     def init_events(self, sched: Schedule) -> Events:
         n = sched.condition.shape[0]
         pend = lambda on: jnp.where(on, Shift.PENDING, Shift.OFF).astype(jnp.int32)  # noqa: E731
-        return Events(target=pend(sched.target_on), target_at=jnp.full(n, -1, jnp.int32),
-                      target_delta=jnp.zeros((n, 2)), goal=pend(sched.goal_on),
-                      goal_at=jnp.full(n, -1, jnp.int32), goal_delta=jnp.zeros((n, 2)))
+        return Events(
+            target=pend(sched.target_on),
+            target_at=jnp.full(n, -1, jnp.int32),
+            target_delta=jnp.zeros((n, 2)),
+            goal=pend(sched.goal_on),
+            goal_at=jnp.full(n, -1, jnp.int32),
+            goal_delta=jnp.zeros((n, 2)),
+        )
 
     def noisy(self, sched: Schedule, t: jax.Array, actions: jax.Array) -> jax.Array:
         """actions (N, 7) -> executed actions (N, 7): noise where the schedule says, clipped."""
@@ -227,15 +241,19 @@ class Perturber:
             outcome_t = jnp.where(held, Shift.SKIPPED_HELD, jnp.where(ok_t, Shift.APPLIED, Shift.SKIPPED_BLOCKED))
             qpos, qvel = d.qpos, d.qvel
             qpos, qvel = self._move_object(qpos, qvel, self.target, delta_t, do_t)
-            e = e.replace(target=jnp.where(due_t, outcome_t, e.target).astype(jnp.int32),
-                          target_at=jnp.where(due_t, t, e.target_at),
-                          target_delta=jnp.where(do_t[:, None], delta_t, e.target_delta))
+            e = e.replace(
+                target=jnp.where(due_t, outcome_t, e.target).astype(jnp.int32),
+                target_at=jnp.where(due_t, t, e.target_at),
+                target_delta=jnp.where(do_t[:, None], delta_t, e.target_delta),
+            )
             # Goal receptacle and what rests on it.
             mocap_pos = d.mocap_pos
             if self.can_shift_goal:
                 gi = self.goal_obj if self.goal_obj >= 0 else k + self.goal_fix
                 # Objects resting in or on the receptacle move with it; one held in the gripper does not.
-                riders = priv.touching[:, :k, gi] & (priv.obj_pos[:, :, 2] > _owner_z(priv, self.goal_obj, self.goal_fix)[:, None])
+                riders = priv.touching[:, :k, gi] & (
+                    priv.obj_pos[:, :, 2] > _owner_z(priv, self.goal_obj, self.goal_fix)[:, None]
+                )
                 riders = riders & ~(priv.touching[:, :k, -2] & priv.touching[:, :k, -1])
                 delta_g, ok_g = self._direction(priv, self.goal_obj, self.goal_fix, sched.angle0[:, 1], carried=riders)
                 do_g = due_g & ok_g
@@ -247,9 +265,11 @@ class Perturber:
                     step = jnp.where(do_g[:, None], jnp.pad(delta_g, ((0, 0), (0, 1))), 0.0)
                     mocap_pos = mocap_pos.at[:, mid].add(step)
                 outcome_g = jnp.where(ok_g, Shift.APPLIED, Shift.SKIPPED_BLOCKED)
-                e = e.replace(goal=jnp.where(due_g, outcome_g, e.goal).astype(jnp.int32),
-                              goal_at=jnp.where(due_g, t, e.goal_at),
-                              goal_delta=jnp.where(do_g[:, None], delta_g, e.goal_delta))
+                e = e.replace(
+                    goal=jnp.where(due_g, outcome_g, e.goal).astype(jnp.int32),
+                    goal_at=jnp.where(due_g, t, e.goal_at),
+                    goal_delta=jnp.where(do_g[:, None], delta_g, e.goal_delta),
+                )
             d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos)
             # Recompute positions, contacts and sensors so the next observation sees the shift.
             d = self.env.forward(d)
@@ -261,10 +281,10 @@ class Perturber:
         """Moves movable object j by delta (N, 2) [m] in XY where mask (N,), at rest."""
         tb = self.env.tables
         adr, dof = int(tb.obj_qpos[j]), int(tb.obj_dof[j][0])
-        pos = qpos[:, adr:adr + 2]
-        qpos = qpos.at[:, adr:adr + 2].set(jnp.where(mask[:, None], pos + delta, pos))
-        vel = qvel[:, dof:dof + 6]
-        qvel = qvel.at[:, dof:dof + 6].set(jnp.where(mask[:, None], 0.0, vel))
+        pos = qpos[:, adr : adr + 2]
+        qpos = qpos.at[:, adr : adr + 2].set(jnp.where(mask[:, None], pos + delta, pos))
+        vel = qvel[:, dof : dof + 6]
+        qvel = qvel.at[:, dof : dof + 6].set(jnp.where(mask[:, None], 0.0, vel))
         return qpos, qvel
 
     def _off_surface_all(self, priv):
@@ -290,7 +310,9 @@ class Perturber:
         # fixtures other than the one moved.
         others_xy = jnp.concatenate([priv.obj_pos[:, :, :2], priv.fixture_pos[:, :, :2]], axis=1)  # (N, K+F, 2)
         nf = priv.fixture_pos.shape[1]
-        on_surface = jnp.concatenate([~self._off_surface_all(priv), jnp.ones((priv.obj_pos.shape[0], nf), bool)], axis=1)
+        on_surface = jnp.concatenate(
+            [~self._off_surface_all(priv), jnp.ones((priv.obj_pos.shape[0], nf), bool)], axis=1
+        )
         block = on_surface & (jnp.arange(k + nf) != me)
         if carried is not None:
             block = block & ~jnp.pad(carried, ((0, 0), (0, nf)))

@@ -79,6 +79,7 @@ class LaunchBlockDims:
                 if bd is not None and hasattr(kernel, "module"):
                     self.by_module.setdefault(kernel.module.name, set()).add(int(bd))
                 return fn(kernel, *args, **kwargs)
+
             return launch
 
         wp.launch, wp.launch_tiled = spy(wp.launch), spy(wp.launch_tiled)
@@ -93,8 +94,7 @@ class LaunchBlockDims:
 FORMATS = ("cubin", "ptx")
 
 
-def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None = None,
-                    formats=FORMATS) -> list[str]:
+def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None = None, formats=FORMATS) -> list[str]:
     """Compile each module in `formats`, CUBIN for `arch` and PTX for min(arch, Warp's default PTX
     arch), into Warp's kernel cache: its default-block-size variant and one per block size in
     `block_dims[module name]` (a module of generic kernels without overloads has nothing to
@@ -132,8 +132,15 @@ def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
     mods = loaded_modules()
     files = compile_for_gpu(mods, arch, launched.by_module, formats)
     variants = sum(len(launched.by_module.get(m.name, set()) - {m.options["block_dim"]}) for m in mods)
-    return {"suite": suite, "task": task, "modules": len(mods), "block_dim_variants": variants, "files": len(files),
-            "cpu_s": round(t1 - t0, 1), "nvrtc_s": round(time.time() - t1, 1)}
+    return {
+        "suite": suite,
+        "task": task,
+        "modules": len(mods),
+        "block_dim_variants": variants,
+        "files": len(files),
+        "cpu_s": round(t1 - t0, 1),
+        "nvrtc_s": round(time.time() - t1, 1),
+    }
 
 
 @cli.command
@@ -145,9 +152,13 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", default="all", help="comma-separated task indices, or all")
     ap.add_argument("--arch", type=int, default=DEFAULT_ARCH, help="CUDA compute capability x 10 (90: H100/H200)")
     ap.add_argument("--res", default=",".join(map(str, RENDER_RES)), help="render resolutions to build")
-    ap.add_argument("--format", default="both", choices=["both", *FORMATS],
-                    help="what to write: Warp loads PTX where the driver is at least as new as Warp's "
-                         "toolkit, else CUBIN (both: either way)")
+    ap.add_argument(
+        "--format",
+        default="both",
+        choices=["both", *FORMATS],
+        help="what to write: Warp loads PTX where the driver is at least as new as Warp's "
+        "toolkit, else CUBIN (both: either way)",
+    )
     ap.add_argument("--cache-dir", default=None, help="Warp's kernel cache folder (default: Warp's own)")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)  # SUITE:TASK, in a child process
     args = ap.parse_args(argv)
@@ -177,12 +188,25 @@ def main(argv=None) -> int:
     t0 = time.time()
     done = []
     for suite, task in tqdm(jobs, desc="envs_mjx.precompile", unit="task"):
-        cmd = [sys.executable, "-m", "envs_mjx.precompile", "--one", f"{suite}:{task}", "--arch", str(args.arch),
-               "--res", args.res, "--format", args.format]
+        cmd = [
+            sys.executable,
+            "-m",
+            "envs_mjx.precompile",
+            "--one",
+            f"{suite}:{task}",
+            "--arch",
+            str(args.arch),
+            "--res",
+            args.res,
+            "--format",
+            args.format,
+        ]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             sys.stderr.write(out.stderr[-4000:])
-            print(f"envs_mjx.precompile: {suite} task {task} failed (exit {out.returncode}); see above", file=sys.stderr)
+            print(
+                f"envs_mjx.precompile: {suite} task {task} failed (exit {out.returncode}); see above", file=sys.stderr
+            )
             return 1
         done.append(json.loads(out.stdout.strip().splitlines()[-1]))
     import warp as wp
@@ -190,8 +214,16 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     wp.init()
     cache = wp.config.kernel_cache_dir
-    cli.emit({"arch": args.arch, "tasks": len(done), "modules_compiled": sum(d["modules"] for d in done),
-              "cache_dir": cache, "seconds": round(time.time() - t0, 1), "per_task": done})
+    cli.emit(
+        {
+            "arch": args.arch,
+            "tasks": len(done),
+            "modules_compiled": sum(d["modules"] for d in done),
+            "cache_dir": cache,
+            "seconds": round(time.time() - t0, 1),
+            "per_task": done,
+        }
+    )
     return 0
 
 

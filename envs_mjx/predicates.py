@@ -31,7 +31,9 @@ def in_box(pos, site_pos, site_mat, size):
 
 def on_object(pos_a, pos_b, touching):
     """(N, 3), (N, 3), (N,) bool -> (N,) bool."""
-    return (pos_b[:, 2] <= pos_a[:, 2]) & touching & (jnp.linalg.norm(pos_a[:, :2] - pos_b[:, :2], axis=-1) < ON_XY_DIST)
+    return (
+        (pos_b[:, 2] <= pos_a[:, 2]) & touching & (jnp.linalg.norm(pos_a[:, :2] - pos_b[:, :2], axis=-1) < ON_XY_DIST)
+    )
 
 
 def on_site(pos, site_pos, site_mat, size, touching):

@@ -86,8 +86,9 @@ def add_panda(spec: mujoco.MjSpec, base_pos, cfg: ControllerConfig = ControllerC
     g = mujoco.mjtGeom
     white, grey, dark = (0.95, 0.95, 0.95, 1.0), (0.55, 0.55, 0.6, 1.0), (0.15, 0.15, 0.15, 1.0)
     base = spec.worldbody.add_body(name="link0", pos=list(base_pos))
-    base.add_geom(type=g.mjGEOM_CYLINDER, size=[0.07, 0.07, 0], pos=[0, 0, 0.07], rgba=white,
-                  contype=0, conaffinity=0, group=1)
+    base.add_geom(
+        type=g.mjGEOM_CYLINDER, size=[0.07, 0.07, 0], pos=[0, 0, 0.07], rgba=white, contype=0, conaffinity=0, group=1
+    )
     # Visual capsules approximating each link's shell, in the link's own frame.
     shells = {
         "link1": ((0, 0, -0.19), (0, 0, -0.03), 0.065),
@@ -100,44 +101,97 @@ def add_panda(spec: mujoco.MjSpec, base_pos, cfg: ControllerConfig = ControllerC
     }
     parent = base
     for i, (name, pos, quat, rng) in enumerate(ARM_LINKS):
-        body = parent.add_body(name=name, pos=list(pos), quat=list(quat), gravcomp=1.0,
-                               mass=LINK_MASS[i], inertia=[0.02, 0.02, 0.01], explicitinertial=True)
-        body.add_joint(name=f"joint{i + 1}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1],
-                       range=list(rng), armature=0.1, damping=1.0)
+        body = parent.add_body(
+            name=name,
+            pos=list(pos),
+            quat=list(quat),
+            gravcomp=1.0,
+            mass=LINK_MASS[i],
+            inertia=[0.02, 0.02, 0.01],
+            explicitinertial=True,
+        )
+        body.add_joint(
+            name=f"joint{i + 1}",
+            type=mujoco.mjtJoint.mjJNT_HINGE,
+            axis=[0, 0, 1],
+            range=list(rng),
+            armature=0.1,
+            damping=1.0,
+        )
         a, b, r = shells[name]
-        body.add_geom(type=g.mjGEOM_CAPSULE, fromto=[*a, *b], size=[r, 0, 0],
-                      rgba=white if i % 2 == 0 else grey, contype=0, conaffinity=0, group=1, mass=0)
+        body.add_geom(
+            type=g.mjGEOM_CAPSULE,
+            fromto=[*a, *b],
+            size=[r, 0, 0],
+            rgba=white if i % 2 == 0 else grey,
+            contype=0,
+            conaffinity=0,
+            group=1,
+            mass=0,
+        )
         parent = body
-    hand = parent.add_body(name="hand", pos=list(HAND_POS), quat=list(HAND_QUAT), gravcomp=1.0,
-                           mass=HAND_MASS, inertia=[0.003, 0.002, 0.002], explicitinertial=True)
-    hand.add_geom(name="hand_col", type=g.mjGEOM_BOX, size=[0.02, 0.1, 0.025], pos=[0, 0, 0.03],
-                  rgba=white, mass=0)
+    hand = parent.add_body(
+        name="hand",
+        pos=list(HAND_POS),
+        quat=list(HAND_QUAT),
+        gravcomp=1.0,
+        mass=HAND_MASS,
+        inertia=[0.003, 0.002, 0.002],
+        explicitinertial=True,
+    )
+    hand.add_geom(name="hand_col", type=g.mjGEOM_BOX, size=[0.02, 0.1, 0.025], pos=[0, 0, 0.03], rgba=white, mass=0)
     hand.add_site(name="grip_site", pos=[0, 0, TCP_Z], size=[0.004, 0, 0], rgba=(1, 0, 0, 0))
     # Eye-in-hand camera: on the hand, looking along the approach axis (+z of hand), image up = +x.
-    hand.add_camera(name="robot0_eye_in_hand", pos=[0.05, 0, 0], quat=[0, 0.7071068, 0.7071068, 0],
-                    fovy=75.0)
+    hand.add_camera(name="robot0_eye_in_hand", pos=[0.05, 0, 0], quat=[0, 0.7071068, 0.7071068, 0], fovy=75.0)
     for side, sign in (("left", 1.0), ("right", -1.0)):
-        finger = hand.add_body(name=f"{side}_finger", pos=[0, 0, FINGER_BASE_Z], gravcomp=1.0,
-                               mass=0.015, inertia=[1e-5, 1e-5, 1e-5], explicitinertial=True)
+        finger = hand.add_body(
+            name=f"{side}_finger",
+            pos=[0, 0, FINGER_BASE_Z],
+            gravcomp=1.0,
+            mass=0.015,
+            inertia=[1e-5, 1e-5, 1e-5],
+            explicitinertial=True,
+        )
         lo, hi = (0.0, FINGER_RANGE) if sign > 0 else (-FINGER_RANGE, 0.0)
-        finger.add_joint(name=f"finger_{side}", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0],
-                         range=[lo, hi], armature=1.0, damping=20.0)  # robosuite: armature 1.0
-        finger.add_geom(type=g.mjGEOM_BOX, size=[0.01, 0.008, 0.02], pos=[0, sign * 0.012, 0.02],
-                        rgba=grey, contype=0, conaffinity=0, group=1, mass=0)
+        finger.add_joint(
+            name=f"finger_{side}",
+            type=mujoco.mjtJoint.mjJNT_SLIDE,
+            axis=[0, 1, 0],
+            range=[lo, hi],
+            armature=1.0,
+            damping=20.0,
+        )  # robosuite: armature 1.0
+        finger.add_geom(
+            type=g.mjGEOM_BOX,
+            size=[0.01, 0.008, 0.02],
+            pos=[0, sign * 0.012, 0.02],
+            rgba=grey,
+            contype=0,
+            conaffinity=0,
+            group=1,
+            mass=0,
+        )
         # Pad: its inner face sits at y = q, so the jaw gap is q_left - q_right.
-        finger.add_geom(name=f"{side}_pad", type=g.mjGEOM_BOX, size=[0.009, 0.004, 0.011],
-                        pos=[0, sign * 0.004, TCP_Z - FINGER_BASE_Z], rgba=dark, friction=[1.5, 0.05, 0.001],
-                        condim=4, mass=0, priority=1, solref=[0.01, 1.0],
-                        solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
+        finger.add_geom(
+            name=f"{side}_pad",
+            type=g.mjGEOM_BOX,
+            size=[0.009, 0.004, 0.011],
+            pos=[0, sign * 0.004, TCP_Z - FINGER_BASE_Z],
+            rgba=dark,
+            friction=[1.5, 0.05, 0.001],
+            condim=4,
+            mass=0,
+            priority=1,
+            solref=[0.01, 1.0],
+            solimp=[0.95, 0.99, 0.001, 0.5, 2.0],
+        )
     for i in range(7):
-        act = spec.add_actuator(name=f"act{i + 1}", target=f"joint{i + 1}",
-                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act = spec.add_actuator(name=f"act{i + 1}", target=f"joint{i + 1}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=cfg.arm_kp[i], dampratio=cfg.arm_dampratio)
         act.ctrlrange = list(ARM_LINKS[i][3])
         act.ctrllimited = True
     for side, sign in (("left", 1.0), ("right", -1.0)):
-        act = spec.add_actuator(name=f"act_finger_{side}", target=f"finger_{side}",
-                                trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act = spec.add_actuator(name=f"act_finger_{side}", target=f"finger_{side}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=cfg.finger_kp, dampratio=1.0)
         act.ctrlrange = [0.0, FINGER_RANGE] if sign > 0 else [-FINGER_RANGE, 0.0]
         act.ctrllimited = True

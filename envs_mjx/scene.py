@@ -17,10 +17,8 @@ objects are free bodies. `placement_plan` turns the BDDL init predicates into th
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import mujoco
-import numpy as np
 
 from envs_mjx import objects, robot
 from envs_mjx.bddl import Predicate, ProblemClass, TaskSpec
@@ -38,10 +36,12 @@ class Layout:
 
 
 LAYOUTS = {
-    ProblemClass.FLOOR: Layout(0.0, (-0.6, 0.0, 0.0), (0.89658, 0.0, 0.65),
-                               (0.61822, 0.34323, 0.34323, 0.61822), table=False),
-    ProblemClass.TABLETOP: Layout(0.90, (-0.66, 0.0, 0.912), (0.65861, 0.0, 1.61035),
-                                  (0.63802, 0.30485, 0.30485, 0.63802), table=True),
+    ProblemClass.FLOOR: Layout(
+        0.0, (-0.6, 0.0, 0.0), (0.89658, 0.0, 0.65), (0.61822, 0.34323, 0.34323, 0.61822), table=False
+    ),
+    ProblemClass.TABLETOP: Layout(
+        0.90, (-0.66, 0.0, 0.912), (0.65861, 0.0, 1.61035), (0.63802, 0.30485, 0.30485, 0.63802), table=True
+    ),
 }
 TABLE_HALF = (0.5, 0.6, 0.025)  # m, LIBERO's table_full_size / 2
 ARENA_CATEGORIES = {"floor", "table"}  # fixtures that are the arena itself
@@ -108,10 +108,11 @@ def _arena(spec: mujoco.MjSpec, layout: Layout) -> None:
     g = mujoco.mjtGeom
     wb = spec.worldbody
     wb.add_light(pos=[0, 0, 3.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.7, 0.7, 0.7])
-    wb.add_light(pos=[1.5, 0, 2.5], dir=[-1, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.3, 0.3, 0.3])
+    wb.add_light(
+        pos=[1.5, 0, 2.5], dir=[-1, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, diffuse=[0.3, 0.3, 0.3]
+    )
     floor_rgba = (0.77, 0.73, 0.69, 1)
-    wb.add_geom(name="floor", type=g.mjGEOM_PLANE, size=[3, 3, 0.1], rgba=floor_rgba,
-                friction=list(objects.FRICTION))
+    wb.add_geom(name="floor", type=g.mjGEOM_PLANE, size=[3, 3, 0.1], rgba=floor_rgba, friction=list(objects.FRICTION))
     wall = (0.87, 0.86, 0.83, 1)
     wb.add_geom(type=g.mjGEOM_BOX, size=[0.01, 3, 1.5], pos=[-1.6, 0, 1.5], rgba=wall, **objects.VISUAL)
     wb.add_geom(type=g.mjGEOM_BOX, size=[3, 0.01, 1.5], pos=[0, 2.0, 1.5], rgba=wall, **objects.VISUAL)
@@ -119,18 +120,32 @@ def _arena(spec: mujoco.MjSpec, layout: Layout) -> None:
     if layout.table:
         hx, hy, hz = TABLE_HALF
         top = layout.surface_z
-        wb.add_geom(name="table_top", type=g.mjGEOM_BOX, size=[hx, hy, hz], pos=[0, 0, top - hz],
-                    rgba=(0.78, 0.71, 0.63, 1), friction=[0.6, 0.005, 0.0001])
+        wb.add_geom(
+            name="table_top",
+            type=g.mjGEOM_BOX,
+            size=[hx, hy, hz],
+            pos=[0, 0, top - hz],
+            rgba=(0.78, 0.71, 0.63, 1),
+            friction=[0.6, 0.005, 0.0001],
+        )
         for sx in (-1, 1):
             for sy in (-1, 1):
-                wb.add_geom(type=g.mjGEOM_CYLINDER, size=[0.025, (top - 2 * hz) / 2, 0],
-                            pos=[sx * 0.4, sy * 0.5, (top - 2 * hz) / 2], rgba=(0.5, 0.45, 0.4, 1),
-                            **objects.VISUAL)
+                wb.add_geom(
+                    type=g.mjGEOM_CYLINDER,
+                    size=[0.025, (top - 2 * hz) / 2, 0],
+                    pos=[sx * 0.4, sy * 0.5, (top - 2 * hz) / 2],
+                    rgba=(0.5, 0.45, 0.4, 1),
+                    **objects.VISUAL,
+                )
         bx, by, bz = layout.robot_base
-        wb.add_geom(type=g.mjGEOM_CYLINDER, size=[0.12, bz / 2, 0], pos=[bx, by, bz / 2],
-                    rgba=(0.2, 0.2, 0.2, 1), **objects.VISUAL)  # robot pedestal (RethinkMount)
-    wb.add_camera(name="agentview", pos=list(layout.agentview_pos), quat=list(layout.agentview_quat),
-                  fovy=45.0)
+        wb.add_geom(
+            type=g.mjGEOM_CYLINDER,
+            size=[0.12, bz / 2, 0],
+            pos=[bx, by, bz / 2],
+            rgba=(0.2, 0.2, 0.2, 1),
+            **objects.VISUAL,
+        )  # robot pedestal (RethinkMount)
+    wb.add_camera(name="agentview", pos=list(layout.agentview_pos), quat=list(layout.agentview_quat), fovy=45.0)
 
 
 def _resolve_goal(task: TaskSpec) -> tuple[str, str]:
@@ -180,7 +195,7 @@ def _resolve(p: Predicate, task, infos, arena_fixtures, owner_of_site, placed) -
     what, where = p.args
     region = task.regions.get(where)
     if region is not None and region.target in arena_fixtures:
-        (x0, y0, x1, y1), = region.ranges
+        ((x0, y0, x1, y1),) = region.ranges
         yaw = region.yaw_rotation[0] if region.yaw_rotation else (0.0, 0.0)
         return Placement("region", what, lo=(x0, y0), hi=(x1, y1), yaw=yaw, ref=where)
     if where in owner_of_site:
@@ -191,16 +206,19 @@ def _resolve(p: Predicate, task, infos, arena_fixtures, owner_of_site, placed) -
         if where not in placed:
             return None
         return Placement("stack", what, ref=where)
-    raise ValueError(f"{task.name}: init predicate {p} refers to {where!r}, which is neither a region "
-                     "nor a placed object")
+    raise ValueError(
+        f"{task.name}: init predicate {p} refers to {where!r}, which is neither a region nor a placed object"
+    )
 
 
 def build_scene(task: TaskSpec, config: SceneConfig = SceneConfig()) -> Scene:
     """Compiles a BDDL task into a `Scene`. Raises ValueError for unsupported problem classes or
     object categories, naming them."""
     if task.problem_class not in LAYOUTS:
-        raise ValueError(f"{task.name}: problem class {task.problem_class.value!r} has no scene layout yet; "
-                         f"supported: {[c.value for c in LAYOUTS]}")
+        raise ValueError(
+            f"{task.name}: problem class {task.problem_class.value!r} has no scene layout yet; "
+            f"supported: {[c.value for c in LAYOUTS]}"
+        )
     layout = LAYOUTS[task.problem_class]
     spec = mujoco.MjSpec()
     spec.compiler.degree = False
@@ -230,11 +248,25 @@ def build_scene(task: TaskSpec, config: SceneConfig = SceneConfig()) -> Scene:
         movable.append(inst)
     for name, region in task.regions.items():
         if region.target in task.fixtures and task.fixtures[region.target] in ARENA_CATEGORIES and region.ranges:
-            (x0, y0, x1, y1), = region.ranges
-            spec.worldbody.add_site(name=name, type=mujoco.mjtGeom.mjGEOM_BOX,
-                                    size=[(x1 - x0) / 2, (y1 - y0) / 2, 0.001],
-                                    pos=[(x0 + x1) / 2, (y0 + y1) / 2, layout.surface_z], rgba=[0, 0, 0, 0])
+            ((x0, y0, x1, y1),) = region.ranges
+            spec.worldbody.add_site(
+                name=name,
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[(x1 - x0) / 2, (y1 - y0) / 2, 0.001],
+                pos=[(x0 + x1) / 2, (y0 + y1) / 2, layout.surface_z],
+                rgba=[0, 0, 0, 0],
+            )
     model = spec.compile()
     target, goal = _resolve_goal(task)
-    return Scene(task=task, layout=layout, config=config, model=model, infos=infos, movable=tuple(movable),
-                 fixtures=tuple(fixtures), plan=placement_plan(task, infos), target=target, goal=goal)
+    return Scene(
+        task=task,
+        layout=layout,
+        config=config,
+        model=model,
+        infos=infos,
+        movable=tuple(movable),
+        fixtures=tuple(fixtures),
+        plan=placement_plan(task, infos),
+        target=target,
+        goal=goal,
+    )

@@ -1,6 +1,6 @@
 """Task suites in LIBERO's order (LIBERO's `libero_suite_task_map`), with openpi's step caps.
 
-    python -m envs_mjx.suites            # lists suites and tasks, then one JSON line
+python -m envs_mjx.suites            # lists suites and tasks, then one JSON line
 """
 
 from __future__ import annotations
@@ -19,30 +19,38 @@ class Suite:
 
 
 SUITES = {
-    "libero_spatial": Suite("libero_spatial", (
-        "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate",
-        "pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate",
-    ), max_steps=220),
-    "libero_object": Suite("libero_object", (
-        "pick_up_the_alphabet_soup_and_place_it_in_the_basket",
-        "pick_up_the_cream_cheese_and_place_it_in_the_basket",
-        "pick_up_the_salad_dressing_and_place_it_in_the_basket",
-        "pick_up_the_bbq_sauce_and_place_it_in_the_basket",
-        "pick_up_the_ketchup_and_place_it_in_the_basket",
-        "pick_up_the_tomato_sauce_and_place_it_in_the_basket",
-        "pick_up_the_butter_and_place_it_in_the_basket",
-        "pick_up_the_milk_and_place_it_in_the_basket",
-        "pick_up_the_chocolate_pudding_and_place_it_in_the_basket",
-        "pick_up_the_orange_juice_and_place_it_in_the_basket",
-    ), max_steps=280),
+    "libero_spatial": Suite(
+        "libero_spatial",
+        (
+            "pick_up_the_black_bowl_between_the_plate_and_the_ramekin_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_next_to_the_ramekin_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_from_table_center_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_on_the_cookie_box_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_on_the_ramekin_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate",
+            "pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate",
+        ),
+        max_steps=220,
+    ),
+    "libero_object": Suite(
+        "libero_object",
+        (
+            "pick_up_the_alphabet_soup_and_place_it_in_the_basket",
+            "pick_up_the_cream_cheese_and_place_it_in_the_basket",
+            "pick_up_the_salad_dressing_and_place_it_in_the_basket",
+            "pick_up_the_bbq_sauce_and_place_it_in_the_basket",
+            "pick_up_the_ketchup_and_place_it_in_the_basket",
+            "pick_up_the_tomato_sauce_and_place_it_in_the_basket",
+            "pick_up_the_butter_and_place_it_in_the_basket",
+            "pick_up_the_milk_and_place_it_in_the_basket",
+            "pick_up_the_chocolate_pudding_and_place_it_in_the_basket",
+            "pick_up_the_orange_juice_and_place_it_in_the_basket",
+        ),
+        max_steps=280,
+    ),
 }
 
 

@@ -37,17 +37,26 @@ def compare(folder_a: str, folder_b: str) -> dict:
     a, b = _keyed(folder_a), _keyed(folder_b)
     shared = sorted(set(a) & set(b))
     if not shared:
-        raise ValueError(f"{folder_a} and {folder_b} share no episode (suite, task, config, condition, seed); "
-                         "compare folders of the same grid")
+        raise ValueError(
+            f"{folder_a} and {folder_b} share no episode (suite, task, config, condition, seed); "
+            "compare folders of the same grid"
+        )
     by_condition = _agreement(a, b, shared)
     cells = _cells(robustness([a[k] for k in shared]), robustness([b[k] for k in shared]))
     total = sum(by_condition.values(), collections.Counter())
-    return {"episodes": [len(a), len(b)], "shared": len(shared), "only_a": len(set(a) - set(b)),
-            "only_b": len(set(b) - set(a)), "same_success": total["same_success"], "same_record": total["same_record"],
-            "by_condition": {c: dict(by_condition[c]) for c in order(set(by_condition), CONDITION_LABELS)},
-            "cells": cells,
-            "largest": max((c for c in cells if c["scope"] != ALL and c["condition"] != AVERAGE),
-                           key=lambda c: abs(c["difference"]))}
+    return {
+        "episodes": [len(a), len(b)],
+        "shared": len(shared),
+        "only_a": len(set(a) - set(b)),
+        "only_b": len(set(b) - set(a)),
+        "same_success": total["same_success"],
+        "same_record": total["same_record"],
+        "by_condition": {c: dict(by_condition[c]) for c in order(set(by_condition), CONDITION_LABELS)},
+        "cells": cells,
+        "largest": max(
+            (c for c in cells if c["scope"] != ALL and c["condition"] != AVERAGE), key=lambda c: abs(c["difference"])
+        ),
+    }
 
 
 def _keyed(folder: str) -> dict:
@@ -75,26 +84,47 @@ def _cells(table_a: dict, table_b: dict) -> list[dict]:
             cb = table_b[scope]["cells"][(cfg, cond)]
             if not ca["episodes"]:
                 continue
-            cells.append({"scope": scope, "config": cfg, "condition": cond, "episodes": ca["episodes"],
-                          "a": ca["success"], "b": cb["success"], "a_ci": [ca["lo"], ca["hi"]], "b_ci": [cb["lo"], cb["hi"]],
-                          "difference": ca["success"] - cb["success"],
-                          "overlap": ca["lo"] <= cb["hi"] and cb["lo"] <= ca["hi"]})
+            cells.append(
+                {
+                    "scope": scope,
+                    "config": cfg,
+                    "condition": cond,
+                    "episodes": ca["episodes"],
+                    "a": ca["success"],
+                    "b": cb["success"],
+                    "a_ci": [ca["lo"], ca["hi"]],
+                    "b_ci": [cb["lo"], cb["hi"]],
+                    "difference": ca["success"] - cb["success"],
+                    "overlap": ca["lo"] <= cb["hi"] and cb["lo"] <= ca["hi"],
+                }
+            )
     return cells
 
 
 def compare_markdown(result: dict, folder_a: str, folder_b: str) -> str:
     """The comparison as text: the agreement per condition, then each cell A against B."""
-    lines = [f"A: {folder_a} ({result['episodes'][0]} episodes), B: {folder_b} ({result['episodes'][1]}); "
-             f"{result['shared']} shared: the same success on {result['same_success']}, "
-             f"the same record on {result['same_record']}", "",
-             "| condition | shared | same success | same record |", "| --- | ---: | ---: | ---: |"]
-    lines += [f"| {condition_label(c)} | {v['shared']} | {v['same_success']} | {v['same_record']} |"
-              for c, v in result["by_condition"].items()]
-    lines += ["", "| scope | configuration | condition | A [Wilson 95%] | B [Wilson 95%] | A - B | overlap |",
-              "| --- | --- | --- | ---: | ---: | ---: | --- |"]
+    lines = [
+        f"A: {folder_a} ({result['episodes'][0]} episodes), B: {folder_b} ({result['episodes'][1]}); "
+        f"{result['shared']} shared: the same success on {result['same_success']}, "
+        f"the same record on {result['same_record']}",
+        "",
+        "| condition | shared | same success | same record |",
+        "| --- | ---: | ---: | ---: |",
+    ]
+    lines += [
+        f"| {condition_label(c)} | {v['shared']} | {v['same_success']} | {v['same_record']} |"
+        for c, v in result["by_condition"].items()
+    ]
+    lines += [
+        "",
+        "| scope | configuration | condition | A [Wilson 95%] | B [Wilson 95%] | A - B | overlap |",
+        "| --- | --- | --- | ---: | ---: | ---: | --- |",
+    ]
     for c in result["cells"]:
-        lines.append(f"| {c['scope']} | {config_label(c['config'])} | {condition_label(c['condition'])} | "
-                     f"{pct(c['a'])} [{pct(c['a_ci'][0])}, {pct(c['a_ci'][1])}] | "
-                     f"{pct(c['b'])} [{pct(c['b_ci'][0])}, {pct(c['b_ci'][1])}] | {c['difference']:+.1f} | "
-                     f"{'yes' if c['overlap'] else 'no'} |")
+        lines.append(
+            f"| {c['scope']} | {config_label(c['config'])} | {condition_label(c['condition'])} | "
+            f"{pct(c['a'])} [{pct(c['a_ci'][0])}, {pct(c['a_ci'][1])}] | "
+            f"{pct(c['b'])} [{pct(c['b_ci'][0])}, {pct(c['b_ci'][1])}] | {c['difference']:+.1f} | "
+            f"{'yes' if c['overlap'] else 'no'} |"
+        )
     return "\n".join(lines)

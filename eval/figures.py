@@ -1,6 +1,6 @@
 """Figures of the statistics in `eval.stats` (matplotlib, no display needed).
 
-    bar_chart(stats.robustness(records), stats.ALL, "overall.png")
+bar_chart(stats.robustness(records), stats.ALL, "overall.png")
 """
 
 from __future__ import annotations

@@ -28,8 +28,11 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--seeds", type=int, default=50, help="episodes per task and condition (seeds 0..N-1)")
     ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all)")
-    ap.add_argument("--condition", default="clean", help="clean, action_noise, target_shift, goal_shift, "
-                                                          "combined, a comma-separated list, or all")
+    ap.add_argument(
+        "--condition",
+        default="clean",
+        help="clean, action_noise, target_shift, goal_shift, combined, a comma-separated list, or all",
+    )
 
 
 def parse(args: argparse.Namespace) -> Grid:
@@ -38,5 +41,9 @@ def parse(args: argparse.Namespace) -> Grid:
 
     if args.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {args.seeds}")
-    return Grid(suites.get_suite(args.suite), suites.parse_task_list(args.suite, args.tasks),
-                perturb.parse_conditions(args.condition), args.seeds)
+    return Grid(
+        suites.get_suite(args.suite),
+        suites.parse_task_list(args.suite, args.tasks),
+        perturb.parse_conditions(args.condition),
+        args.seeds,
+    )

@@ -1,15 +1,24 @@
 """Display names of configurations and conditions, and the order rows and columns take.
 
-    order({"learned_prompt", "no_assist"}, CONFIG_LABELS)   # -> ["no_assist", "learned_prompt"]
+order({"learned_prompt", "no_assist"}, CONFIG_LABELS)   # -> ["no_assist", "learned_prompt"]
 """
 
 from __future__ import annotations
 
 # The paper's row order: the frozen policy alone, then the two monitors.
-CONFIG_LABELS = {"no_assist": "No Assistance", "rule_prompt": "Rule + Prompt", "learned_prompt": "Learned Binary + Prompt"}
+CONFIG_LABELS = {
+    "no_assist": "No Assistance",
+    "rule_prompt": "Rule + Prompt",
+    "learned_prompt": "Learned Binary + Prompt",
+}
 # The paper's column order: the protocol's conditions, milder first.
-CONDITION_LABELS = {"clean": "Clean", "action_noise": "Action noise", "target_shift": "Target shift",
-                    "goal_shift": "Goal shift", "combined": "Combined"}
+CONDITION_LABELS = {
+    "clean": "Clean",
+    "action_noise": "Action noise",
+    "target_shift": "Target shift",
+    "goal_shift": "Goal shift",
+    "combined": "Combined",
+}
 
 
 def order(present, known) -> list:

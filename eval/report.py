@@ -59,8 +59,10 @@ from eval import figures, stats, tables
 from eval import store as store_mod
 from eval.compare import compare, compare_markdown
 
-TRIGGER_NOTE = ("A trigger is true when the No Assistance episode of the same suite, task, condition and seed failed. "
-                "Recovery success: triggered episodes that succeeded. NA-solved: episodes No Assistance solved.")
+TRIGGER_NOTE = (
+    "A trigger is true when the No Assistance episode of the same suite, task, condition and seed failed. "
+    "Recovery success: triggered episodes that succeeded. NA-solved: episodes No Assistance solved."
+)
 
 
 def write_report(folder: str, out: str | None = None) -> dict:
@@ -89,17 +91,31 @@ def write_report(folder: str, out: str | None = None) -> dict:
 def _header(folder: str, records: list[dict], proto: dict) -> list[str]:
     """report.md's title, what the folder holds (episodes, policy, devices, coverage) and the figure."""
     devices = ", ".join(sorted({r["device"] or "?" for r in records}))
-    return [f"# Results: {folder}", "",
-            f"{len(records)} episodes; policy `{proto.get('policy')}`; {proto.get('episodes_per_condition')} "
-            f"episodes per condition; devices {devices}.", "",
-            *tables.coverage(records, proto), "![overall](overall.png)", ""]
+    return [
+        f"# Results: {folder}",
+        "",
+        f"{len(records)} episodes; policy `{proto.get('policy')}`; {proto.get('episodes_per_condition')} "
+        f"episodes per condition; devices {devices}.",
+        "",
+        *tables.coverage(records, proto),
+        "![overall](overall.png)",
+        "",
+    ]
 
 
 def _scope_sections(scope: str, table: dict, rows: list[dict], tasks: dict) -> list[str]:
     """report.md's sections of one scope: robustness, Wilson, gate diagnostics (if any), per task (suites)."""
     name = "All suites" if scope == stats.ALL else scope
-    md = [f"## {name}: success % (change against No Assistance, points)", "", tables.robustness_markdown(table, scope), "",
-          f"### {name}: success % [Wilson 95%] (episodes)", "", tables.wilson_markdown(table, scope), ""]
+    md = [
+        f"## {name}: success % (change against No Assistance, points)",
+        "",
+        tables.robustness_markdown(table, scope),
+        "",
+        f"### {name}: success % [Wilson 95%] (episodes)",
+        "",
+        tables.wilson_markdown(table, scope),
+        "",
+    ]
     if any(r["scope"] == scope for r in rows):
         md += [f"### {name}: gate diagnostics", "", tables.gate_markdown(rows, scope), ""]
     if scope != stats.ALL:
@@ -111,12 +127,19 @@ def _parser() -> argparse.ArgumentParser:
     ap = cli.parser(__doc__)
     ap.add_argument("folder", help="an eval.run results folder")
     ap.add_argument("--out", default=None, help="default: FOLDER/report")
-    ap.add_argument("--compare", default=None, metavar="OTHER",
-                    help="instead of a report: how FOLDER's episodes agree with OTHER's (text and a JSON line)")
+    ap.add_argument(
+        "--compare",
+        default=None,
+        metavar="OTHER",
+        help="instead of a report: how FOLDER's episodes agree with OTHER's (text and a JSON line)",
+    )
     ap.add_argument("--video", action="append", default=[], help="suite:task:config:condition:seed (repeatable)")
     ap.add_argument("--policy", default=None, help="policy for the videos (default: the folder's)")
-    ap.add_argument("--verifier", default=None,
-                    help="the run's verifier checkpoint, for learned_prompt videos (default: where the run found it)")
+    ap.add_argument(
+        "--verifier",
+        default=None,
+        help="the run's verifier checkpoint, for learned_prompt videos (default: where the run found it)",
+    )
     return ap
 
 
@@ -161,8 +184,11 @@ def _videos(args, out: str) -> list[dict]:
         f.write("\n" + video.videos_markdown(videos))
     for v in videos:
         if not v["matches_store"]:
-            print(f"warning: the replay of {v['path']} differs from the stored record (another backend or GPU "
-                  "non-determinism); the video shows the replay", file=sys.stderr)
+            print(
+                f"warning: the replay of {v['path']} differs from the stored record (another backend or GPU "
+                "non-determinism); the video shows the replay",
+                file=sys.stderr,
+            )
     return videos
 
 

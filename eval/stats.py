@@ -131,8 +131,9 @@ def gate_diagnostics(records: list[dict]) -> list[dict]:
     for scope in order({k[0] for k in groups}, [ALL]):
         for cfg in order({k[1] for k in groups if k[0] == scope}, CONFIG_LABELS):
             for cond in order({k[2] for k in groups if k[:2] == (scope, cfg)}, CONDITION_LABELS):
-                rows.append({"scope": scope, "config": cfg, "condition": cond,
-                             **_diagnose(groups[(scope, cfg, cond)], base)})
+                rows.append(
+                    {"scope": scope, "config": cfg, "condition": cond, **_diagnose(groups[(scope, cfg, cond)], base)}
+                )
     return rows
 
 
@@ -150,7 +151,9 @@ def _diagnose(recs: list[dict], base: dict) -> dict:
     solved = [r for r, ok in paired if ok]
     steps = [t["step"] for r in recs for t in r["triggers"]]
     return {
-        "episodes": len(recs), "paired": len(paired), "triggers": sum(r["n_triggers"] for r in recs),
+        "episodes": len(recs),
+        "paired": len(paired),
+        "triggers": sum(r["n_triggers"] for r in recs),
         "trigger_precision": _ratio(true_triggers, paired_triggers),
         "triggered_episodes": len(triggered),
         "recovery_success": _ratio(sum(r["success"] for r in triggered), len(triggered)),

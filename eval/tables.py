@@ -26,13 +26,18 @@ CSV_DIGITS = 4  # decimals kept in the CSVs (0.01 points of a percentage)
 
 # Gate diagnostics' columns: (row key, header, format): "%" a ratio shown as a percentage, "f" two
 # decimals, "0" no decimals, "d" an integer count.
-GATE_COLUMNS = [("trigger_precision", "trigger precision", "%"), ("recovery_success", "recovery success", "%"),
-                ("interventions_per_episode", "interventions / ep", "f"),
-                ("median_trigger_step", "median trigger step", "0"),
-                ("recovery_actions_per_episode", "recovery actions / ep", "f"),
-                ("false_triggers_per_solved", "false triggers / NA-solved ep", "f"),
-                ("solved_with_false_trigger", "NA-solved eps with a false trigger", "%"),
-                ("rescued", "rescued", "d"), ("broken", "broken", "d"), ("episodes", "episodes", "d")]
+GATE_COLUMNS = [
+    ("trigger_precision", "trigger precision", "%"),
+    ("recovery_success", "recovery success", "%"),
+    ("interventions_per_episode", "interventions / ep", "f"),
+    ("median_trigger_step", "median trigger step", "0"),
+    ("recovery_actions_per_episode", "recovery actions / ep", "f"),
+    ("false_triggers_per_solved", "false triggers / NA-solved ep", "f"),
+    ("solved_with_false_trigger", "NA-solved eps with a false trigger", "%"),
+    ("rescued", "rescued", "d"),
+    ("broken", "broken", "d"),
+    ("episodes", "episodes", "d"),
+]
 
 
 def pct(x: float | None) -> str:
@@ -44,6 +49,7 @@ def pct(x: float | None) -> str:
 def robustness_markdown(table: dict, scope: str) -> str:
     """The paper's table for one scope of `stats.robustness`: success % (change against No
     Assistance, points)."""
+
     def fmt(cell):
         delta = cell["delta"]
         return pct(cell["success"]) + ("" if delta is None or math.isnan(delta) else f" ({delta:+.1f})")
@@ -53,14 +59,15 @@ def robustness_markdown(table: dict, scope: str) -> str:
 
 def wilson_markdown(table: dict, scope: str) -> str:
     """Success % [Wilson 95% interval] (episodes) for one scope of `stats.robustness`."""
-    return _config_table(table[scope], lambda x: f"{pct(x['success'])} [{pct(x['lo'])}, {pct(x['hi'])}] ({x['episodes']})")
+    return _config_table(
+        table[scope], lambda x: f"{pct(x['success'])} [{pct(x['lo'])}, {pct(x['hi'])}] ({x['episodes']})"
+    )
 
 
 def _config_table(t: dict, fmt) -> str:
     """Markdown: a row per configuration, a column per condition + average, cells `fmt(cell)`."""
     cols = t["conditions"] + [AVERAGE]
-    lines = ["| configuration | " + " | ".join(column_label(c) for c in cols) + " |",
-             "| --- |" + " ---: |" * len(cols)]
+    lines = ["| configuration | " + " | ".join(column_label(c) for c in cols) + " |", "| --- |" + " ---: |" * len(cols)]
     for cfg in t["configs"]:
         lines.append(f"| {config_label(cfg)} | " + " | ".join(fmt(t["cells"][(cfg, c)]) for c in cols) + " |")
     return "\n".join(lines)
@@ -68,13 +75,16 @@ def _config_table(t: dict, fmt) -> str:
 
 def gate_markdown(rows: list[dict], scope: str) -> str:
     """The `stats.gate_diagnostics` rows of one scope: a row per (configuration, condition)."""
-    lines = ["| configuration | condition | " + " | ".join(h for _, h, _ in GATE_COLUMNS) + " |",
-             "| --- | --- |" + " ---: |" * len(GATE_COLUMNS)]
+    lines = [
+        "| configuration | condition | " + " | ".join(h for _, h, _ in GATE_COLUMNS) + " |",
+        "| --- | --- |" + " ---: |" * len(GATE_COLUMNS),
+    ]
     for r in rows:
         if r["scope"] == scope:
             vals = [_gate_value(r[key], kind) for key, _, kind in GATE_COLUMNS]
-            lines.append(f"| {config_label(r['config'])} | {condition_label(r['condition'])} | "
-                         + " | ".join(vals) + " |")
+            lines.append(
+                f"| {config_label(r['config'])} | {condition_label(r['condition'])} | " + " | ".join(vals) + " |"
+            )
     return "\n".join(lines)
 
 
@@ -97,8 +107,10 @@ def per_task_markdown(cells: dict, suite: str) -> str:
     keys = [k for k in cells if k[0] == suite]
     configs = order({k[2] for k in keys}, CONFIG_LABELS)
     conditions = order({k[3] for k in keys}, CONDITION_LABELS)
-    lines = ["| task | " + " | ".join(condition_label(c) for c in conditions) + " |",
-             "| ---: |" + " ---: |" * len(conditions)]
+    lines = [
+        "| task | " + " | ".join(condition_label(c) for c in conditions) + " |",
+        "| ---: |" + " ---: |" * len(conditions),
+    ]
     for task in sorted({k[1] for k in keys}):
         row = []
         for cond in conditions:
@@ -123,8 +135,7 @@ def coverage(records: list[dict], proto: dict) -> list[str]:
         size = f"{lo}" if lo == hi else f"{lo}-{hi}"
         line = f"- {suite}: tasks {_ranges(tasks)}; {size} episodes per configuration and condition"
         if want is not None and lo < want:
-            line += (f" (**incomplete**: the protocol asks for {want}; rerun the same `eval.run` command to "
-                     f"finish it)")
+            line += f" (**incomplete**: the protocol asks for {want}; rerun the same `eval.run` command to finish it)"
         lines.append(line)
     return lines + [""]
 
@@ -144,22 +155,46 @@ def _ranges(xs: list[int]) -> str:
 # --- CSV -----------------------------------------------------------------------------------------
 def write_csvs(table: dict, rows: list[dict], out: str) -> list[str]:
     """robustness.csv and gate.csv in folder `out`. -> their paths."""
-    return [write_robustness_csv(table, os.path.join(out, "robustness.csv")),
-            write_gate_csv(rows, os.path.join(out, "gate.csv"))]
+    return [
+        write_robustness_csv(table, os.path.join(out, "robustness.csv")),
+        write_gate_csv(rows, os.path.join(out, "gate.csv")),
+    ]
 
 
 def write_robustness_csv(table: dict, path: str) -> str:
     """A row per (scope, configuration, condition or average) of `stats.robustness`. -> `path`."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["scope", "config", "condition", "episodes", "successes", "success_pct", "delta_vs_no_assist_pts",
-                    "wilson95_lo_pct", "wilson95_hi_pct"])
+        w.writerow(
+            [
+                "scope",
+                "config",
+                "condition",
+                "episodes",
+                "successes",
+                "success_pct",
+                "delta_vs_no_assist_pts",
+                "wilson95_lo_pct",
+                "wilson95_hi_pct",
+            ]
+        )
         for scope, t in table.items():
             for cfg in t["configs"]:
                 for cond in t["conditions"] + [AVERAGE]:
                     c = t["cells"][(cfg, cond)]
-                    w.writerow([scope, cfg, cond, c["episodes"], c["successes"], _num(c["success"]), _num(c["delta"]),
-                                _num(c["lo"]), _num(c["hi"])])
+                    w.writerow(
+                        [
+                            scope,
+                            cfg,
+                            cond,
+                            c["episodes"],
+                            c["successes"],
+                            _num(c["success"]),
+                            _num(c["delta"]),
+                            _num(c["lo"]),
+                            _num(c["hi"]),
+                        ]
+                    )
     return path
 
 

@@ -47,8 +47,15 @@ TEXT_COLOUR = (0, 0, 0)
 THRESHOLD_COLOUR = (190, 190, 190)
 RISK_COLOUR = (220, 30, 30)
 TRIGGER_COLOUR = (0, 0, 0)
-STAGE_COLOURS = [(66, 133, 244), (0, 172, 193), (251, 188, 4), (52, 168, 83), (171, 71, 188), (120, 120, 120),
-                 (234, 67, 53)]  # by Stage value: APPROACH .. PLACE, SUCCESS, UNKNOWN_FAILURE
+STAGE_COLOURS = [
+    (66, 133, 244),
+    (0, 172, 193),
+    (251, 188, 4),
+    (52, 168, 83),
+    (171, 71, 188),
+    (120, 120, 120),
+    (234, 67, 53),
+]  # by Stage value: APPROACH .. PLACE, SUCCESS, UNKNOWN_FAILURE
 
 
 # --- observing a replay --------------------------------------------------------------------------
@@ -59,8 +66,10 @@ def gate_tau(monitor) -> float | None:
         return None
     cfg = getattr(monitor, "gate_cfg", None)
     if cfg is None:
-        raise TypeError(f"{type(monitor).__name__} has no gate_cfg; the video's risk strip draws the threshold "
-                        "of the monitor's gate from it")
+        raise TypeError(
+            f"{type(monitor).__name__} has no gate_cfg; the video's risk strip draws the threshold "
+            "of the monitor's gate from it"
+        )
     return float(cfg.tau)
 
 
@@ -131,14 +140,19 @@ def draw_strip(draw, box: StripBox, strip: Filmstrip, t: int, trigger_steps: lis
     band_top = box.top + PLOT_HEIGHT + STRIP_GAP
     for s, st in enumerate(strip.stage[:t]):
         if st >= 0:
-            draw.rectangle([box.x(s + 1), band_top, max(box.x(s + 2), box.x(s + 1)), box.top + STRIP_HEIGHT],
-                           fill=STAGE_COLOURS[st])
+            draw.rectangle(
+                [box.x(s + 1), band_top, max(box.x(s + 2), box.x(s + 1)), box.top + STRIP_HEIGHT],
+                fill=STAGE_COLOURS[st],
+            )
     for s in trigger_steps:
         if s <= t:
             draw.line([(box.x(s), box.top), (box.x(s), box.top + PLOT_HEIGHT)], fill=TRIGGER_COLOUR, width=LINE_WIDTH)
     stage = strip.stage[t - 1] if t - 1 < len(strip.stage) else -1
-    draw.text((box.width - READOUT_WIDTH, box.top),
-              f"risk {strip.risk[t - 1]:.2f}  {Stage(stage).name if stage >= 0 else ''}", fill=TEXT_COLOUR)
+    draw.text(
+        (box.width - READOUT_WIDTH, box.top),
+        f"risk {strip.risk[t - 1]:.2f}  {Stage(stage).name if stage >= 0 else ''}",
+        fill=TEXT_COLOUR,
+    )
 
 
 def draw_frame(strip: Filmstrip, record: dict, title: str, recovery_budget: int, frame: tuple):
@@ -183,8 +197,9 @@ def parse_video(spec: str) -> tuple[str, int, str, str, int]:
         suite, task, config, condition, seed = parts
         return suite, int(task), config, condition, int(seed)
     except ValueError:
-        raise ValueError(f"--video takes suite:task:config:condition:seed like libero_object:0:rule_prompt:combined:3; "
-                         f"got {spec!r}") from None
+        raise ValueError(
+            f"--video takes suite:task:config:condition:seed like libero_object:0:rule_prompt:combined:3; got {spec!r}"
+        ) from None
 
 
 def replay(folder: str, spec: str, out: str, policy=None, env=None, verifier: str | None = None) -> dict:
@@ -207,12 +222,27 @@ def replay(folder: str, spec: str, out: str, policy=None, env=None, verifier: st
     monitor = run.task_monitor(env, config, verifier)
     strip = Filmstrip(monitor)
     cfg = run.loop_config(proto, suite)
-    rec = run.run_batch(env, policy, task, [(config, condition, seed)], cfg, run.perturb_config(proto), verifier,
-                        observers=[strip], monitors_by_config={config: monitor})[0]
+    rec = run.run_batch(
+        env,
+        policy,
+        task,
+        [(config, condition, seed)],
+        cfg,
+        run.perturb_config(proto),
+        verifier,
+        observers=[strip],
+        monitors_by_config={config: monitor},
+    )[0]
     path = os.path.join(out, f"video_{suite}_{task}_{config}_{condition}_{seed}.gif")
     render_gif(strip, rec, f"{config_label(config)} | {condition} | seed {seed}", cfg.recovery_budget, path)
-    return {"path": path, "matches_store": same_record(rec, stored[0]), "record": rec, "stored": stored[0],
-            "replay_device": run.device_label(jax.devices()[:1]), "tau": strip.tau}
+    return {
+        "path": path,
+        "matches_store": same_record(rec, stored[0]),
+        "record": rec,
+        "stored": stored[0],
+        "replay_device": run.device_label(jax.devices()[:1]),
+        "tau": strip.tau,
+    }
 
 
 def _run_verifier(folder: str, proto: dict, verifier: str | None) -> str:
@@ -224,23 +254,39 @@ def _run_verifier(folder: str, proto: dict, verifier: str | None) -> str:
     if verifier is None or not os.path.exists(verifier):
         raise ValueError(f"the verifier checkpoint of {folder} is not at {verifier}; pass --verifier PATH")
     if run.checkpoint_hash(verifier) != proto["verifier"]["sha256"]:
-        raise ValueError(f"{verifier} is not the checkpoint {folder} was run with (sha256 differs); "
-                         "pass --verifier with that checkpoint")
+        raise ValueError(
+            f"{verifier} is not the checkpoint {folder} was run with (sha256 differs); "
+            "pass --verifier with that checkpoint"
+        )
     return verifier
 
 
 # --- report.md -----------------------------------------------------------------------------------
 def videos_markdown(videos: list[dict]) -> str:
     """The Videos section of report.md: each `replay` GIF, its stored record and its replay's."""
-    md = ["## Videos", "",
-          "Each episode re-simulated from its seed under this folder's protocol. A replay on another "
-          "backend than the run's (a GPU record on a CPU) can take another course: README, Determinism.", ""]
+    md = [
+        "## Videos",
+        "",
+        "Each episode re-simulated from its seed under this folder's protocol. A replay on another "
+        "backend than the run's (a GPU record on a CPU) can take another course: README, Determinism.",
+        "",
+    ]
     for v in videos:
         name = os.path.basename(v["path"])
-        same = "the replay matches the stored record" if v["matches_store"] else "the replay differs from the stored record"
-        md += [f"### {name}", "", f"![{name}]({name})", "",
-               f"- stored: {_outcome(v['stored'], v['stored'].get('device') or '?')}",
-               f"- replay: {_outcome(v['record'], v['replay_device'])}; {same}", ""]
+        same = (
+            "the replay matches the stored record"
+            if v["matches_store"]
+            else "the replay differs from the stored record"
+        )
+        md += [
+            f"### {name}",
+            "",
+            f"![{name}]({name})",
+            "",
+            f"- stored: {_outcome(v['stored'], v['stored'].get('device') or '?')}",
+            f"- replay: {_outcome(v['record'], v['replay_device'])}; {same}",
+            "",
+        ]
     return "\n".join(md)
 
 

@@ -38,8 +38,10 @@ def _mjx_compiles_only_in_slow_tests(request, monkeypatch):
     from mujoco import mjx
 
     def refuse(*args, **kwargs):
-        raise AssertionError(f"{request.node.nodeid} compiles an MJX scene: mark it @pytest.mark.slow "
-                             "(the fast lane, pytest -m 'not slow', must not)")
+        raise AssertionError(
+            f"{request.node.nodeid} compiles an MJX scene: mark it @pytest.mark.slow "
+            "(the fast lane, pytest -m 'not slow', must not)"
+        )
 
     monkeypatch.setattr(mjx, "put_model", refuse)
     yield

@@ -24,9 +24,7 @@ EXPECTED_COUNTS = {
     "libero_90": 90,
 }
 SOUP_TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
-DRAWER_BOWL_TASK = (
-    "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate"
-)
+DRAWER_BOWL_TASK = "pick_up_the_black_bowl_in_the_top_drawer_of_the_wooden_cabinet_and_place_it_on_the_plate"
 STOVE_MOKA_TASK = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it"
 #: sha256 of the `sha256sum`-style manifest ("DIGEST  SUITE/NAME.bddl" lines, suites in LIBERO's
 #: order, names sorted) of the 130 files of libero==0.1.1's libero/libero/bddl_files.
@@ -100,9 +98,7 @@ def test_alphabet_soup_task():
     assert list(spec.regions)[:2] == ["floor_bin_region", "floor_target_object_region"]
     assert len(spec.regions) == 8
     bin_region = spec.regions["floor_bin_region"]
-    assert bin_region == Region(
-        name="bin_region", target="floor", ranges=((-0.01, 0.25, 0.01, 0.27),)
-    )
+    assert bin_region == Region(name="bin_region", target="floor", ranges=((-0.01, 0.25, 0.01, 0.27),))
     assert bin_region.yaw_rotation == ()
     assert bin_region.rgba is None
     contain = spec.regions["basket_1_contain_region"]
@@ -266,9 +262,7 @@ def test_language_whitespace_and_comments():
 def test_single_goal_and_nested_and():
     single = bddl.parse_text(edit(18, "  (:goal (In soup_1 floor_bin_region))"))
     assert single.goal == (Predicate("in", ("soup_1", "floor_bin_region")),)
-    nested = bddl.parse_text(
-        edit(18, "  (:goal (and (On soup_1 floor_bin_region) (AND (On soup_2 soup_1))))")
-    )
+    nested = bddl.parse_text(edit(18, "  (:goal (and (On soup_1 floor_bin_region) (AND (On soup_2 soup_1))))"))
     assert nested.goal == (
         Predicate("on", ("soup_1", "floor_bin_region")),
         Predicate("on", ("soup_2", "soup_1")),

@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_mjx import expert, robot, scene, suites
-from envs_mjx.env import Env, HostEnv
+from envs_mjx import expert, robot
+from envs_mjx.env import HostEnv
 
 N = 2
 
@@ -135,8 +135,9 @@ def test_expert_tolerance_widens_with_time_in_phase(env, state0, growth, timer, 
     eef = p.goal_pos + jnp.array([0.015, 0.0, 0.0])
     eef = eef.at[:, 2].set(0.3)
     p = p.replace(eef_pos=eef, obj_pos=p.obj_pos.at[:, k].set(eef), eef_vel=jnp.zeros_like(eef))
-    s = expert.init_state(N).replace(phase=jnp.full(N, expert.Phase.MOVE, jnp.int32),
-                                     timer=jnp.full(N, timer, jnp.int32))
+    s = expert.init_state(N).replace(
+        phase=jnp.full(N, expert.Phase.MOVE, jnp.int32), timer=jnp.full(N, timer, jnp.int32)
+    )
     act = expert.make_policy(env, dataclasses.replace(expert.ExpertConfig(), tol_growth=growth))
     _, s1 = act(p, s)
     want = expert.Phase.LOWER if moves_on else expert.Phase.MOVE

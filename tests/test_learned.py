@@ -27,9 +27,11 @@ class FakeEnv:
 
     def observe(self, state, images=None):
         assert images == "verifier"
-        obs = {"agentview": self.rng.integers(0, 256, (N, 112, 112, 3), dtype=np.uint8),
-               "wrist": self.rng.integers(0, 256, (N, 112, 112, 3), dtype=np.uint8),
-               "state": self.rng.standard_normal((N, 8)).astype(np.float32)}
+        obs = {
+            "agentview": self.rng.integers(0, 256, (N, 112, 112, 3), dtype=np.uint8),
+            "wrist": self.rng.integers(0, 256, (N, 112, 112, 3), dtype=np.uint8),
+            "state": self.rng.standard_normal((N, 8)).astype(np.float32),
+        }
         self.frames.append(obs)
         return obs
 
@@ -58,9 +60,12 @@ def test_online_outputs_equal_the_sequence_call_per_world():
     mon, env = monitor(), FakeEnv()
     executed = np.random.default_rng(1).uniform(-1, 1, (6, N, 7)).astype(np.float32)
     out = run(mon, env, 6, executed)
-    seq = Inputs(agent=featurize(np.stack([f["agentview"] for f in env.frames], 1)),
-                 wrist=featurize(np.stack([f["wrist"] for f in env.frames], 1)),
-                 state=jnp.stack([f["state"] for f in env.frames], 1), action=jnp.asarray(executed.swapaxes(0, 1)))
+    seq = Inputs(
+        agent=featurize(np.stack([f["agentview"] for f in env.frames], 1)),
+        wrist=featurize(np.stack([f["wrist"] for f in env.frames], 1)),
+        state=jnp.stack([f["state"] for f in env.frames], 1),
+        action=jnp.asarray(executed.swapaxes(0, 1)),
+    )
     risk_logit, _ = mon.model(seq)
     np.testing.assert_allclose(np.stack([o[3] for o in out], 1), jax.nn.sigmoid(risk_logit), atol=1e-5)
 
@@ -113,8 +118,9 @@ def test_learned_prompt_in_the_closed_loop(object_env, tmp_path):
     m.heads.stage.bias[...] = 20.0 * jax.nn.one_hot(int(Stage.ALIGN), 5)
     path = checkpoint.save(str(tmp_path / "ck"), m, "gru", {"sample_every": 2, "gate": {"interval": 2}})
     mon = learned.LearnedMonitor.load(path, object_env)
-    recs = loop.run_episodes(object_env, ScriptedPolicy(), np.array([0, 1]), ["clean", "clean"],
-                             loop.LoopConfig(max_steps=12), monitor=mon)
+    recs = loop.run_episodes(
+        object_env, ScriptedPolicy(), np.array([0, 1]), ["clean", "clean"], loop.LoopConfig(max_steps=12), monitor=mon
+    )
     for r in recs:
         assert r.triggers[0] == {"step": 8, "stage": "ALIGN"}
     assert mon.carry.shape == (2, 64) and np.asarray(mon.risk).min() > 0.99

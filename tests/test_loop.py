@@ -82,8 +82,15 @@ def test_scripted_policy_misses_a_target_moved_mid_stage_and_recovers_when_told(
     plain = loop.run_episodes(object_env, ScriptedPolicy(blind), SEEDS, ["target_shift"] * 2, CFG, perturb_cfg=pcfg)
     assert all(r.perturbation["target_shift"]["outcome"] == "applied" for r in plain)
     assert not any(r.success for r in plain)
-    helped = loop.run_episodes(object_env, ScriptedPolicy(blind), SEEDS, ["target_shift"] * 2,
-                               loop.LoopConfig(max_steps=200), monitor=Once(40), perturb_cfg=pcfg)
+    helped = loop.run_episodes(
+        object_env,
+        ScriptedPolicy(blind),
+        SEEDS,
+        ["target_shift"] * 2,
+        loop.LoopConfig(max_steps=200),
+        monitor=Once(40),
+        perturb_cfg=pcfg,
+    )
     assert all(r.success for r in helped), [r.as_dict() for r in helped]
     assert all(r.triggers == [{"step": 40, "stage": "GRASP"}] and r.recovery_actions > 0 for r in helped)
 
@@ -110,8 +117,10 @@ def test_scripted_policy_compiles_once_per_batch_bucket():
     from corrector.policy import scripted
     from eval.bench import _add_privileged
 
-    obs = [{"observation/state": np.zeros(8, np.float32), "prompt": "pick up the alphabet soup and place it in the basket"}
-           for _ in range(7)]
+    obs = [
+        {"observation/state": np.zeros(8, np.float32), "prompt": "pick up the alphabet soup and place it in the basket"}
+        for _ in range(7)
+    ]
     _add_privileged(obs, np.random.default_rng(0))
     assert [scripted.bucket(n) for n in (1, 8, 9, 1500)] == [8, 8, 16, 2048]
     chunks = {}
@@ -179,8 +188,16 @@ def test_a_monitor_with_only_call_refills_in_phase(object_env):
     # cap of 5 normal steps ends it at step 7. Episode 2 starts in world 0 at the refill at t = 8.
     cfg = loop.LoopConfig(max_steps=5, recovery_budget=2, max_interventions=1)
     policy, refills, timing = _Still(), [], {}
-    recs = loop.run_episodes(object_env, policy, [0, 1, 2], ["clean"] * 3, cfg, monitor=Always(), timing=timing,
-                             on_refill=lambda worlds, episodes: refills.append((worlds.tolist(), episodes.tolist())))
+    recs = loop.run_episodes(
+        object_env,
+        policy,
+        [0, 1, 2],
+        ["clean"] * 3,
+        cfg,
+        monitor=Always(),
+        timing=timing,
+        on_refill=lambda worlds, episodes: refills.append((worlds.tolist(), episodes.tolist())),
+    )
     assert refills == [([0], [2])]
     assert [r.seed for r in recs] == [0, 1, 2]
     for r in recs:

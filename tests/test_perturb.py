@@ -52,12 +52,12 @@ def test_action_noise_statistics_and_clipping(pert):
     a = jnp.zeros((n, 7))
     out = np.asarray(pert.noisy(s, jnp.full(n, 3), a))
     np.testing.assert_array_equal(out[: n // 2], 0.0)  # clean: untouched
-    noisy = out[n // 2:]
+    noisy = out[n // 2 :]
     assert abs(noisy.std() - 0.1) < 0.005 and abs(noisy.mean()) < 0.005
     again = np.asarray(pert.noisy(s, jnp.full(n, 3), a))
     np.testing.assert_array_equal(out, again)  # deterministic in (seed, step)
     later = np.asarray(pert.noisy(s, jnp.full(n, 4), a))
-    assert not np.allclose(later[n // 2:], noisy)  # fresh noise every step
+    assert not np.allclose(later[n // 2 :], noisy)  # fresh noise every step
     big = np.asarray(pert.noisy(s, jnp.full(n, 3), jnp.ones((n, 7))))
     assert big.max() <= 1.0
 
@@ -95,8 +95,9 @@ def test_target_and_goal_shift_move_by_the_recorded_delta(object_env, pert):
     moved_g = np.asarray(trace[2].obj_pos[:, k_g, :2] - trace[1].obj_pos[:, k_g, :2])
     np.testing.assert_allclose(moved_g, np.asarray(ev.goal_delta), atol=3e-3)
     # The goal position the teacher reads moved with the basket.
-    np.testing.assert_allclose(np.asarray(trace[2].goal_pos[:, :2] - trace[1].goal_pos[:, :2]),
-                               np.asarray(ev.goal_delta), atol=3e-3)
+    np.testing.assert_allclose(
+        np.asarray(trace[2].goal_pos[:, :2] - trace[1].goal_pos[:, :2]), np.asarray(ev.goal_delta), atol=3e-3
+    )
     # Clear of the other objects after the shift and inside the workspace.
     last = trace[-1]
     radius = pert.radius[: last.obj_pos.shape[1]]

@@ -48,13 +48,16 @@ def test_a_launch_block_size_gets_its_own_variant():
     assert module.options["block_dim"] == default  # restored
 
 
-@pytest.mark.parametrize("argv, says", [
-    (["--suites", "libero_nowhere"], "unknown suite"),
-    (["--suites", "libero_object", "--tasks", "12"], "tasks 0..9"),
-    (["--arch", "9"], "compute capability"),
-    (["--res", "big"], "comma-separated integers"),
-    (["--format", "fatbin"], "invalid choice"),
-])
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--suites", "libero_nowhere"], "unknown suite"),
+        (["--suites", "libero_object", "--tasks", "12"], "tasks 0..9"),
+        (["--arch", "9"], "compute capability"),
+        (["--res", "big"], "comma-separated integers"),
+        (["--format", "fatbin"], "invalid choice"),
+    ],
+)
 def test_bad_input_exits_2_and_says_what_to_change(argv, says, capsys):
     assert precompile.main(argv) == 2
     assert says in capsys.readouterr().err

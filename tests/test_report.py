@@ -27,9 +27,16 @@ def hand_records():
     out = []
     for (suite, cfg, cond), eps in HAND.items():
         for seed, (ok, n) in enumerate(eps):
-            rec = {"seed": seed, "condition": cond, "success": ok, "steps": 50, "perturbation": {},
-                   "triggers": [{"step": 10 * (j + 1), "stage": "GRASP"} for j in range(n)],
-                   "recovery_actions": RECOVERY_ACTIONS_PER_TRIGGER * n, "policy_error": None}
+            rec = {
+                "seed": seed,
+                "condition": cond,
+                "success": ok,
+                "steps": 50,
+                "perturbation": {},
+                "triggers": [{"step": 10 * (j + 1), "stage": "GRASP"} for j in range(n)],
+                "recovery_actions": RECOVERY_ACTIONS_PER_TRIGGER * n,
+                "policy_error": None,
+            }
             out.append(store.row(suite, 0, cfg, seed, rec, 1.0, 8, "cpu:0"))
     return out
 
@@ -63,7 +70,8 @@ def test_robustness_table_of_known_records(hand_store):
     assert obj[("rule_prompt", "clean")]["delta"] == 25.0 and obj[("no_assist", "clean")]["delta"] is None
     assert obj[("rule_prompt", "average")]["success"] == 50.0 and obj[("rule_prompt", "average")]["delta"] == 25.0
     assert (obj[("rule_prompt", "clean")]["lo"], obj[("rule_prompt", "clean")]["hi"]) == pytest.approx(
-        [100 * x for x in stats.wilson(3, 4)])
+        [100 * x for x in stats.wilson(3, 4)]
+    )
     everything = table[stats.ALL]["cells"]
     assert everything[("no_assist", "clean")]["episodes"] == 6
     assert everything[("rule_prompt", "clean")]["success"] == pytest.approx(400 / 6)
@@ -104,10 +112,15 @@ def test_report_writes_tables_and_the_figure(hand_store, capsys):
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     with open(os.path.join(out, "robustness.csv")) as f:
         rows = list(csv.DictReader(f))
-    combined = [r for r in rows if (r["scope"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "combined")]
+    combined = [
+        r for r in rows if (r["scope"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "combined")
+    ]
     assert combined[0]["success_pct"] == "25.0" and combined[0]["delta_vs_no_assist_pts"] == "25.0"
     md = open(os.path.join(out, "report.md")).read()
-    assert "## All suites" in md and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 10 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
+    assert (
+        "## All suites" in md
+        and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 10 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
+    )
 
 
 def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):
@@ -121,7 +134,10 @@ def test_coverage_names_tasks_and_flags_an_incomplete_grid(hand_store):
     lines = tables.coverage(records, proto)
     obj, spatial = [ln for ln in lines if ln]
     assert obj.startswith("- libero_object: tasks 0; 4 episodes") and "incomplete" not in obj
-    assert spatial.startswith("- libero_spatial: tasks 0; 2 episodes") and "**incomplete**: the protocol asks for 4" in spatial
+    assert (
+        spatial.startswith("- libero_spatial: tasks 0; 2 episodes")
+        and "**incomplete**: the protocol asks for 4" in spatial
+    )
     assert tables._ranges([0, 1, 2, 5, 7, 8]) == "0-2, 5, 7-8"
 
 
@@ -148,7 +164,9 @@ def test_report_writes_the_per_task_csv(hand_store, capsys):
     with open(os.path.join(hand_store, "report", "per_task.csv")) as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == len(HAND)  # one task per (suite, config, condition) in the hand store
-    row = next(r for r in rows if (r["suite"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "clean"))
+    row = next(
+        r for r in rows if (r["suite"], r["config"], r["condition"]) == ("libero_object", "rule_prompt", "clean")
+    )
     assert (row["task"], row["episodes"], row["successes"], row["success_pct"]) == ("0", "4", "3", "75.0")
     assert "### libero_object: per task" in open(os.path.join(hand_store, "report", "report.md")).read()
 

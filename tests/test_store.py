@@ -16,8 +16,16 @@ PROTOCOL = {"policy": "scripted", "episodes_per_condition": 2}
 
 
 def record(seed: int, success=True, policy_error=None) -> dict:
-    return {"condition": "clean", "seed": seed, "success": success, "steps": 10, "policy_error": policy_error,
-            "triggers": [], "recovery_actions": 0, "perturbation": {"target": None}}
+    return {
+        "condition": "clean",
+        "seed": seed,
+        "success": success,
+        "steps": 10,
+        "policy_error": policy_error,
+        "triggers": [],
+        "recovery_actions": 0,
+        "perturbation": {"target": None},
+    }
 
 
 def rows(*recs) -> list[dict]:
@@ -30,10 +38,13 @@ def make_store(folder, *recs) -> str:
     return os.path.join(folder, store_mod.FILENAME)
 
 
-@pytest.mark.parametrize("content, says", [
-    (b"", "is empty (0 bytes)"),
-    (b"not a database at all" * 10, "is not an SQLite database"),
-])
+@pytest.mark.parametrize(
+    "content, says",
+    [
+        (b"", "is empty (0 bytes)"),
+        (b"not a database at all" * 10, "is not an SQLite database"),
+    ],
+)
 def test_a_store_that_is_not_one_is_refused_and_left_untouched(tmp_path, content, says):
     path = tmp_path / store_mod.FILENAME
     path.write_bytes(content)

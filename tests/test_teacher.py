@@ -18,10 +18,19 @@ def priv(eef, gap=OPEN, target=TARGET, goal=GOAL, fingers_on=(False, False), vel
     touching[0, 0, 1] = touching[0, 1, 0] = fingers_on[0]
     touching[0, 0, 2] = touching[0, 2, 0] = fingers_on[1]
     f = lambda x: jnp.asarray(np.asarray(x, np.float32))[None]  # noqa: E731
-    return Privileged(obj_pos=f([target]), obj_quat=f([[1.0, 0, 0, 0]]), obj_vel=f([[vel, 0, 0]]),
-                      fixture_pos=jnp.zeros((1, 0, 3)), fixture_yaw=jnp.zeros((1, 0)), goal_pos=f(goal),
-                      eef_pos=f(eef), eef_mat=f(np.eye(3)), eef_vel=jnp.zeros((1, 3)),
-                      fingers=f([gap / 2, -gap / 2]), touching=jnp.asarray(touching))
+    return Privileged(
+        obj_pos=f([target]),
+        obj_quat=f([[1.0, 0, 0, 0]]),
+        obj_vel=f([[vel, 0, 0]]),
+        fixture_pos=jnp.zeros((1, 0, 3)),
+        fixture_yaw=jnp.zeros((1, 0)),
+        goal_pos=f(goal),
+        eef_pos=f(eef),
+        eef_mat=f(np.eye(3)),
+        eef_vel=jnp.zeros((1, 3)),
+        fingers=f([gap / 2, -gap / 2]),
+        touching=jnp.asarray(touching),
+    )
 
 
 def run(seq, cfg=TeacherConfig(), success=None):
@@ -48,8 +57,15 @@ NOMINAL = [
 
 def test_nominal_episode_walks_the_stages_without_failures():
     out = run(NOMINAL + [NOMINAL[-1]], success=6)
-    assert [o[0] for o in out] == [Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.GRASP, Stage.MOVE, Stage.PLACE,
-                                   Stage.SUCCESS]
+    assert [o[0] for o in out] == [
+        Stage.APPROACH,
+        Stage.ALIGN,
+        Stage.GRASP,
+        Stage.GRASP,
+        Stage.MOVE,
+        Stage.PLACE,
+        Stage.SUCCESS,
+    ]
     assert all(o[1] == Failure.NONE and o[2] == 0.0 for o in out)
 
 

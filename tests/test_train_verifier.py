@@ -36,17 +36,45 @@ def fake_collection(folder, episodes=30, seed=0, shard_size=10):
             agent[..., 1] = 90
             wrist = np.zeros((T, 112, 112, 3), np.uint8)
             wrist[..., 2] = (30 + 40 * stage)[:, None, None]
-            bufs.append({"agentview_rgb": list(agent), "eye_in_hand_rgb": list(wrist),
-                         "state": list(rng.normal(0, 0.1, (T, 8)).astype(np.float32)),
-                         "actions": list(rng.uniform(-1, 1, (T, 7)).astype(np.float32)),
-                         "stage": list(stage), "failure": list(failure), "t": list(t)})
-            records.append(loop.EpisodeRecord(seed=e, condition="clean", success=not e % 2, steps=2 * T,
-                                              perturbation={}, triggers=[], recovery_actions=0))
+            bufs.append(
+                {
+                    "agentview_rgb": list(agent),
+                    "eye_in_hand_rgb": list(wrist),
+                    "state": list(rng.normal(0, 0.1, (T, 8)).astype(np.float32)),
+                    "actions": list(rng.uniform(-1, 1, (T, 7)).astype(np.float32)),
+                    "stage": list(stage),
+                    "failure": list(failure),
+                    "t": list(t),
+                }
+            )
+            records.append(
+                loop.EpisodeRecord(
+                    seed=e,
+                    condition="clean",
+                    success=not e % 2,
+                    steps=2 * T,
+                    perturbation={},
+                    triggers=[],
+                    recovery_actions=0,
+                )
+            )
         name = f"shard_0_{e0}.hdf5"
-        collect.write_shard(os.path.join(folder, name), "fake", 0, "put the soup in the basket", eps, records,
-                            types.SimpleNamespace(buf=bufs), ["no_assist"] * len(eps))
-        manifest["shards"][name] = {"task": 0, "episodes": eps, "success": [r.success for r in records],
-                                    "samples": [T] * len(eps)}
+        collect.write_shard(
+            os.path.join(folder, name),
+            "fake",
+            0,
+            "put the soup in the basket",
+            eps,
+            records,
+            types.SimpleNamespace(buf=bufs),
+            ["no_assist"] * len(eps),
+        )
+        manifest["shards"][name] = {
+            "task": 0,
+            "episodes": eps,
+            "success": [r.success for r in records],
+            "samples": [T] * len(eps),
+        }
     with open(os.path.join(folder, "manifest.json"), "w") as f:
         json.dump(manifest, f)
     return folder
@@ -135,8 +163,9 @@ def test_gate_simulation_matches_corrector_gate():
 def ablation_run(data_dir, tmp_path_factory):
     """One `--ablations` run (all five input configurations, 3 epochs), shared by the tests below."""
     out = str(tmp_path_factory.mktemp("runs") / "abl")
-    rc = tv.main(["--data", data_dir, "--out", out, "--epochs", "3", "--latency-calls", "20", "--ablations"],
-                 progress=False)
+    rc = tv.main(
+        ["--data", data_dir, "--out", out, "--epochs", "3", "--latency-calls", "20", "--ablations"], progress=False
+    )
     assert rc == 0
     return out
 
@@ -177,8 +206,26 @@ def test_ablations_write_the_papers_table(ablation_run):
 
 def test_single_run_prints_its_summary(data_dir, tmp_path, capsys):
     out = str(tmp_path / "one")
-    assert tv.main(["--data", data_dir, "--out", out, "--epochs", "1", "--latency-calls", "5", "--model", "tcn",
-                    "--mask", "vision_only"], progress=False) == 0
+    assert (
+        tv.main(
+            [
+                "--data",
+                data_dir,
+                "--out",
+                out,
+                "--epochs",
+                "1",
+                "--latency-calls",
+                "5",
+                "--model",
+                "tcn",
+                "--mask",
+                "vision_only",
+            ],
+            progress=False,
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     m = json.load(open(os.path.join(out, "metrics.json")))
     assert summary["test"] == m["test"] and summary["checkpoint"].endswith("checkpoint")

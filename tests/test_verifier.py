@@ -33,8 +33,13 @@ def replace(x: Inputs, fields, seed=1) -> Inputs:
     return dataclasses.replace(x, **{f: getattr(y, f) for f in fields})
 
 
-MASKED = {"single_frame": (), "agent_view_only": ("wrist", "state", "action"), "vision_only": ("state", "action"),
-          "state_action_only": ("agent", "wrist"), "full": ()}
+MASKED = {
+    "single_frame": (),
+    "agent_view_only": ("wrist", "state", "action"),
+    "vision_only": ("state", "action"),
+    "state_action_only": ("agent", "wrist"),
+    "full": (),
+}
 
 
 @pytest.mark.parametrize("name", ["gru", "tcn"])
@@ -47,7 +52,7 @@ def test_masks_zero_exactly_their_inputs(name, mask):
     full = np.asarray((x.concat() - enc.mean[...]) / enc.std[...])
     col = 0
     for f, d in FIELDS.items():
-        part, ref = z[..., col:col + d], full[..., col:col + d]
+        part, ref = z[..., col : col + d], full[..., col : col + d]
         if f in MASKED[mask]:
             assert (part == 0).all(), f"{mask}: {f} not zeroed"
         else:
@@ -121,6 +126,7 @@ def test_registry():
     with pytest.raises(ValueError, match="unknown input mask"):
         verifiers.make("gru", mask="wrist_only")
     with pytest.raises(ValueError, match="is taken"):
+
         @verifiers.register("gru")
         class Other:
             Config = init_carry = step = None
@@ -172,7 +178,9 @@ def test_checkpoint_never_imports_the_module_it_names(tmp_path, monkeypatch):
             checkpoint.load(path)
         message = str(refused.value)
         assert not marker.exists() and name not in sys.modules
-        assert message.startswith(f"checkpoint at {path!r} (verifier.json): verifier '{name}:evil_gru' is not registered")
+        assert message.startswith(
+            f"checkpoint at {path!r} (verifier.json): verifier '{name}:evil_gru' is not registered"
+        )
         assert re.search(r"registered: \[.*'gru'.*'tcn'.*\]", message)
         assert f"allow_modules=('{name}',), on a command line --allow-module {name}" in message
 
@@ -188,11 +196,18 @@ def test_checkpoint_never_imports_the_module_it_names(tmp_path, monkeypatch):
         sys.modules.pop(name, None)
 
 
-@pytest.mark.parametrize("edit, match", [
-    ({"model": "lstm"}, r"\(verifier.json\): unknown verifier 'lstm'; registered: \[.*'gru'"),
-    ({"model": 3}, r"needs \"model\" \(a variant name\)"),
-    ({"config": {"allow_modules": ["evil_ckpt_mod"]}}, r"\"config\" holds \['allow_modules'\], which are not Config"),
-], ids=["unregistered", "not-a-name", "config-sets-allow-modules"])
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        ({"model": "lstm"}, r"\(verifier.json\): unknown verifier 'lstm'; registered: \[.*'gru'"),
+        ({"model": 3}, r"needs \"model\" \(a variant name\)"),
+        (
+            {"config": {"allow_modules": ["evil_ckpt_mod"]}},
+            r"\"config\" holds \['allow_modules'\], which are not Config",
+        ),
+    ],
+    ids=["unregistered", "not-a-name", "config-sets-allow-modules"],
+)
 def test_checkpoint_metadata_is_checked(tmp_path, edit, match):
     path = checkpoint.save(str(tmp_path / "ck"), model("gru"), "gru")
     meta_path = tmp_path / "ck" / checkpoint.META

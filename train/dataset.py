@@ -52,8 +52,10 @@ class WindowConfig:
 
     def __post_init__(self):
         if self.window < 1 or self.horizon < 0 or self.exclusion < self.horizon:
-            raise ValueError(f"need window >= 1 and 0 <= horizon <= exclusion; got window={self.window}, "
-                             f"horizon={self.horizon}, exclusion={self.exclusion}")
+            raise ValueError(
+                f"need window >= 1 and 0 <= horizon <= exclusion; got window={self.window}, "
+                f"horizon={self.horizon}, exclusion={self.exclusion}"
+            )
         if len(self.split) != 3 or min(self.split) <= 0 or abs(sum(self.split) - 1) > 1e-6:
             raise ValueError(f"split={self.split}: need three positive fractions summing to 1")
 
@@ -74,29 +76,39 @@ class Episode:
 
 # ---- reading -----------------------------------------------------------------------------------
 
+
 def read_manifest(folder: str) -> dict:
     """manifest.json of a collection, checked for the fields this reader relies on."""
     if not os.path.isdir(folder):
-        raise FileNotFoundError(f"no collection folder {folder!r}: collect one with "
-                                f"`python -m train.collect --out {folder}` or pass --data to an existing one")
+        raise FileNotFoundError(
+            f"no collection folder {folder!r}: collect one with "
+            f"`python -m train.collect --out {folder}` or pass --data to an existing one"
+        )
     path = os.path.join(folder, "manifest.json")
     if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} does not exist: {folder!r} is not a train.collect folder "
-                                "(or the collection never finished a shard); run train.collect into it")
+        raise FileNotFoundError(
+            f"{path} does not exist: {folder!r} is not a train.collect folder "
+            "(or the collection never finished a shard); run train.collect into it"
+        )
     try:
         with open(path) as f:
             man = json.load(f)
         shards = man["shards"]
         every = man.get("args", {}).get("sample_every", SAMPLE_EVERY)
     except (OSError, json.JSONDecodeError, KeyError, TypeError, AttributeError) as e:
-        raise DatasetError(f"{path}: not a train.collect manifest ({type(e).__name__}: {e}); "
-                           "recollect or restore the file") from e
+        raise DatasetError(
+            f"{path}: not a train.collect manifest ({type(e).__name__}: {e}); recollect or restore the file"
+        ) from e
     if not shards:
-        raise DatasetError(f"{path} lists no finished shards: the collection is empty; run train.collect "
-                           "with the same arguments to fill it")
+        raise DatasetError(
+            f"{path} lists no finished shards: the collection is empty; run train.collect "
+            "with the same arguments to fill it"
+        )
     if every != SAMPLE_EVERY:
-        raise DatasetError(f"{path}: samples every {every} env steps, but the verifier's windows assume "
-                           f"{SAMPLE_EVERY}; recollect with this version of train.collect")
+        raise DatasetError(
+            f"{path}: samples every {every} env steps, but the verifier's windows assume "
+            f"{SAMPLE_EVERY}; recollect with this version of train.collect"
+        )
     return man
 
 
@@ -118,8 +130,9 @@ def read_collection(folder: str, progress: bool = False) -> list[Episode]:
 def _read_shard(path: str, entry: dict) -> list[Episode]:
     import h5py
 
-    redo = ("delete it and its entry in manifest.json, then rerun train.collect with the same arguments "
-            "to redo that shard")
+    redo = (
+        "delete it and its entry in manifest.json, then rerun train.collect with the same arguments to redo that shard"
+    )
     if not os.path.exists(path):
         raise DatasetError(f"{path} is listed in manifest.json but missing; {redo}")
     try:
@@ -145,24 +158,51 @@ def _read_demo(path: str, data, demo: str, expected: int | None, task: int) -> E
     from corrector.verifier import FIELDS
 
     g = data[demo]
-    arrays = {"agent": g["obs/agentview_rgb"][:], "wrist": g["obs/eye_in_hand_rgb"][:],
-              "state": g["obs/state"][:], "action": g["actions"][:], "stage": g["labels/stage"][:],
-              "failure": g["labels/failure"][:], "t": g["labels/t"][:]}
+    arrays = {
+        "agent": g["obs/agentview_rgb"][:],
+        "wrist": g["obs/eye_in_hand_rgb"][:],
+        "state": g["obs/state"][:],
+        "action": g["actions"][:],
+        "stage": g["labels/stage"][:],
+        "failure": g["labels/failure"][:],
+        "t": g["labels/t"][:],
+    }
     lengths = {k: len(v) for k, v in arrays.items()}
     if len(set(lengths.values())) != 1 or (expected is not None and lengths["t"] != expected):
-        raise DatasetError(f"{path}/{demo}: arrays of unequal length {lengths} (manifest: {expected} samples); "
-                           "the shard is inconsistent: delete it and its manifest entry and recollect it")
-    for k, shape in (("agent", (112, 112, 3)), ("wrist", (112, 112, 3)), ("state", (FIELDS["state"],)),
-                     ("action", (FIELDS["action"],))):
+        raise DatasetError(
+            f"{path}/{demo}: arrays of unequal length {lengths} (manifest: {expected} samples); "
+            "the shard is inconsistent: delete it and its manifest entry and recollect it"
+        )
+    for k, shape in (
+        ("agent", (112, 112, 3)),
+        ("wrist", (112, 112, 3)),
+        ("state", (FIELDS["state"],)),
+        ("action", (FIELDS["action"],)),
+    ):
         if arrays[k].shape[1:] != shape:
             raise DatasetError(f"{path}/{demo}: {k} has per-sample shape {arrays[k].shape[1:]}; expected {shape}")
-    inputs = np.concatenate([featurize_frames(arrays["agent"]), featurize_frames(arrays["wrist"]),
-                             arrays["state"].astype(np.float32), arrays["action"].astype(np.float32)], axis=-1)
+    inputs = np.concatenate(
+        [
+            featurize_frames(arrays["agent"]),
+            featurize_frames(arrays["wrist"]),
+            arrays["state"].astype(np.float32),
+            arrays["action"].astype(np.float32),
+        ],
+        axis=-1,
+    )
     a = g.attrs
-    return Episode(key=f"{os.path.basename(path)}/{demo}", task=task, episode=int(demo.split("_")[1]),
-                   condition=str(a.get("condition", "")), config=str(a.get("config", "")),
-                   success=bool(a.get("success", False)), inputs=inputs, stage=arrays["stage"].astype(np.int8),
-                   failure=arrays["failure"].astype(np.int8), t=arrays["t"].astype(np.int32))
+    return Episode(
+        key=f"{os.path.basename(path)}/{demo}",
+        task=task,
+        episode=int(demo.split("_")[1]),
+        condition=str(a.get("condition", "")),
+        config=str(a.get("config", "")),
+        success=bool(a.get("success", False)),
+        inputs=inputs,
+        stage=arrays["stage"].astype(np.int8),
+        failure=arrays["failure"].astype(np.int8),
+        t=arrays["t"].astype(np.int32),
+    )
 
 
 def featurize_frames(frames: np.ndarray) -> np.ndarray:
@@ -172,14 +212,15 @@ def featurize_frames(frames: np.ndarray) -> np.ndarray:
     n = len(frames)
     out = np.zeros((n, NUM_FEATURES), np.float32)
     for a in range(0, n, FEATURIZE_CHUNK):
-        chunk = frames[a:a + FEATURIZE_CHUNK]
+        chunk = frames[a : a + FEATURIZE_CHUNK]
         pad = FEATURIZE_CHUNK - len(chunk)
         full = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)]) if pad else chunk
-        out[a:a + len(chunk)] = np.asarray(featurize(full))[:len(chunk)]
+        out[a : a + len(chunk)] = np.asarray(featurize(full))[: len(chunk)]
     return out
 
 
 # ---- labels and windows ------------------------------------------------------------------------
+
 
 def risk_labels(t: np.ndarray, failure: np.ndarray, horizon: int, exclusion: int) -> np.ndarray:
     """(T,) env steps, (T,) failure events -> (T,) int8: 1 positive, 0 negative, -1 excluded
@@ -204,13 +245,14 @@ def stage_targets(stage: np.ndarray) -> np.ndarray:
 def split_episodes(n: int, fractions=(0.6, 0.2, 0.2), seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Episode indices (train, val, test) from a seeded permutation; every part gets at least one."""
     if n < 3:
-        raise DatasetError(f"{n} episode(s): an episode-disjoint train / val / test split needs at least 3; "
-                           "collect more episodes")
+        raise DatasetError(
+            f"{n} episode(s): an episode-disjoint train / val / test split needs at least 3; collect more episodes"
+        )
     perm = np.random.default_rng(seed).permutation(n)
     n_val = max(1, int(round(fractions[1] * n)))
     n_test = max(1, int(round(fractions[2] * n)))
     n_train = n - n_val - n_test
-    return np.sort(perm[:n_train]), np.sort(perm[n_train:n_train + n_val]), np.sort(perm[n_train + n_val:])
+    return np.sort(perm[:n_train]), np.sort(perm[n_train : n_train + n_val]), np.sort(perm[n_train + n_val :])
 
 
 @dataclasses.dataclass
@@ -238,8 +280,9 @@ def make_part(episodes: list[Episode], cfg: WindowConfig) -> Part:
     offsets = np.r_[0, np.cumsum(lengths)].astype(np.int64)
     table = np.concatenate([e.inputs for e in episodes]) if episodes else np.zeros((0, 123), np.float32)
     back = np.arange(cfg.window) - (cfg.window - 1)  # -7 .. 0
-    index = np.concatenate([o + np.maximum(np.arange(n)[:, None] + back[None], 0)
-                            for o, n in zip(offsets[:-1], lengths)]).astype(np.int32)
+    index = np.concatenate(
+        [o + np.maximum(np.arange(n)[:, None] + back[None], 0) for o, n in zip(offsets[:-1], lengths)]
+    ).astype(np.int32)
     risk = np.concatenate([risk_labels(e.t, e.failure, cfg.horizon, cfg.exclusion) for e in episodes])
     stage = np.concatenate([stage_targets(e.stage) for e in episodes])
     ep = np.repeat(np.arange(len(episodes)), lengths).astype(np.int32)

@@ -62,8 +62,10 @@ def validate_actions(actions: Any, min_horizon: int) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != ACTION_DIM:
         raise PolicyError(f"policy reply has shape {a.shape}; expected (H, {ACTION_DIM})")
     if a.shape[0] < min_horizon:
-        raise PolicyError(f"policy reply 'actions' has {a.shape[0]} rows; the loop replans every {min_horizon} "
-                          f"actions, so it needs at least {min_horizon}")
+        raise PolicyError(
+            f"policy reply 'actions' has {a.shape[0]} rows; the loop replans every {min_horizon} "
+            f"actions, so it needs at least {min_horizon}"
+        )
     with np.errstate(over="ignore"):  # float64 values beyond float32's range become inf, caught below
         a = a.astype(np.float32)
     if not np.isfinite(a).all():

@@ -24,16 +24,23 @@ def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
     k = expert._consts(env)
     idx = np.arange(priv.eef_pos.shape[0]) if idx is None else np.asarray(idx)
     a = {
-        "target_pos": priv.obj_pos[:, k.target], "target_quat": priv.obj_quat[:, k.target],
-        "goal_pos": priv.goal_pos, "eef_pos": priv.eef_pos, "eef_mat": priv.eef_mat, "eef_vel": priv.eef_vel,
+        "target_pos": priv.obj_pos[:, k.target],
+        "target_quat": priv.obj_quat[:, k.target],
+        "goal_pos": priv.goal_pos,
+        "eef_pos": priv.eef_pos,
+        "eef_mat": priv.eef_mat,
+        "eef_vel": priv.eef_vel,
         "fingers": priv.fingers,
     }
     a = {n: np.asarray(v, np.float32)[idx] for n, v in a.items()}
     task = {
-        "half": np.asarray(k.half, np.float32), "grasp_rim": k.grasp == "rim", "goal_is_site": k.goal_is_site,
+        "half": np.asarray(k.half, np.float32),
+        "grasp_rim": k.grasp == "rim",
+        "goal_is_site": k.goal_is_site,
         "goal_half_z": float(k.goal_half_z),
         "rim_dir": np.asarray(k.rim_dir if k.rim_dir is not None else (np.nan, np.nan), np.float32),
-        "robot_xy": np.asarray(k.robot_xy, np.float32), "surface_z": float(k.surface_z),
+        "robot_xy": np.asarray(k.robot_xy, np.float32),
+        "surface_z": float(k.surface_z),
     }
     task = {f"privileged/task/{n}": v for n, v in task.items()}
     return [{**{f"privileged/{n}": v[j] for n, v in a.items()}, **task} for j in range(len(idx))]
@@ -43,7 +50,12 @@ def task_consts(obs: dict) -> expert._TaskConsts:
     g = lambda n: obs[f"privileged/task/{n}"]  # noqa: E731
     rim = np.asarray(g("rim_dir"), np.float64)
     return expert._TaskConsts(
-        target=0, half=tuple(float(v) for v in g("half")), grasp="rim" if bool(g("grasp_rim")) else "body",
-        goal_is_site=bool(g("goal_is_site")), goal_half_z=float(g("goal_half_z")),
-        rim_dir=None if np.isnan(rim).any() else tuple(rim), robot_xy=tuple(float(v) for v in g("robot_xy")),
-        surface_z=float(g("surface_z")))
+        target=0,
+        half=tuple(float(v) for v in g("half")),
+        grasp="rim" if bool(g("grasp_rim")) else "body",
+        goal_is_site=bool(g("goal_is_site")),
+        goal_half_z=float(g("goal_half_z")),
+        rim_dir=None if np.isnan(rim).any() else tuple(rim),
+        robot_xy=tuple(float(v) for v in g("robot_xy")),
+        surface_z=float(g("surface_z")),
+    )

@@ -57,8 +57,10 @@ def make(name: str, **kwargs) -> Policy:
     if accepted is not None and not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
         unknown = sorted(set(kwargs) - set(accepted))
         if unknown:
-            raise ValueError(f"policy {name!r} takes no argument {', '.join(map(repr, unknown))}; its arguments: "
-                             f"{', '.join(accepted) or '(none)'}")
+            raise ValueError(
+                f"policy {name!r} takes no argument {', '.join(map(repr, unknown))}; its arguments: "
+                f"{', '.join(accepted) or '(none)'}"
+            )
     return factory(**kwargs)
 
 
@@ -68,7 +70,7 @@ def _load_builtins() -> None:
 
 
 def parse_arg(item: str) -> tuple[str, int | float | bool | str]:
-    """"horizon=10" -> ("horizon", 10); values become int, float or bool where they parse as one."""
+    """ "horizon=10" -> ("horizon", 10); values become int, float or bool where they parse as one."""
     key, sep, text = item.partition("=")
     if not sep or not key.strip():
         raise ValueError(f"a policy argument takes key=value, got {item!r}")
@@ -84,7 +86,7 @@ def parse_arg(item: str) -> tuple[str, int | float | bool | str]:
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:
-    """"scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True})."""
+    """ "scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True})."""
     name, _, args = spec.partition(":")
     return name, dict(parse_arg(a) for a in args.split(",") if a.strip())
 

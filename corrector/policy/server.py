@@ -78,8 +78,10 @@ class _Connection(ws_server.ServerConnection):
         def fail_with_error_frame(code: int, reason: str = "") -> None:
             if code == CloseCode.MESSAGE_TOO_BIG and protocol.state is State.OPEN:
                 logger.warning("refused a frame from %s: %s", self.remote_address, reason)
-                protocol.send_text(f"PayloadTooBig: {reason}; send smaller frames, or start the server with a larger "
-                                   "--max-frame-bytes".encode())
+                protocol.send_text(
+                    f"PayloadTooBig: {reason}; send smaller frames, or start the server with a larger "
+                    "--max-frame-bytes".encode()
+                )
             fail(code, reason)
 
         protocol.fail = fail_with_error_frame
@@ -91,7 +93,9 @@ def _timed_infer(policy: Policy, obs: dict) -> tuple[dict, float]:
     reply = policy.infer(obs)
     infer_ms = (time.monotonic() - t0) * 1000
     if not isinstance(reply, dict):
-        raise TypeError(f"{type(policy).__name__}.infer returned a {type(reply).__name__}; expected a dict with 'actions'")
+        raise TypeError(
+            f"{type(policy).__name__}.infer returned a {type(reply).__name__}; expected a dict with 'actions'"
+        )
     return dict(reply), infer_ms  # copy: the policy may hand out a dict it keeps
 
 
@@ -128,9 +132,15 @@ class ServerHandle:
     async def _main(self) -> None:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         try:
-            server = await ws_server.serve(self._handle, self.host, self.port, compression=None,
-                                           max_size=self.max_frame_bytes, create_connection=_Connection,
-                                           process_request=self._process_request)
+            server = await ws_server.serve(
+                self._handle,
+                self.host,
+                self.port,
+                compression=None,
+                max_size=self.max_frame_bytes,
+                create_connection=_Connection,
+                process_request=self._process_request,
+            )
         except BaseException as e:  # e.g. the port is taken: re-raised in the thread that called serve()
             self._startup_error = e
             self._ready.set()
@@ -147,8 +157,10 @@ class ServerHandle:
         if self._api_key is not None:
             sent = request.headers.get("Authorization", "")
             if not hmac.compare_digest(sent.encode(), f"Api-Key {self._api_key}".encode()):
-                return connection.respond(http.HTTPStatus.UNAUTHORIZED,
-                                          "missing or wrong API key: send the header 'Authorization: Api-Key <key>'\n")
+                return connection.respond(
+                    http.HTTPStatus.UNAUTHORIZED,
+                    "missing or wrong API key: send the header 'Authorization: Api-Key <key>'\n",
+                )
         return None
 
     async def _handle(self, ws: ws_server.ServerConnection) -> None:
@@ -198,8 +210,14 @@ class ServerHandle:
         self.close()
 
 
-def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None, *,
-          max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES) -> ServerHandle:
+def serve(
+    policy: Policy,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    api_key: str | None = None,
+    *,
+    max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES,
+) -> ServerHandle:
     """Start serving `policy` on ws://host:port in a background thread; returns once it listens.
 
     port 0 picks a free port (read it from `.port`). With `api_key`, connections must send
@@ -207,8 +225,10 @@ def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8000, api_key: st
     error frame and closes that connection.
     """
     if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
-        raise ValueError(f"max_frame_bytes must be a positive int, got {max_frame_bytes!r}; the default, "
-                         f"{wire.DEFAULT_MAX_FRAME_BYTES}, fits two 224 x 224 views with 8x headroom")
+        raise ValueError(
+            f"max_frame_bytes must be a positive int, got {max_frame_bytes!r}; the default, "
+            f"{wire.DEFAULT_MAX_FRAME_BYTES}, fits two 224 x 224 views with 8x headroom"
+        )
     handle = ServerHandle(policy, host, port, api_key, max_frame_bytes)
     handle._start()
     return handle
@@ -236,14 +256,25 @@ def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
 def main(argv: list[str] | None = None) -> int:
     ap = cli.parser(__doc__)
     ap.add_argument("--policy", default="noop", help=f"registered policy name ({', '.join(registry.names())})")
-    ap.add_argument("--policy-arg", action="append", default=[], type=_parse_policy_arg, metavar="KEY=VALUE",
-                    help="keyword argument for the policy factory; repeat for several")
+    ap.add_argument(
+        "--policy-arg",
+        action="append",
+        default=[],
+        type=_parse_policy_arg,
+        metavar="KEY=VALUE",
+        help="keyword argument for the policy factory; repeat for several",
+    )
     ap.add_argument("--host", default="127.0.0.1", help="bind address; 0.0.0.0 exposes the server to the network")
     ap.add_argument("--port", type=_port, default=8000, help="0 picks a free port")
     ap.add_argument("--api-key", default=None, help="require the header 'Authorization: Api-Key KEY'")
-    ap.add_argument("--max-frame-bytes", type=int, default=wire.DEFAULT_MAX_FRAME_BYTES, metavar="N",
-                    help="largest request frame accepted (default %(default)s: 8x a LIBERO observation with two "
-                         "224 x 224 views); larger ones get an error frame")
+    ap.add_argument(
+        "--max-frame-bytes",
+        type=int,
+        default=wire.DEFAULT_MAX_FRAME_BYTES,
+        metavar="N",
+        help="largest request frame accepted (default %(default)s: 8x a LIBERO observation with two "
+        "224 x 224 views); larger ones get an error frame",
+    )
     args = ap.parse_args(argv)
     if args.max_frame_bytes < 1:
         ap.error(f"--max-frame-bytes must be >= 1, got {args.max_frame_bytes}")
@@ -253,8 +284,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         server = serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes)
     except OSError as e:  # the port is taken, the address is not this machine's, ...
-        cli.fail(f"cannot listen on {args.host}:{args.port} ({e.strerror or e}); pick a free --port (0: any) "
-                 "or another --host")
+        cli.fail(
+            f"cannot listen on {args.host}:{args.port} ({e.strerror or e}); pick a free --port (0: any) "
+            "or another --host"
+        )
     with server:
         print(f"serving {args.policy} on {server.uri}", flush=True)
         try:

@@ -61,9 +61,11 @@ def _encode(obj: Any) -> dict:
         return {b"__ndarray__": True, b"data": obj.tobytes(), b"dtype": obj.dtype.str, b"shape": obj.shape}
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
-    raise TypeError(f"cannot pack {type(obj).__module__}.{type(obj).__qualname__}: send numpy arrays or scalars, "
-                    "str, bytes, int, float, bool, None, lists and dicts with str keys "
-                    "(convert JAX arrays with np.asarray first)")
+    raise TypeError(
+        f"cannot pack {type(obj).__module__}.{type(obj).__qualname__}: send numpy arrays or scalars, "
+        "str, bytes, int, float, bool, None, lists and dicts with str keys "
+        "(convert JAX arrays with np.asarray first)"
+    )
 
 
 def _path_to(root: Any, target: Any, path: str = "obj") -> str | None:
@@ -94,7 +96,9 @@ def packb(obj: Any) -> bytes:
 def _wire_dtype(tag: Any) -> np.dtype:
     # A list or dict here would make np.dtype build a structured dtype; only dtype strings are valid.
     if not isinstance(tag, str):
-        raise ValueError(f"wire array has dtype tag {tag!r} of type {type(tag).__name__}; expected a dtype string such as '<f4'")
+        raise ValueError(
+            f"wire array has dtype tag {tag!r} of type {type(tag).__name__}; expected a dtype string such as '<f4'"
+        )
     try:
         dtype = np.dtype(tag)
     except TypeError as e:
@@ -115,8 +119,9 @@ def _decode(obj: dict) -> Any:
         try:
             return np.ndarray(buffer=data, dtype=dtype, shape=shape)
         except TypeError as e:  # numpy's message for a buffer that does not match dtype x shape
-            raise ValueError(f"wire array of dtype {dtype} and shape {tuple(shape)} does not fit its "
-                             f"{len(data)} data bytes: {e}") from e
+            raise ValueError(
+                f"wire array of dtype {dtype} and shape {tuple(shape)} does not fit its {len(data)} data bytes: {e}"
+            ) from e
     if b"__npgeneric__" in obj:
         dtype, value = _wire_dtype(obj.get(b"dtype")), obj.get(b"data")
         try:
