@@ -188,9 +188,7 @@ _REGION_ATTRS = (_ATTR_TARGET, _ATTR_RANGES, _ATTR_YAW, _ATTR_RGBA)
 
 # A plain decimal number; stricter than float() (no "nan", "inf", "1_0").
 _NUMBER_RE = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-_TOKEN_RE = re.compile(
-    r"(?P<open>\()|(?P<close>\))|(?P<comment>;[^\n]*)|(?P<space>\s+)|(?P<atom>[^\s();]+)"
-)
+_TOKEN_RE = re.compile(r"(?P<open>\()|(?P<close>\))|(?P<comment>;[^\n]*)|(?P<space>\s+)|(?P<atom>[^\s();]+)")
 _MAX_CLOSE_MATCHES = 5
 
 # --------------------------------------------------------------------------
@@ -360,7 +358,7 @@ class _List:
         return "'('"
 
 
-_Node = Union[_Atom, _List]
+_Node = _Atom | _List
 
 
 _CLIP = 60  # characters of a token an error message quotes (a file may hold one of megabytes)
@@ -420,8 +418,7 @@ def _read(text: str, path: str) -> _List:
         items, open_line = stack[-1]
         unclosed = _List(tuple(items), open_line)
         raise BDDLError(
-            f"expected ')' to close {unclosed.label()} opened at line {open_line},"
-            " found end of file",
+            f"expected ')' to close {unclosed.label()} opened at line {open_line}, found end of file",
             path,
             last_line,
         )
@@ -452,7 +449,7 @@ class _Builder:
             raise self.error(node, f"expected {what}, found {_describe(node)}")
         return node.text
 
-    def keyed(self, nodes, allowed, what: str, unknown, duplicate) -> dict[str, "_List"]:
+    def keyed(self, nodes, allowed, what: str, unknown, duplicate) -> dict[str, _List]:
         """Sub-lists keyed by their head (sections, region attributes): each head must be in
         `allowed` and appear once; `unknown(node)` / `duplicate(node, first)` word the errors."""
         out: dict[str, _List] = {}
@@ -498,7 +495,9 @@ class _Builder:
         problem_name, problem_class = self.problem(top.items[1])
 
         sections = self.keyed(
-            top.items[2:], _SECTIONS, "a section like '(:language ...)'",
+            top.items[2:],
+            _SECTIONS,
+            "a section like '(:language ...)'",
             unknown=lambda n: f"expected one of the sections {', '.join(_SECTIONS)}, found {n.label()}",
             duplicate=lambda n, first: f"duplicate section {n.label()}, first given at line {first.line}",
         )
@@ -513,9 +512,7 @@ class _Builder:
         regions = self.regions(sections.get(_SEC_REGIONS))
         known = set(fixtures) | set(objects) | set(regions)
         obj_of_interest = self.obj_of_interest(sections.get(_SEC_OBJ_OF_INTEREST), known)
-        init = tuple(
-            self.predicate(node, known) for node in sections[_SEC_INIT].items[1:]
-        )
+        init = tuple(self.predicate(node, known) for node in sections[_SEC_INIT].items[1:])
         goal = self.goal(sections[_SEC_GOAL], known)
         return TaskSpec(
             path=self.path,
@@ -560,9 +557,7 @@ class _Builder:
 
     # -- declarations ------------------------------------------------------
 
-    def declarations(
-        self, section: _List | None, kind: str, earlier: dict[str, str]
-    ) -> dict[str, str]:
+    def declarations(self, section: _List | None, kind: str, earlier: dict[str, str]) -> dict[str, str]:
         """Parses ``a b - cat c - cat2`` into ``{a: cat, b: cat, c: cat2}``."""
         result: dict[str, str] = {}
         if section is None:
@@ -605,9 +600,7 @@ class _Builder:
         for node in section.items[1:]:
             name = self.atom(node, "an instance or region name")
             if name not in known:
-                raise self.error(
-                    node, f"expected a declared fixture, object or region, found '{name}'"
-                )
+                raise self.error(node, f"expected a declared fixture, object or region, found '{name}'")
             names.append(name)
         return tuple(names)
 
@@ -631,7 +624,9 @@ class _Builder:
         name = self.atom(group.items[0], "a region name")
         where = f"region '{name}'"
         attrs = self.keyed(
-            group.items[1:], _REGION_ATTRS, f"an attribute ({', '.join(_REGION_ATTRS)}) of {where}",
+            group.items[1:],
+            _REGION_ATTRS,
+            f"an attribute ({', '.join(_REGION_ATTRS)}) of {where}",
             unknown=lambda n: f"expected one of {', '.join(_REGION_ATTRS)} in {where}, found {n.label()}",
             duplicate=lambda n, first: f"duplicate {n.label()} in {where}",
         )
@@ -647,9 +642,7 @@ class _Builder:
         # (e.g. libero_goal's "bowl_drainer_1" regions).
 
         ranges = []
-        for values, node in self.intervals(
-            attrs.get(_ATTR_RANGES), RANGE_LEN, "x_min y_min x_max y_max", where
-        ):
+        for values, node in self.intervals(attrs.get(_ATTR_RANGES), RANGE_LEN, "x_min y_min x_max y_max", where):
             x_min, y_min, x_max, y_max = values
             if x_min > x_max or y_min > y_max:
                 raise self.error(node, f"expected x_min <= x_max and y_min <= y_max in {where}")
@@ -710,15 +703,12 @@ class _Builder:
         args = tuple(self.atom(arg, f"a name as argument of {group.label()}") for arg in group.items[1:])
         arity = PREDICATE_ARITY[name]
         if arity is not None and len(args) != arity:
-            raise self.error(
-                group, f"expected {arity} argument(s) to {group.label()}, found {len(args)}"
-            )
+            raise self.error(group, f"expected {arity} argument(s) to {group.label()}, found {len(args)}")
         for arg, arg_node in zip(args, group.items[1:]):
             if arg not in known:
                 raise self.error(
                     arg_node,
-                    f"expected a declared fixture, object or region as argument of"
-                    f" {group.label()}, found '{arg}'",
+                    f"expected a declared fixture, object or region as argument of {group.label()}, found '{arg}'",
                 )
         return Predicate(name, args)
 
@@ -829,8 +819,11 @@ def parse_file(path: PathLike, suite: str | None = None) -> TaskSpec:
         else:
             text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
-        raise BDDLError(f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); BDDL files are "
-                        "plain text: pass a .bddl file", str(path)) from None
+        raise BDDLError(
+            f"not UTF-8 text (byte 0x{e.object[e.start]:02x} at offset {e.start}); BDDL files are "
+            "plain text: pass a .bddl file",
+            str(path),
+        ) from None
     if suite is None:
         suite = _suite_of(path)
     return parse_text(text, str(path), suite)
@@ -883,9 +876,7 @@ def _resolve(target: str) -> TaskSpec | list[str]:
     suite, sep, name = target.partition("/")
     if sep and suite in SUITES:
         return load_task(suite, name)
-    raise BDDLError(
-        f"'{target}' is neither a file nor SUITE/NAME with SUITE one of {', '.join(SUITES)}"
-    )
+    raise BDDLError(f"'{target}' is neither a file nor SUITE/NAME with SUITE one of {', '.join(SUITES)}")
 
 
 @cli.command

@@ -19,7 +19,9 @@ exit status, never a traceback for bad input):
 
 Exit codes: 0 done, 1 a failure while working (a bug: its traceback is printed), 2 bad input
 (a flag, a file, a protocol mismatch: one line saying what was wrong and what to do; argparse's
-own errors exit 2 as well), 130 interrupted (Ctrl-C: one line, no traceback).
+own errors exit 2 as well), 3 incomplete (some work could not be done, e.g. episodes whose policy
+failed: nothing of it was stored; rerun to retry it), 130 interrupted (Ctrl-C: one line, no
+traceback).
 """
 
 from __future__ import annotations
@@ -29,9 +31,10 @@ import contextlib
 import functools
 import json
 import sys
-from typing import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 EXIT_BAD_INPUT = 2
+EXIT_INCOMPLETE = 3  # ran, but some work could not be done (e.g. policy errors): rerun to retry it
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention
 
 
@@ -80,8 +83,8 @@ def command(main: Callable[[Sequence[str] | None], int | None]) -> Callable[[Seq
     """Decorates a command's `main(argv)` so that it returns its exit status under the convention."""
 
     @functools.wraps(main)
-    def wrapped(argv: Sequence[str] | None = None) -> int:
-        return call(main, argv)
+    def wrapped(argv: Sequence[str] | None = None, **hooks) -> int:  # hooks: e.g. a test's after_batch
+        return call(functools.partial(main, **hooks) if hooks else main, argv)
 
     return wrapped
 

@@ -26,8 +26,6 @@ the GPU one. Weights do not change the cost, so a fresh --model serves unless --
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import time
 
@@ -35,6 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from corrector.gate import SAMPLE_EVERY
+from envs_mjx import cli
 
 POLICY_RES, POLICY_EVERY = 256, 5  # openpi renders 256 and replans every 5 actions
 VERIFIER_RES, VERIFIER_EVERY = 112, SAMPLE_EVERY  # verifier windows are sampled every 2 env steps
@@ -98,10 +97,22 @@ def bench_env(suite: str, task: int, worlds: int, steps: int, render: str, devic
     state = run(steps, state)
     wall = time.time() - t0
     overflow = overflow_names(state.data)
-    return {"bench": "env", "suite": suite, "task": task, "worlds": worlds, "steps": steps, "render": render,
-            "env_steps_per_s": worlds * steps / wall, "wall_s": wall, "reset_and_compile_s": reset_s,
-            "step_compile_s": compile_s, "overflow_flags": overflow, "device": str(jax.devices()[0]),
-            "device_kind": jax.devices()[0].device_kind, "devices": len(devices) if devices else 1}
+    return {
+        "bench": "env",
+        "suite": suite,
+        "task": task,
+        "worlds": worlds,
+        "steps": steps,
+        "render": render,
+        "env_steps_per_s": worlds * steps / wall,
+        "wall_s": wall,
+        "reset_and_compile_s": reset_s,
+        "step_compile_s": compile_s,
+        "overflow_flags": overflow,
+        "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
+        "devices": len(devices) if devices else 1,
+    }
 
 
 def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int = 0) -> dict:
@@ -119,7 +130,7 @@ def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int =
     cfg = robot.ControllerConfig()
     pos_err, rot_err, cmd_norm = [], [], []
     home = np.asarray(env.privileged(state).eef_pos)
-    for t in range(steps):
+    for _ in range(steps):
         a = np.zeros((worlds, 7), np.float32)
         a[:, :3] = rng.uniform(-1, 1, (worlds, 3))
         a[:, 3:6] = rng.uniform(-0.3, 0.3, (worlds, 3))
@@ -134,12 +145,23 @@ def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int =
         pos_err.append(np.linalg.norm(d - cmd, axis=1))
         cmd_norm.append(np.linalg.norm(cmd, axis=1))
         r_cmd = np.asarray(rotations.axisangle_to_mat(jnp.asarray(cfg.rot_scale * a[:, 3:6]))) @ np.asarray(p0.eef_mat)
-        rot_err.append(np.linalg.norm(np.asarray(jax.vmap(rotations.rot_error)(jnp.asarray(r_cmd), p1.eef_mat)), axis=1))
+        rot_err.append(
+            np.linalg.norm(np.asarray(jax.vmap(rotations.rot_error)(jnp.asarray(r_cmd), p1.eef_mat)), axis=1)
+        )
     pe, re, cn = map(np.concatenate, (pos_err, rot_err, cmd_norm))
-    return {"bench": "controller", "suite": suite, "task": task, "worlds": worlds, "steps": steps,
-            "pos_err_mean_m": float(pe.mean()), "pos_err_p95_m": float(np.percentile(pe, 95)),
-            "commanded_mean_m": float(cn.mean()), "rot_err_mean_rad": float(re.mean()),
-            "rot_err_p95_rad": float(np.percentile(re, 95)), "device_kind": jax.devices()[0].device_kind}
+    return {
+        "bench": "controller",
+        "suite": suite,
+        "task": task,
+        "worlds": worlds,
+        "steps": steps,
+        "pos_err_mean_m": float(pe.mean()),
+        "pos_err_p95_m": float(np.percentile(pe, 95)),
+        "commanded_mean_m": float(cn.mean()),
+        "rot_err_mean_rad": float(re.mean()),
+        "rot_err_p95_rad": float(np.percentile(re, 95)),
+        "device_kind": jax.devices()[0].device_kind,
+    }
 
 
 def bench_policy(policy: str, transport: str, batch: int, iters: int, connections: int) -> dict:
@@ -157,9 +179,15 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
     rng = np.random.default_rng(0)
     # One image pair for every row: encoding cost does not depend on pixel values.
     image, wrist = (rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(2))
-    obs = [{"observation/image": image, "observation/wrist_image": wrist,
-            "observation/state": rng.standard_normal(8).astype(np.float32), "prompt": "put the bowl on the plate"}
-           for _ in range(batch)]
+    obs = [
+        {
+            "observation/image": image,
+            "observation/wrist_image": wrist,
+            "observation/state": rng.standard_normal(8).astype(np.float32),
+            "prompt": "put the bowl on the plate",
+        }
+        for _ in range(batch)
+    ]
     if registry.make(policy).metadata.get("needs_privileged"):
         _add_privileged(obs, rng)
     with contextlib.ExitStack() as stack:
@@ -179,11 +207,20 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
             lat.append(time.perf_counter() - t0)
             failed += len(pol.last_errors)
     lat_ms = 1000 * np.array(lat)
-    return {"bench": "policy", "policy": policy, "transport": transport, "batch": batch, "iters": iters,
-            "connections": connections if transport == "websocket" else None,
-            "requests_per_s": batch * iters / sum(lat), "batch_p50_ms": float(np.percentile(lat_ms, 50)),
-            "batch_p95_ms": float(np.percentile(lat_ms, 95)), "failed_rows": failed,
-            "request_bytes": len(wire.packb(obs[0])), "cpus": os.cpu_count()}
+    return {
+        "bench": "policy",
+        "policy": policy,
+        "transport": transport,
+        "batch": batch,
+        "iters": iters,
+        "connections": connections if transport == "websocket" else None,
+        "requests_per_s": batch * iters / sum(lat),
+        "batch_p50_ms": float(np.percentile(lat_ms, 50)),
+        "batch_p95_ms": float(np.percentile(lat_ms, 95)),
+        "failed_rows": failed,
+        "request_bytes": len(wire.packb(obs[0])),
+        "cpus": os.cpu_count(),
+    }
 
 
 def _add_privileged(obs: list[dict], rng) -> None:
@@ -200,31 +237,48 @@ def _add_privileged(obs: list[dict], rng) -> None:
     obj = np.zeros((n, k, 3), np.float32)
     obj[:, :, :2] = rng.uniform(-0.25, 0.25, (n, k, 2))
     obj[:, :, 2] = 0.04
-    priv = Privileged(obj_pos=obj, obj_quat=np.tile([1.0, 0, 0, 0], (n, k, 1)), obj_vel=np.zeros((n, k, 3)),
-                      fixture_pos=np.zeros((n, 0, 3)), fixture_yaw=np.zeros((n, 0)),
-                      goal_pos=np.tile([0.1, 0.25, 0.07], (n, 1)), eef_pos=np.tile([-0.15, 0.0, 0.25], (n, 1)),
-                      eef_mat=np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1)), eef_vel=np.zeros((n, 3)),
-                      fingers=np.tile([0.04, -0.04], (n, 1)), touching=np.zeros((n, k + 2, k + 2), bool))
+    priv = Privileged(
+        obj_pos=obj,
+        obj_quat=np.tile([1.0, 0, 0, 0], (n, k, 1)),
+        obj_vel=np.zeros((n, k, 3)),
+        fixture_pos=np.zeros((n, 0, 3)),
+        fixture_yaw=np.zeros((n, 0)),
+        goal_pos=np.tile([0.1, 0.25, 0.07], (n, 1)),
+        eef_pos=np.tile([-0.15, 0.0, 0.25], (n, 1)),
+        eef_mat=np.tile(np.diag([1.0, -1.0, -1.0]), (n, 1, 1)),
+        eef_vel=np.zeros((n, 3)),
+        fingers=np.tile([0.04, -0.04], (n, 1)),
+        touching=np.zeros((n, k + 2, k + 2), bool),
+    )
     for i, (o, p) in enumerate(zip(obs, privileged_obs(env, priv))):
         o.update(p)
         o["privileged/episode"], o["privileged/t"] = np.int64(i), np.int32(0)
 
 
 def bench_verifier(model: str, checkpoint: str | None, batch: int, calls: int) -> dict:
-    from corrector import learned, verifiers
     from corrector import checkpoint as ckpt
+    from corrector import learned, verifiers
 
     m = ckpt.load(checkpoint)[0] if checkpoint else verifiers.make(model)
     feats = learned.step_latency(m, batch=batch, calls=calls)
     images = learned.step_latency(m, batch=batch, calls=calls, from_images=True)
-    return {"bench": "verifier", "model": checkpoint or model, "batch": batch, "calls": calls,
-            "step_p50_ms": feats["p50_ms"], "step_p95_ms": feats["p95_ms"],
-            "with_features_p50_ms": images["p50_ms"], "with_features_p95_ms": images["p95_ms"],
-            "device": str(jax.devices()[0]), "device_kind": jax.devices()[0].device_kind}
+    return {
+        "bench": "verifier",
+        "model": checkpoint or model,
+        "batch": batch,
+        "calls": calls,
+        "step_p50_ms": feats["p50_ms"],
+        "step_p95_ms": feats["p95_ms"],
+        "with_features_p50_ms": images["p50_ms"],
+        "with_features_p95_ms": images["p95_ms"],
+        "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
+    }
 
 
+@cli.command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     sub = ap.add_subparsers(dest="what", required=True)
     e = sub.add_parser("env", help="env steps per second")
     e.add_argument("--suite", default="libero_object")
@@ -232,8 +286,9 @@ def main(argv=None):
     e.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
     e.add_argument("--steps", type=int, default=200)
     e.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
-    e.add_argument("--devices", default=None,
-                   help="comma-separated local device counts (weak scaling: --worlds per device)")
+    e.add_argument(
+        "--devices", default=None, help="comma-separated local device counts (weak scaling: --worlds per device)"
+    )
     c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
     c.add_argument("--suite", default="libero_object")
     c.add_argument("--task", type=int, default=0)
@@ -254,31 +309,34 @@ def main(argv=None):
     if args.what == "verifier":
         if args.batch < 1 or args.calls < 1:
             ap.error("--batch and --calls must be >= 1")
-        try:
+        with cli.bad_input():
             r = bench_verifier(args.model, args.checkpoint, args.batch, args.calls)
-        except (ValueError, FileNotFoundError) as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        print(f"verifier {r['model']}, batch {r['batch']}: step p50 {r['step_p50_ms']:.3f} ms, p95 {r['step_p95_ms']:.3f} ms; "
-              f"with featurizer p50 {r['with_features_p50_ms']:.3f} ms, p95 {r['with_features_p95_ms']:.3f} ms "
-              f"({r['calls']} calls on {r['device_kind']})")
-        print(json.dumps(r))
+        print(
+            f"verifier {r['model']}, batch {r['batch']}: step p50 {r['step_p50_ms']:.3f} ms, p95 {r['step_p95_ms']:.3f} ms; "
+            f"with featurizer p50 {r['with_features_p50_ms']:.3f} ms, p95 {r['with_features_p95_ms']:.3f} ms "
+            f"({r['calls']} calls on {r['device_kind']})"
+        )
+        cli.emit(r)
         return 0
     if args.what == "policy":
         r = bench_policy(args.policy, args.transport, args.batch, args.iters, args.connections)
         c = r["connections"]
         via = f"over websocket ({c} connection{'s' * (c != 1)})" if r["transport"] == "websocket" else "in-process"
-        print(f"{r['policy']} {via}, batch {r['batch']}: {r['requests_per_s']:,.0f} requests/s, batch latency "
-              f"p50 {r['batch_p50_ms']:.1f} ms, p95 {r['batch_p95_ms']:.1f} ms, {r['failed_rows']} failed rows "
-              f"({r['cpus']} CPUs)")
-        print(json.dumps(r))
+        print(
+            f"{r['policy']} {via}, batch {r['batch']}: {r['requests_per_s']:,.0f} requests/s, batch latency "
+            f"p50 {r['batch_p50_ms']:.1f} ms, p95 {r['batch_p95_ms']:.1f} ms, {r['failed_rows']} failed rows "
+            f"({r['cpus']} CPUs)"
+        )
+        cli.emit(r)
         return 0
     if args.what == "controller":
         r = bench_controller(args.suite, args.task, args.worlds, args.steps)
-        print(f"position error per step: mean {r['pos_err_mean_m'] * 100:.2f} cm, p95 {r['pos_err_p95_m'] * 100:.2f} cm "
-              f"(commanded mean {r['commanded_mean_m'] * 100:.2f} cm); rotation error mean {r['rot_err_mean_rad']:.3f} rad, "
-              f"p95 {r['rot_err_p95_rad']:.3f} rad on {r['device_kind']}")
-        print(json.dumps(r))
+        print(
+            f"position error per step: mean {r['pos_err_mean_m'] * 100:.2f} cm, p95 {r['pos_err_p95_m'] * 100:.2f} cm "
+            f"(commanded mean {r['commanded_mean_m'] * 100:.2f} cm); rotation error mean {r['rot_err_mean_rad']:.3f} rad, "
+            f"p95 {r['rot_err_p95_rad']:.3f} rad on {r['device_kind']}"
+        )
+        cli.emit(r)
         return 0
     rows = []
     from envs_mjx.env import pick_devices
@@ -294,13 +352,18 @@ def main(argv=None):
             r = bench_env(args.suite, args.task, total, args.steps, args.render, devs)
             base = next((b for b in rows if b["worlds"] // b["devices"] == w), None) if c else None
             if base is not None:
-                r["scaling_efficiency"] = r["env_steps_per_s"] / (r["devices"] / base["devices"] * base["env_steps_per_s"])
+                r["scaling_efficiency"] = r["env_steps_per_s"] / (
+                    r["devices"] / base["devices"] * base["env_steps_per_s"]
+                )
             eff = f", scaling efficiency {r['scaling_efficiency']:.1%}" if "scaling_efficiency" in r else ""
-            print(f"worlds={total} devices={r['devices']} render={args.render}: {r['env_steps_per_s']:,.0f} env steps/s"
-                  f"{eff} (step compile {r['step_compile_s']:.1f}s, reset+compile {r['reset_and_compile_s']:.1f}s) "
-                  f"on {r['device_kind']}", flush=True)
+            print(
+                f"worlds={total} devices={r['devices']} render={args.render}: {r['env_steps_per_s']:,.0f} env steps/s"
+                f"{eff} (step compile {r['step_compile_s']:.1f}s, reset+compile {r['reset_and_compile_s']:.1f}s) "
+                f"on {r['device_kind']}",
+                flush=True,
+            )
             rows.append(r)
-    print(json.dumps(rows))
+    cli.emit(rows)
     return 0
 
 

@@ -11,8 +11,6 @@ per-condition and overall success and what the shifts did.
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
 import time
 
@@ -20,11 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs_mjx import cli
 from eval import grid
 
 
+@cli.command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     grid.add_arguments(ap)
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
     args = ap.parse_args(argv)
@@ -32,15 +32,18 @@ def main(argv=None):
     from envs_mjx import expert, perturb, scene, suites
     from envs_mjx.env import Env
 
-    try:
+    with cli.bad_input():
         g = grid.parse(args)
         steps = suites.step_cap(args.suite, args.max_steps)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     suite, tasks, conditions = g.suite, g.tasks, g.conditions
-    result = {"suite": args.suite, "conditions": conditions, "seeds": args.seeds, "max_steps": steps,
-              "device": str(jax.devices()[0]), "tasks": {}}
+    result = {
+        "suite": args.suite,
+        "conditions": conditions,
+        "seeds": args.seeds,
+        "max_steps": steps,
+        "device": str(jax.devices()[0]),
+        "tasks": {},
+    }
     totals = {c: 0 for c in conditions}
     n_seed, n_cond = args.seeds, len(conditions)
     for i in tasks:
@@ -59,13 +62,16 @@ def main(argv=None):
             entry["conditions"][c] = {
                 "success": float(ok[j].mean()),
                 "mean_steps": float(when[j][ok[j]].mean()) if ok[j].any() else None,
-                "target_shift": perturb.outcome_counts(tgt[j]), "goal_shift": perturb.outcome_counts(goal[j])}
-            print(f"task {i} {c:>12}: success {ok[j].mean():6.1%} ({ok[j].sum()}/{n_seed})  {suite.tasks[i]}",
-                  flush=True)
+                "target_shift": perturb.outcome_counts(tgt[j]),
+                "goal_shift": perturb.outcome_counts(goal[j]),
+            }
+            print(
+                f"task {i} {c:>12}: success {ok[j].mean():6.1%} ({ok[j].sum()}/{n_seed})  {suite.tasks[i]}", flush=True
+            )
         result["tasks"][str(i)] = entry
         print(f"task {i}: {entry['seconds']:.0f}s", flush=True)
     result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
-    print(json.dumps(result))
+    cli.emit(result)
     return 0
 
 

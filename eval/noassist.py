@@ -19,26 +19,34 @@ by S, to study how a softer arm changes what the policy does (the stand-in's mot
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import sys
 import time
 
 import jax
 
+from envs_mjx import cli
 from eval import grid
 
 
+@cli.command
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     grid.add_arguments(ap)
     ap.add_argument("--policy", default="scripted", help="embedded policy name or ws://host:port")
-    ap.add_argument("--config", default="no_assist", choices=("no_assist", "rule_prompt"),
-                    help="rule_prompt: the privileged teacher drives the gate and prompt recovery")
-    ap.add_argument("--arm-kp-scale", type=float, default=1.0,
-                    help="multiply the arm's joint servo stiffness by this (default 1: LIBERO-like stiff servos)")
+    ap.add_argument(
+        "--config",
+        default="no_assist",
+        choices=("no_assist", "rule_prompt"),
+        help="rule_prompt: the privileged teacher drives the gate and prompt recovery",
+    )
+    ap.add_argument(
+        "--arm-kp-scale",
+        type=float,
+        default=1.0,
+        help="multiply the arm's joint servo stiffness by this (default 1: LIBERO-like stiff servos)",
+    )
     args = ap.parse_args(argv)
 
     from corrector import loop, monitors
@@ -46,18 +54,23 @@ def main(argv=None):
     from envs_mjx import suites
     from eval import run
 
-    try:
+    with cli.bad_input():
         g = grid.parse(args)
         scene_config = arm_scene_config(args.arm_kp_scale)
         policy = registry.from_spec(args.policy)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     suite, tasks, conditions = g.suite, g.tasks, g.conditions
     cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite))
-    result = {"suite": args.suite, "policy": args.policy, "config": args.config, "conditions": conditions, "seeds": args.seeds,
-              "max_steps": cfg.max_steps, "arm_kp_scale": args.arm_kp_scale, "device": str(jax.devices()[0]),
-              "tasks": {}}
+    result = {
+        "suite": args.suite,
+        "policy": args.policy,
+        "config": args.config,
+        "conditions": conditions,
+        "seeds": args.seeds,
+        "max_steps": cfg.max_steps,
+        "arm_kp_scale": args.arm_kp_scale,
+        "device": str(jax.devices()[0]),
+        "tasks": {},
+    }
     totals = {c: 0 for c in conditions}
     n_seed = args.seeds
     for i in tasks:
@@ -70,12 +83,15 @@ def main(argv=None):
         entry = {"name": suite.tasks[i], "seconds": round(time.time() - t0, 1), "conditions": summary}
         for c in conditions:
             totals[c] += summary[c]["success"]
-            print(f"task {i} {c:>12}: success {summary[c]['success_rate']:6.1%} ({summary[c]['success']}/{n_seed})"
-                  f"  triggers {summary[c]['triggers']}  policy errors {summary[c]['policy_errors']}  "
-                  f"{suite.tasks[i]}", flush=True)
+            print(
+                f"task {i} {c:>12}: success {summary[c]['success_rate']:6.1%} ({summary[c]['success']}/{n_seed})"
+                f"  triggers {summary[c]['triggers']}  policy errors {summary[c]['policy_errors']}  "
+                f"{suite.tasks[i]}",
+                flush=True,
+            )
         result["tasks"][str(i)] = entry
     result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
-    print(json.dumps(result))
+    cli.emit(result)
     return 0
 
 

@@ -94,10 +94,19 @@ import time
 import numpy as np
 
 from corrector import monitors
+from envs_mjx import cli
 from eval import store as store_mod
 
-DEFAULTS = {"suites": "libero_object", "tasks": "0", "configs": "no_assist,rule_prompt",
-            "conditions": "clean,combined", "episodes": 2, "policy": "scripted", "out": "results/default"}
+DEFAULTS = {
+    "suites": "libero_object",
+    "tasks": "0",
+    "configs": "no_assist,rule_prompt",
+    "conditions": "clean,combined",
+    "episodes": 2,
+    "policy": "scripted",
+    "out": "results/default",
+    "max_policy_errors": 10,
+}
 GPU_MAX_WORLDS = 4096  # a whole task of the full protocol (3 x 5 x 100 = 1500 worlds) fits one batch; env
 # throughput with rendering was measured up to 8192 worlds on one H200 (docs/BENCHMARKS.md)
 CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
@@ -111,11 +120,45 @@ STREAM_ORDER = ("combined", "action_noise", "target_shift", "goal_shift", "clean
 COMMIT_EVERY_S = 5.0  # a refilled stream commits the episodes that ended at most this often
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
-_ENVS: collections.OrderedDict = collections.OrderedDict()  # (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
+_ENVS: collections.OrderedDict = (
+    collections.OrderedDict()
+)  # (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
 
 
 class ConfigError(ValueError):
     """A bad command line or results folder: reported as `error: ...`, exit code 2."""
+
+
+class PolicyOutage(RuntimeError):
+    """More episodes than `--max-policy-errors` could not be run because the policy failed."""
+
+
+class _Failures:
+    """Episodes whose policy failed: counted and kept out of the store (a rerun retries them)."""
+
+    def __init__(self, limit: int):
+        self.limit, self.count, self.first = limit, 0, None
+
+    def keep(self, records: list[dict]) -> list[dict]:
+        """The records that are outcomes; counts the others and raises PolicyOutage past the limit."""
+        failed = [r for r in records if r["policy_error"] is not None]
+        if failed and self.first is None:
+            self.first = failed[0]["policy_error"]
+        self.count += len(failed)
+        return [r for r in records if r["policy_error"] is None]
+
+    def check(self) -> None:
+        if self.count > self.limit:
+            raise PolicyOutage(
+                f"stopped: {self.count} episodes could not be run (more than --max-policy-errors "
+                f"{self.limit}); first error: {self.first}"
+            )
+
+    def message(self) -> str:
+        return (
+            f"{self.count} episodes could not be run because the policy failed (first error: {self.first}); "
+            "none of them was stored: fix the policy (server) and rerun the same command to run them"
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,19 +183,29 @@ class Plan:
 
     def keys(self, suite: str, task: int) -> list[tuple[str, str, int]]:
         """(config, condition, seed) of one task in batch order: condition, seed, then configuration."""
-        return [(cfg, cond, seed) for cond in self.conditions for seed in range(self.seeds_per_task(suite))
-                for cfg in self.configs]
+        return [
+            (cfg, cond, seed)
+            for cond in self.conditions
+            for seed in range(self.seeds_per_task(suite))
+            for cfg in self.configs
+        ]
 
     def total(self) -> int:
-        return sum(len(self.run_tasks(s)) * self.seeds_per_task(s) for s in self.suites) * len(self.configs) * len(self.conditions)
+        return (
+            sum(len(self.run_tasks(s)) * self.seeds_per_task(s) for s in self.suites)
+            * len(self.configs)
+            * len(self.conditions)
+        )
 
 
 def episode_id(task: int, config: str, condition: str, seed: int) -> int:
     """The episode id a policy sees (and the store's `episode`): distinct over a suite's grid."""
     from envs_mjx import perturb
 
-    return ((task * len(monitors.CONFIGS) + monitors.CONFIGS.index(config)) * len(perturb.CONDITIONS)
-            + perturb.condition_index(condition)) * SEED_SPAN + seed
+    return (
+        (task * len(monitors.CONFIGS) + monitors.CONFIGS.index(config)) * len(perturb.CONDITIONS)
+        + perturb.condition_index(condition)
+    ) * SEED_SPAN + seed
 
 
 def parse_shard(spec: str) -> tuple[int, int]:
@@ -166,8 +219,9 @@ def parse_shard(spec: str) -> tuple[int, int]:
     return i, n
 
 
-def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, episodes: int,
-              shard: tuple[int, int] = (0, 1)) -> Plan:
+def make_plan(
+    suites: str, tasks: str | None, configs: str, conditions: str, episodes: int, shard: tuple[int, int] = (0, 1)
+) -> Plan:
     """Validated grid; ConfigError says what was wrong."""
     from envs_mjx import perturb
     from envs_mjx import suites as suites_mod
@@ -186,29 +240,55 @@ def make_plan(suites: str, tasks: str | None, configs: str, conditions: str, epi
     for s, ts in task_lists.items():
         if episodes % len(ts):
             lo, hi = episodes // len(ts) * len(ts), -(-episodes // len(ts)) * len(ts)
-            raise ConfigError(f"--episodes-per-condition {episodes} does not spread evenly over the {len(ts)} "
-                              f"selected tasks of {s}; pass a multiple of {len(ts)} (e.g. {lo or hi} or {hi})")
+            raise ConfigError(
+                f"--episodes-per-condition {episodes} does not spread evenly over the {len(ts)} "
+                f"selected tasks of {s}; pass a multiple of {len(ts)} (e.g. {lo or hi} or {hi})"
+            )
         if episodes // len(ts) > SEED_SPAN:
             raise ConfigError(f"at most {SEED_SPAN} seeds per task; {episodes // len(ts)} requested for {s}")
-    for dup, what in ((names, "suite"), (conds, "condition"), (cfgs, "configuration"),
-                      *((ts, f"task of {s}") for s, ts in task_lists.items())):
+    for dup, what in (
+        (names, "suite"),
+        (conds, "condition"),
+        (cfgs, "configuration"),
+        *((ts, f"task of {s}") for s, ts in task_lists.items()),
+    ):
         if len(set(dup)) != len(dup):
             raise ConfigError(f"a {what} is listed twice in {dup}")
     if shard[1] > 1 and all(len(ts) <= shard[0] for ts in task_lists.values()):
-        raise ConfigError(f"--shard {shard[0]}/{shard[1]} gets no task: the selection has at most "
-                          f"{max(len(ts) for ts in task_lists.values())} tasks per suite; use fewer shards")
+        raise ConfigError(
+            f"--shard {shard[0]}/{shard[1]} gets no task: the selection has at most "
+            f"{max(len(ts) for ts in task_lists.values())} tasks per suite; use fewer shards"
+        )
     return Plan(tuple(names), task_lists, tuple(cfgs), tuple(conds), episodes, shard)
 
 
-def protocol(loop_cfg, perturb_cfg, policy: str, episodes: int, verifier: dict | None, tasks: str = "all") -> dict:
+def protocol(
+    loop_cfg,
+    perturb_cfg,
+    policy: str,
+    episodes: int,
+    verifier: dict | None,
+    tasks: str = "all",
+    policy_identity: dict | None = None,
+) -> dict:
     """The settings a results folder is bound to. `loop.max_steps` None: each suite's own cap; `gate`
     is Rule + Prompt's (Learned + Prompt's comes with its checkpoint, which `verifier.sha256` pins);
-    `tasks` (the --tasks text) because it decides how many seeds each task gets."""
+    `tasks` (the --tasks text) because it decides how many seeds each task gets; `policy_identity`
+    what the policy said it is (`identity`), so another server behind the same address, or other
+    knobs, cannot mix into a folder."""
     from corrector import gate, teacher
 
-    out = {"loop": dataclasses.asdict(loop_cfg), "perturb": dataclasses.asdict(perturb_cfg),
-           "gate": dataclasses.asdict(gate.GateConfig()), "teacher": dataclasses.asdict(teacher.TeacherConfig()),
-           "policy": policy, "episodes_per_condition": episodes, "tasks": tasks}
+    out = {
+        "loop": dataclasses.asdict(loop_cfg),
+        "perturb": dataclasses.asdict(perturb_cfg),
+        "gate": dataclasses.asdict(gate.GateConfig()),
+        "teacher": dataclasses.asdict(teacher.TeacherConfig()),
+        "policy": policy,
+        "episodes_per_condition": episodes,
+        "tasks": tasks,
+    }
+    if policy_identity is not None:
+        out["policy_identity"] = policy_identity
     if verifier is not None:  # the bytes are the protocol; the path is where they lay (store.INFO_KEYS)
         out["verifier"] = {"sha256": verifier["sha256"]}
         out["verifier_path"] = verifier["path"]
@@ -235,8 +315,7 @@ def perturb_config(proto: dict):
 def checkpoint_hash(path: str) -> str:
     """sha256 over a checkpoint file, or over a directory's files (relative paths and bytes, sorted)."""
     h = hashlib.sha256()
-    files = [path] if os.path.isfile(path) else sorted(
-        os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs)
+    files = [path] if os.path.isfile(path) else sorted(os.path.join(d, f) for d, _, fs in os.walk(path) for f in fs)
     for f in files:
         h.update(os.path.relpath(f, path).encode() + b"\0")
         with open(f, "rb") as fh:
@@ -250,8 +329,10 @@ def check_verifier(configs, path: str | None) -> dict | None:
     if not any(c in monitors.NEEDS_VERIFIER for c in configs):
         return None
     if path is None:
-        raise ConfigError("learned_prompt needs the verifier checkpoint: pass --verifier PATH "
-                          "(train one with python -m train.verifier), or drop learned_prompt from --configs")
+        raise ConfigError(
+            "learned_prompt needs the verifier checkpoint: pass --verifier PATH "
+            "(train one with python -m train.verifier), or drop learned_prompt from --configs"
+        )
     if not os.path.exists(path):
         raise ConfigError(f"verifier checkpoint {path} does not exist; pass the checkpoint train.verifier wrote")
     try:
@@ -259,6 +340,12 @@ def check_verifier(configs, path: str | None) -> dict | None:
     except ImportError as e:
         raise ConfigError(f"learned_prompt needs corrector.learned, which failed to import ({e})") from None
     return {"path": os.path.abspath(path), "sha256": checkpoint_hash(path)}
+
+
+def identity(policy) -> dict:
+    """What a policy says it is: an openpi server's metadata frame, or an embedded policy's metadata
+    (its resolved knobs), as JSON values (anything else as its text)."""
+    return json.loads(json.dumps(getattr(policy, "metadata", None) or {}, sort_keys=True, default=str))
 
 
 def connect_policy(spec: str):
@@ -329,12 +416,23 @@ def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[l
     cap = math.ceil(max_worlds / multiple) * multiple
     n = math.ceil(len(todo) / cap)
     size = math.ceil(math.ceil(len(todo) / n) / multiple) * multiple
-    return size, [todo[i:i + size] for i in range(0, len(todo), size)]
+    return size, [todo[i : i + size] for i in range(0, len(todo), size)]
 
 
-def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: str | None = None,
-              progress=None, observers=(), monitors_by_config: dict | None = None,
-              timing: dict | None = None, on_records=None) -> list[dict]:
+def run_batch(
+    env,
+    policy,
+    task: int,
+    keys: list,
+    cfg,
+    perturb_cfg,
+    verifier: str | None = None,
+    progress=None,
+    observers=(),
+    monitors_by_config: dict | None = None,
+    timing: dict | None = None,
+    on_records=None,
+) -> list[dict]:
     """Run (config, condition, seed) `keys` in one loop call: fewer than env.nworld are padded with
     worlds that repeat the first key under no_assist (records dropped); more refill the worlds as
     episodes end (`loop.run_episodes`). -> one `EpisodeRecord.as_dict()` per key, with "config"
@@ -350,7 +448,7 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
     mons = {c: (monitors_by_config or {}).get(c) or task_monitor(env, c, verifier) for c in set(configs)}
     monitor = on_refill = None
     if any(m is not None for m in mons.values()):
-        monitor = monitors.PerWorld(mons, configs[:env.nworld])
+        monitor = monitors.PerWorld(mons, configs[: env.nworld])
         on_refill = lambda worlds, episodes: monitor.assign(worlds, [configs[e] for e in episodes])  # noqa: E731
 
     def as_dict(k, r):
@@ -358,14 +456,28 @@ def run_batch(env, policy, task: int, keys: list, cfg, perturb_cfg, verifier: st
 
     on_end = None
     if on_records is not None:
+
         def on_end(ended):
             real = [as_dict(k, r) for k, r in ended if k < len(keys)]
             if real:
                 on_records(real)
-    records = loop.run_episodes(env, policy, seeds, conds, cfg, monitor=monitor, episode_ids=ids,
-                                perturb_cfg=perturb_cfg, progress=progress, observers=observers, timing=timing,
-                                on_refill=on_refill, on_end=on_end)
-    return [as_dict(k, r) for k, r in enumerate(records[:len(keys)])]
+
+    records = loop.run_episodes(
+        env,
+        policy,
+        seeds,
+        conds,
+        cfg,
+        monitor=monitor,
+        episode_ids=ids,
+        perturb_cfg=perturb_cfg,
+        progress=progress,
+        observers=observers,
+        timing=timing,
+        on_refill=on_refill,
+        on_end=on_end,
+    )
+    return [as_dict(k, r) for k, r in enumerate(records[: len(keys)])]
 
 
 def batch_line(suite: str, task: int, episodes: int, worlds: int, wall: float, timing: dict) -> str:
@@ -375,8 +487,10 @@ def batch_line(suite: str, task: int, episodes: int, worlds: int, wall: float, t
     phases = ("policy", "step", "monitor")
     rest = wall - sum(timing.get(p, 0.0) for p in phases)
     parts = ", ".join(f"{p} {timing.get(p, 0.0):.1f}" for p in phases)
-    return (f"{suite} task {task}: {episodes} episodes in {worlds} worlds, {timing.get('steps', 0)} env steps, "
-            f"{wall:.1f} s ({parts}, reset/compile/other {rest:.1f})")
+    return (
+        f"{suite} task {task}: {episodes} episodes in {worlds} worlds, {timing.get('steps', 0)} env steps, "
+        f"{wall:.1f} s ({parts}, reset/compile/other {rest:.1f})"
+    )
 
 
 def success_table(records: list[dict], plan: Plan) -> str:
@@ -387,8 +501,10 @@ def success_table(records: list[dict], plan: Plan) -> str:
     for s in plan.suites:
         for cfg in plan.configs:
             vals = [cells.get((s, cfg, c)) for c in plan.conditions]
-            lines.append(f"{s:<16}{cfg:<16}" + "".join(
-                (f"{100 * np.mean(v):.1f}% ({len(v)})" if v else "-").rjust(14) for v in vals))
+            lines.append(
+                f"{s:<16}{cfg:<16}"
+                + "".join((f"{100 * np.mean(v):.1f}% ({len(v)})" if v else "-").rjust(14) for v in vals)
+            )
     return "\n".join(lines)
 
 
@@ -396,37 +512,61 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--suites", default=DEFAULTS["suites"], help="comma-separated: libero_object, libero_spatial")
     ap.add_argument("--tasks", default=DEFAULTS["tasks"], help="comma-separated task indices of every suite, or all")
     ap.add_argument("--configs", default=DEFAULTS["configs"], help=f"comma-separated: {', '.join(monitors.CONFIGS)}")
-    ap.add_argument("--conditions", default=DEFAULTS["conditions"],
-                    help="clean, action_noise, target_shift, goal_shift, combined (comma-separated) or all")
-    ap.add_argument("--episodes-per-condition", type=int, default=DEFAULTS["episodes"],
-                    help="per suite, configuration and condition, spread evenly over the tasks")
+    ap.add_argument(
+        "--conditions",
+        default=DEFAULTS["conditions"],
+        help="clean, action_noise, target_shift, goal_shift, combined (comma-separated) or all",
+    )
+    ap.add_argument(
+        "--episodes-per-condition",
+        type=int,
+        default=DEFAULTS["episodes"],
+        help="per suite, configuration and condition, spread evenly over the tasks",
+    )
     ap.add_argument("--verifier", default=None, help="learned verifier checkpoint (needed by learned_prompt)")
     ap.add_argument("--policy", default=DEFAULTS["policy"], help="embedded policy name or ws://host:port")
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
-    ap.add_argument("--max-worlds", type=int, default=None,
-                    help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)")
+    ap.add_argument(
+        "--max-worlds",
+        type=int,
+        default=None,
+        help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)",
+    )
     ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
     ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
-    ap.add_argument("--refill", action="store_true",
-                    help="stream each task's episodes through --max-worlds worlds, a finished world taking the "
-                         "next episode (a batch no longer waits for its longest episode)")
-    ap.add_argument("--shard", default="0/1",
-                    help="I/N: run every N-th task from the I-th (processes sharing a GPU or several hosts; "
-                         "one results folder or several merged with eval.store merge)")
-    ap.add_argument("--devices", default="1",
-                    help="local devices to split each batch's worlds over: a count or 'all' (default 1)")
+    ap.add_argument(
+        "--refill",
+        action="store_true",
+        help="stream each task's episodes through --max-worlds worlds, a finished world taking the "
+        "next episode (a batch no longer waits for its longest episode)",
+    )
+    ap.add_argument(
+        "--shard",
+        default="0/1",
+        help="I/N: run every N-th task from the I-th (processes sharing a GPU or several hosts; "
+        "one results folder or several merged with eval.store merge)",
+    )
+    ap.add_argument(
+        "--devices", default="1", help="local devices to split each batch's worlds over: a count or 'all' (default 1)"
+    )
+    ap.add_argument(
+        "--max-policy-errors",
+        type=int,
+        default=DEFAULTS["max_policy_errors"],
+        metavar="N",
+        help="stop once more than N episodes could not be run because the policy failed (they are "
+        "never stored; a rerun retries them); default %(default)s",
+    )
 
 
+@cli.command
 def main(argv=None, after_batch=None) -> int:
     """`after_batch(n_batches_committed)` is called after each commit (tests simulate a kill there)."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     add_arguments(ap)
     args = ap.parse_args(argv)
-    try:
+    with cli.bad_input(ConfigError, store_mod.StoreError):
         return _run(args, after_batch)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
 
 
 def _run(args, after_batch) -> int:
@@ -435,29 +575,43 @@ def _run(args, after_batch) -> int:
     from corrector import loop
     from envs_mjx import perturb
 
-    plan = make_plan(args.suites, None if args.tasks == "all" else args.tasks, args.configs, args.conditions,
-                     args.episodes_per_condition, parse_shard(args.shard))
+    plan = make_plan(
+        args.suites,
+        None if args.tasks == "all" else args.tasks,
+        args.configs,
+        args.conditions,
+        args.episodes_per_condition,
+        parse_shard(args.shard),
+    )
     devices = parse_devices(args.devices)
     max_worlds = args.max_worlds
     if max_worlds is None:
         max_worlds = (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS) * len(devices)
     if max_worlds < 1:
         raise ConfigError(f"--max-worlds must be >= 1, got {max_worlds}")
-    overrides = {k: v for k, v in (("max_steps", args.max_steps), ("recovery_budget", args.recovery_budget))
-                 if v is not None}
+    overrides = {
+        k: v for k, v in (("max_steps", args.max_steps), ("recovery_budget", args.recovery_budget)) if v is not None
+    }
     if any(v < 1 for v in overrides.values()):
         raise ConfigError(f"--max-steps and --recovery-budget must be >= 1, got {overrides}")
+    if args.max_policy_errors < 0:
+        raise ConfigError(f"--max-policy-errors must be >= 0, got {args.max_policy_errors}")
     loop_cfg = dataclasses.replace(loop.LoopConfig(max_steps=None), **overrides)
     verifier = check_verifier(plan.configs, args.verifier)
-    proto = protocol(loop_cfg, perturb.PerturbConfig(), args.policy, plan.episodes_per_condition, verifier,
-                     args.tasks.replace(" ", ""))
     policy = connect_policy(args.policy)
     try:
-        try:
+        proto = protocol(
+            loop_cfg,
+            perturb.PerturbConfig(),
+            args.policy,
+            plan.episodes_per_condition,
+            verifier,
+            args.tasks.replace(" ", ""),
+            identity(policy),
+        )
+        with store_mod.writer_lock(args.out, shard=args.shard if plan.shard[1] > 1 else None):
             store = store_mod.Store.open(args.out, proto)
-        except store_mod.ProtocolMismatch as e:
-            raise ConfigError(str(e)) from None
-        return _run_grid(args, plan, store, policy, verifier, max_worlds, after_batch, devices)
+            return _run_grid(args, plan, store, policy, verifier, max_worlds, after_batch, devices)
     finally:
         if hasattr(policy, "close"):
             policy.close()
@@ -469,69 +623,123 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
     proto = store.protocol()
     device = device_label(devices)
     ckpt = verifier["path"] if verifier else None
-    t0, ran, committed = time.time(), 0, 0
+    t0, ran = time.time(), 0
+    failures = _Failures(args.max_policy_errors)
     grid = {s: _grid_keys(plan, s) for s in plan.suites}
+    commits = _Commits(store, device, failures, after_batch)
+    stopped = None
     with store, tqdm(total=plan.total(), unit="ep", desc="eval.run", dynamic_ncols=True) as bar:
+        if store.errored():
+            bar.write(
+                f"{args.out}: {store.errored()} stored episodes carry a policy error; running them again",
+                file=sys.stderr,
+            )
         done = {s: store.done_keys(s) for s in plan.suites}
         bar.update(sum(len(done[s] & grid[s]) for s in plan.suites))
-        for suite in plan.suites:
-            cfg, pcfg = loop_config(proto, suite), perturb_config(proto)
-            for task in plan.run_tasks(suite):
-                todo = [k for k in plan.keys(suite, task) if (suite, task, *k) not in done[suite]]
-                if not todo:
-                    continue
-                size, chunks = batches(todo, max_worlds, len(devices))
-                if args.refill:  # one loop call streams the task's episodes through `size` worlds
-                    chunks = [sorted(todo, key=lambda k: STREAM_ORDER.index(k[1]))]
-                env = get_env(suite, task, size, devices)
-                for keys in chunks:
-                    tb, shown = time.time(), [0]
-
-                    def progress(finished, n, real=len(keys), shown=shown):
-                        step = min(finished, real) - shown[0]
-                        if step > 0:
-                            bar.update(step)
-                            shown[0] += step
-
-                    timing: dict = {}
-                    pending: list[dict] = []
-                    flushed = [time.time()]
-
-                    def commit():
-                        nonlocal committed
-                        store.insert([store_mod.row(suite, task, r["config"], r["episode"], r, time.time() - tb,
-                                                    env.nworld, device) for r in pending])
-                        pending.clear()
-                        flushed[0] = time.time()
-                        committed += 1
-                        if after_batch is not None:
-                            after_batch(committed)
-
-                    def stream(recs):  # a refilled batch commits its episodes as they end
-                        pending.extend(recs)
-                        if time.time() - flushed[0] >= COMMIT_EVERY_S:
-                            commit()
-
-                    recs = run_batch(env, policy, task, keys, cfg, pcfg, ckpt, progress, timing=timing,
-                                     on_records=stream if args.refill else None)
-                    wall = time.time() - tb
-                    bar.write(batch_line(suite, task, len(keys), env.nworld, wall, timing), file=sys.stderr)
-                    if not args.refill:
-                        pending[:] = recs
-                    if pending:
-                        commit()
-                    bar.update(len(keys) - shown[0])
-                    ran += len(keys)
+        try:
+            for suite in plan.suites:
+                cfg, pcfg = loop_config(proto, suite), perturb_config(proto)
+                for task in plan.run_tasks(suite):
+                    todo = [k for k in plan.keys(suite, task) if (suite, task, *k) not in done[suite]]
+                    if not todo:
+                        continue
+                    size, chunks = batches(todo, max_worlds, len(devices))
+                    if args.refill:  # one loop call streams the task's episodes through `size` worlds
+                        chunks = [sorted(todo, key=lambda k: STREAM_ORDER.index(k[1]))]
+                    env = get_env(suite, task, size, devices)
+                    for keys in chunks:
+                        ran += _run_chunk(env, policy, suite, task, keys, cfg, pcfg, ckpt, commits, bar, args.refill)
+        except PolicyOutage as e:
+            stopped = str(e)
         records = [r for s in plan.suites for r in store.records(suite=s) if _key(r) in grid[s]]
     print(success_table(records, plan))
     cells = _success_cells(records)
-    success = {s: {c: {k: float(np.mean(cells[(s, c, k)])) for k in plan.conditions if (s, c, k) in cells}
-                   for c in plan.configs} for s in plan.suites}
-    print(json.dumps({"out": args.out, "suites": list(plan.suites), "configs": list(plan.configs),
-                      "conditions": list(plan.conditions), "episodes_per_condition": plan.episodes_per_condition,
-                      "episodes": len(records), "episodes_run": ran, "seconds": round(time.time() - t0, 1),
-                      "device": device, "success": success}))
-    return 0
+    success = {
+        s: {
+            c: {k: float(np.mean(cells[(s, c, k)])) for k in plan.conditions if (s, c, k) in cells}
+            for c in plan.configs
+        }
+        for s in plan.suites
+    }
+    if failures.count:
+        print(f"warning: {stopped + '; ' if stopped else ''}{failures.message()}", file=sys.stderr)
+    cli.emit(
+        {
+            "out": args.out,
+            "suites": list(plan.suites),
+            "configs": list(plan.configs),
+            "conditions": list(plan.conditions),
+            "episodes_per_condition": plan.episodes_per_condition,
+            "episodes": len(records),
+            "episodes_run": ran,
+            "policy_failures": failures.count,
+            "stopped_early": stopped is not None,
+            "seconds": round(time.time() - t0, 1),
+            "device": device,
+            "success": success,
+        }
+    )
+    return cli.EXIT_INCOMPLETE if failures.count else 0
+
+
+class _Commits:
+    """Writes a batch's records to the store: in one transaction at its end, or (refill) every
+    `COMMIT_EVERY_S` as its episodes end; policy-failed episodes are counted, never stored."""
+
+    def __init__(self, store, device: str, failures: _Failures, after_batch=None):
+        self.store, self.device, self.failures, self.after_batch = store, device, failures, after_batch
+        self.count = 0  # commits so far (a test's after_batch simulates a kill after the n-th)
+
+    def start(self, suite: str, task: int, worlds: int) -> None:
+        self.suite, self.task, self.worlds = suite, task, worlds
+        self.t0 = self.flushed = time.time()
+        self.pending: list[dict] = []
+
+    def stream(self, records: list[dict]) -> None:
+        """`run_batch`'s on_records: keeps the records, committing every `COMMIT_EVERY_S`."""
+        self.pending.extend(records)
+        if time.time() - self.flushed >= COMMIT_EVERY_S:
+            self.commit()
+
+    def commit(self) -> None:
+        """Stores the pending outcomes in one transaction; PolicyOutage once too many episodes failed."""
+        ok = self.failures.keep(self.pending)
+        wall = time.time() - self.t0
+        self.store.insert(
+            [
+                store_mod.row(self.suite, self.task, r["config"], r["episode"], r, wall, self.worlds, self.device)
+                for r in ok
+            ]
+        )
+        self.pending, self.flushed = [], time.time()
+        self.count += 1
+        if self.after_batch is not None:
+            self.after_batch(self.count)
+        self.failures.check()
+
+
+def _run_chunk(env, policy, suite, task, keys, cfg, pcfg, ckpt, commits: _Commits, bar, refill: bool) -> int:
+    """One `run_batch` call over `keys`, committed; -> the episodes it ran."""
+    commits.start(suite, task, env.nworld)
+    shown = [0]
+
+    def progress(finished, n):
+        step = min(finished, len(keys)) - shown[0]
+        if step > 0:
+            bar.update(step)
+            shown[0] += step
+
+    timing: dict = {}
+    recs = run_batch(
+        env, policy, task, keys, cfg, pcfg, ckpt, progress, timing=timing, on_records=commits.stream if refill else None
+    )
+    bar.write(batch_line(suite, task, len(keys), env.nworld, time.time() - commits.t0, timing), file=sys.stderr)
+    if not refill:
+        commits.pending[:] = recs
+    if commits.pending:
+        commits.commit()
+    bar.update(len(keys) - shown[0])
+    return len(keys)
 
 
 def _success_cells(records: list[dict]) -> dict:

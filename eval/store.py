@@ -118,8 +118,10 @@ class Store:
             _check_integrity(conn, path)
         except sqlite3.DatabaseError as e:
             conn.close()
-            raise StoreError(f"{path} is not a readable results store ({e}); it was left untouched: move it "
-                             "away (or restore a copy) and rerun") from e
+            raise StoreError(
+                f"{path} is not a readable results store ({e}); it was left untouched: move it "
+                "away (or restore a copy) and rerun"
+            ) from e
         except StoreError:
             conn.close()
             raise
@@ -135,18 +137,25 @@ class Store:
     def _agree(self, protocol: dict) -> None:
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
-        diff = [k for k in want if k in have and k not in INFO_KEYS + GROW_KEYS
-                and _canonical(have[k]) != _canonical(want[k])]
+        diff = [
+            k
+            for k in want
+            if k in have and k not in INFO_KEYS + GROW_KEYS and _canonical(have[k]) != _canonical(want[k])
+        ]
         if diff:
-            lines = "\n".join(f"  {name}: stored {a}, requested {b}" for k in diff for name, a, b in _differences(k, have[k], want[k]))
+            lines = "\n".join(
+                f"  {name}: stored {a}, requested {b}" for k in diff for name, a, b in _differences(k, have[k], want[k])
+            )
             raise ProtocolMismatch(
                 f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
-                f"use a new --out folder, or rerun with the stored settings to resume")
+                f"use a new --out folder, or rerun with the stored settings to resume"
+            )
         new = {k: v for k, v in want.items() if k not in have or k in INFO_KEYS}
         new.update({k: want[k] for k in GROW_KEYS if k in have and k in want and want[k] > have[k]})
         with self.conn:
-            self.conn.executemany("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
-                                  [(k, _canonical(v)) for k, v in new.items()])
+            self.conn.executemany(
+                "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", [(k, _canonical(v)) for k, v in new.items()]
+            )
 
     def protocol(self) -> dict:
         return {k: json.loads(v) for k, v in self.conn.execute("SELECT key, value FROM meta")}
@@ -167,28 +176,17 @@ class Store:
         replaces a stored row of its key only where that one carries a `policy_error`."""
         with self.conn:
             keys = [tuple(r[c] for c in KEY) for r in rows]
-            self.conn.executemany(f"DELETE FROM episodes WHERE {' AND '.join(f'{c} = ?' for c in KEY)} "
-                                  "AND policy_error IS NOT NULL", keys)
-            self.conn.executemany(f"INSERT INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
-                                  [tuple(r[c] for c in COLUMNS) for r in rows])
+            self.conn.executemany(
+                f"DELETE FROM episodes WHERE {' AND '.join(f'{c} = ?' for c in KEY)} AND policy_error IS NOT NULL", keys
+            )
+            self.conn.executemany(
+                f"INSERT INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
+                [tuple(r[c] for c in COLUMNS) for r in rows],
+            )
 
-    @contextlib.contextmanager
-    def writer(self, shard: str | None = None) -> Iterator[None]:
-        """Holds the folder's writer lock while the block writes: a second writer of the same folder
-        (or of the same `shard`, "I/N") fails at once with StoreError. Shards of one folder write
-        side by side (their keys are disjoint); a run without a shard excludes every other writer.
-        The lock is an advisory `flock`, released when the process ends however it ends."""
-        path = os.path.join(self.folder, LOCK_NAME)
-        files = []
-        try:
-            files.append(_flock(path, shared=shard is not None, what=f"{self.folder} (a run without --shard)"))
-            if shard is not None:
-                tag = shard.replace("/", "-of-")
-                files.append(_flock(f"{path}.{tag}", shared=False, what=f"shard {shard} of {self.folder}"))
-            yield
-        finally:
-            for f in reversed(files):
-                f.close()
+    def writer(self, shard: str | None = None):
+        """`writer_lock` of this store's folder."""
+        return writer_lock(self.folder, shard)
 
     def records(self, **filters) -> list[dict]:
         """Rows as dicts (success as bool, JSON columns decoded), in key order; filters are column=value."""
@@ -203,8 +201,10 @@ class Store:
                     r[c] = json.loads(r[c])
                 except (TypeError, ValueError) as e:
                     key = ", ".join(f"{k}={r[k]}" for k in KEY)
-                    raise StoreError(f"{self.path}: episode ({key}) has unreadable {c} JSON ({e}); the store was "
-                                     "edited or damaged: delete that row (sqlite3) and rerun eval.run to redo it") from e
+                    raise StoreError(
+                        f"{self.path}: episode ({key}) has unreadable {c} JSON ({e}); the store was "
+                        "edited or damaged: delete that row (sqlite3) and rerun eval.run to redo it"
+                    ) from e
             out.append(r)
         return out
 
@@ -218,17 +218,61 @@ class Store:
         self.close()
 
 
-def row(suite: str, task: int, config: str, episode: int, record: dict, wall_s: float | None = None,
-        worlds: int | None = None, device: str | None = None) -> dict:
+@contextlib.contextmanager
+def writer_lock(folder: str, shard: str | None = None) -> Iterator[None]:
+    """Holds `folder`'s writer lock while the block writes: a second writer of the same folder (or
+    of the same `shard`, "I/N") fails at once with StoreError, before it changes anything. Shards of
+    one folder write side by side (their keys are disjoint); a run without a shard excludes every
+    other writer. The lock is an advisory `flock`, released when the process ends however it ends."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise StoreError(f"{folder} is a file, not a results folder; pass a folder path to --out")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError as e:
+        raise StoreError(f"cannot create {folder} ({e.strerror or e}); pass an --out folder you can write") from e
+    path = os.path.join(folder, LOCK_NAME)
+    files = []
+    try:
+        files.append(_flock(path, shared=shard is not None, what=f"{folder} (a run without --shard)"))
+        if shard is not None:
+            tag = shard.replace("/", "-of-")
+            files.append(_flock(f"{path}.{tag}", shared=False, what=f"shard {shard} of {folder}"))
+        yield
+    finally:
+        for f in reversed(files):
+            f.close()
+
+
+def row(
+    suite: str,
+    task: int,
+    config: str,
+    episode: int,
+    record: dict,
+    wall_s: float | None = None,
+    worlds: int | None = None,
+    device: str | None = None,
+) -> dict:
     """One `episodes` row from an `EpisodeRecord.as_dict()`."""
-    return {"suite": suite, "task": int(task), "config": config, "condition": record["condition"],
-            "seed": int(record["seed"]), "episode": int(episode), "success": int(bool(record["success"])),
-            "steps": int(record["steps"]), "policy_error": record["policy_error"],
-            "n_triggers": len(record["triggers"]), "recovery_actions": int(record["recovery_actions"]),
-            "perturbation": json.dumps(record["perturbation"], sort_keys=True),
-            "triggers": json.dumps(record["triggers"], sort_keys=True),
-            "batch_wall_s": wall_s, "batch_worlds": worlds, "device": device,
-            "finished_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    return {
+        "suite": suite,
+        "task": int(task),
+        "config": config,
+        "condition": record["condition"],
+        "seed": int(record["seed"]),
+        "episode": int(episode),
+        "success": int(bool(record["success"])),
+        "steps": int(record["steps"]),
+        "policy_error": record["policy_error"],
+        "n_triggers": len(record["triggers"]),
+        "recovery_actions": int(record["recovery_actions"]),
+        "perturbation": json.dumps(record["perturbation"], sort_keys=True),
+        "triggers": json.dumps(record["triggers"], sort_keys=True),
+        "batch_wall_s": wall_s,
+        "batch_worlds": worlds,
+        "device": device,
+        "finished_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
 
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite 3 database file
@@ -251,8 +295,10 @@ def _check_integrity(conn: sqlite3.Connection, path: str) -> None:
     """StoreError naming what SQLite found if the file is damaged (e.g. truncated by a full disk)."""
     found = [r[0] for r in conn.execute("PRAGMA quick_check")]
     if found != ["ok"]:
-        raise StoreError(f"{path} is damaged ({'; '.join(found[:3])}); it was left untouched: move it away (or "
-                         "restore a copy) and rerun")
+        raise StoreError(
+            f"{path} is damaged ({'; '.join(found[:3])}); it was left untouched: move it away (or "
+            "restore a copy) and rerun"
+        )
 
 
 def _flock(path: str, shared: bool, what: str):
@@ -263,8 +309,9 @@ def _flock(path: str, shared: bool, what: str):
         fcntl.flock(f, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
     except BlockingIOError:
         f.close()
-        raise StoreError(f"another process is writing {what}; wait for it to finish (or stop it), or write to "
-                         "another --out folder") from None
+        raise StoreError(
+            f"another process is writing {what}; wait for it to finish (or stop it), or write to another --out folder"
+        ) from None
     return f
 
 
@@ -300,18 +347,24 @@ def merge(out: str, folders: list[str]) -> int:
     for folder in folders:
         with Store.open(folder) as src:
             proto = {k: v for k, v in src.protocol().items() if k != "schema_version"}
-            rows = [dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes")]
+            rows = [
+                dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes")
+            ]
         with Store.open(out, proto) as dst, dst.writer():
-            have = {tuple(r[c] for c in KEY): r for r in
-                    (dict(zip(COLUMNS, v)) for v in dst.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes"))}
+            have = {
+                tuple(r[c] for c in KEY): r
+                for r in (dict(zip(COLUMNS, v)) for v in dst.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes"))
+            }
             new = []
             for r in rows:
                 old = have.get(tuple(r[c] for c in KEY))
                 if old is None:
                     new.append(r)
                 elif any(old[c] != r[c] for c in COLUMNS if c not in RUN_COLUMNS):
-                    raise ValueError(f"{folder} and {out} hold different records of episode "
-                                     f"{dict((c, r[c]) for c in KEY)}; they were not run the same way")
+                    raise ValueError(
+                        f"{folder} and {out} hold different records of episode "
+                        f"{dict((c, r[c]) for c in KEY)}; they were not run the same way"
+                    )
             dst.insert(new)
             added += len(new)
     return added

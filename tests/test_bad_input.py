@@ -42,12 +42,33 @@ CASES = [
     ("eval.report", lambda p: [corrupt_store(p / "zero", b"")], "is empty (0 bytes)"),
     ("eval.report", lambda p: [str(p / "missing")], "no results.sqlite"),
     ("eval.report", lambda p: [corrupt_store(p / "junk", b"y" * 100)], "not an SQLite"),
+    ("eval.run", lambda p: ["--out", _write(p / "afile", b"x")], "is a file, not a results folder"),
+    ("eval.run", lambda p: ["--out", corrupt_store(p / "zero", b"")], "is empty (0 bytes)"),
+    ("eval.run", lambda p: ["--out", corrupt_store(p / "junk", b"z" * 100)], "not an SQLite"),
+    ("eval.run", lambda p: ["--out", str(p / "r"), "--policy", "scripted:notice_prob=abc"], "notice_prob"),
+    ("eval.run", lambda p: ["--out", str(p / "r"), "--max-policy-errors", "-1"], "--max-policy-errors"),
+    ("eval.run", lambda p: ["--out", str(p / "r"), "--suites", "libero_nowhere"], "libero_nowhere"),
+    ("train.collect", lambda p: ["--out", _write(p / "afile", b"x")], "is a file"),
+    ("train.collect", lambda p: ["--out", _manifest(p / "c", b"{not json")], "not a readable collection manifest"),
+    ("train.collect", lambda p: ["--out", str(p / "c"), "--policy", "scripted:horizon=abc"], "horizon"),
+    ("train.collect", lambda p: ["--out", str(p / "c"), "--episodes", "7"], "does not spread evenly"),
+    ("eval.expert", lambda p: ["--seeds", "0"], "--seeds must be >= 1"),
+    ("eval.expert", lambda p: ["--tasks", "12"], "tasks 0..9"),
+    ("eval.noassist", lambda p: ["--arm-kp-scale", "-1"], "--arm-kp-scale"),
+    ("eval.noassist", lambda p: ["--policy", "nope"], "unknown policy 'nope'"),
+    ("train.verifier", lambda p: ["--data", str(p / "missing"), "--out", str(p / "r")], "missing"),
     ("corrector.policy.server", lambda p: ["--port", "99999"], "--port"),
     ("corrector.policy.server", lambda p: ["--policy", "nope"], "unknown policy 'nope'"),
     ("corrector.policy.server", lambda p: ["--policy", "scripted", "--policy-arg", "horizon=abc"], "horizon"),
     ("corrector.policy.server", lambda p: ["--policy", "noop", "--policy-arg", "hz=3"], "takes no argument 'hz'"),
     ("corrector.policy.server", lambda p: ["--max-frame-bytes", "0"], "--max-frame-bytes"),
 ]
+
+
+def _manifest(folder, content: bytes) -> str:
+    os.makedirs(folder, exist_ok=True)
+    _write(folder / "manifest.json", content)
+    return str(folder)
 
 
 def _write(path, content: bytes) -> str:

@@ -4,6 +4,7 @@ world in a mixed batch equals the same episode in a no_assist-only batch; bad in
 any env is built; the per-world monitor masks and forwards; eval.video's replay of a stored episode
 reproduces it."""
 
+import dataclasses
 import json
 import os
 import socket
@@ -17,9 +18,24 @@ from eval import run, store
 
 # 1 task x 2 configs x 2 conditions x 2 seeds = 8 episodes in 2 batches of 4 worlds. 20 steps are
 # enough for the target shift (steps 5..20) and a Rule + Prompt trigger; recovery is cut to 10.
-GRID = ["--suites", "libero_object", "--tasks", "0", "--configs", "no_assist,rule_prompt",
-        "--conditions", "clean,combined", "--episodes-per-condition", "2", "--max-steps", "20",
-        "--recovery-budget", "10", "--max-worlds", "4"]
+GRID = [
+    "--suites",
+    "libero_object",
+    "--tasks",
+    "0",
+    "--configs",
+    "no_assist,rule_prompt",
+    "--conditions",
+    "clean,combined",
+    "--episodes-per-condition",
+    "2",
+    "--max-steps",
+    "20",
+    "--recovery-budget",
+    "10",
+    "--max-worlds",
+    "4",
+]
 
 
 class Killed(Exception):
@@ -53,7 +69,9 @@ def test_the_grid_is_stored_once_per_key(uninterrupted):
     assert len(uninterrupted) == 8 and len(keys) == 8
     by = {(r["config"], r["condition"], r["seed"]): r for r in uninterrupted}
     for seed in (0, 1):  # configurations of a seed share the perturbation schedule
-        assert by[("no_assist", "combined", seed)]["perturbation"] == by[("rule_prompt", "combined", seed)]["perturbation"]
+        assert (
+            by[("no_assist", "combined", seed)]["perturbation"] == by[("rule_prompt", "combined", seed)]["perturbation"]
+        )
         assert by[("no_assist", "combined", seed)]["perturbation"]["target_shift"]["outcome"] == "applied"
     assert all(r["n_triggers"] == 0 for r in uninterrupted if r["config"] == "no_assist")
     assert any(r["n_triggers"] > 0 and r["recovery_actions"] > 0 for r in uninterrupted if r["config"] == "rule_prompt")
@@ -141,13 +159,20 @@ def test_a_no_assist_world_in_a_mixed_batch_equals_it_alone(full_run, uninterrup
         proto = s.protocol()
     env = run.get_env("libero_object", 0, 4)
     keys = [("no_assist", "combined", 1), ("no_assist", "clean", 0), ("no_assist", "combined", 0)]
-    alone = run.run_batch(env, ScriptedPolicy(), 0, keys, run.loop_config(proto, "libero_object"),
-                          run.perturb_config(proto))
+    alone = run.run_batch(
+        env, ScriptedPolicy(), 0, keys, run.loop_config(proto, "libero_object"), run.perturb_config(proto)
+    )
     mixed = {(r["config"], r["condition"], r["seed"]): r for r in uninterrupted}
     for k, r in zip(keys, alone):
         m = mixed[k]
-        assert (r["success"], r["steps"], r["perturbation"], r["triggers"], r["recovery_actions"], r["episode"]) == \
-            (m["success"], m["steps"], m["perturbation"], m["triggers"], m["recovery_actions"], m["episode"])
+        assert (r["success"], r["steps"], r["perturbation"], r["triggers"], r["recovery_actions"], r["episode"]) == (
+            m["success"],
+            m["steps"],
+            m["perturbation"],
+            m["triggers"],
+            m["recovery_actions"],
+            m["episode"],
+        )
 
 
 def test_the_grid_over_a_loopback_websocket_gives_the_same_records(tmp_path, uninterrupted):
@@ -176,12 +201,29 @@ def test_learned_prompt_triggers_only_in_its_own_worlds(tmp_path, capsys):
     m.heads.stage.bias[...] = 20.0 * jax.nn.one_hot(int(Stage.ALIGN), 5)
     ckpt = checkpoint.save(str(tmp_path / "ck"), m, "gru", {"sample_every": 2, "gate": {"interval": 2}})
     out = str(tmp_path / "learned")
-    args = ["--configs", "no_assist,learned_prompt", "--conditions", "clean", "--episodes-per-condition", "2",
-            "--max-steps", "12", "--recovery-budget", "5", "--max-worlds", "4", "--verifier", ckpt, "--out", out]
+    args = [
+        "--configs",
+        "no_assist,learned_prompt",
+        "--conditions",
+        "clean",
+        "--episodes-per-condition",
+        "2",
+        "--max-steps",
+        "12",
+        "--recovery-budget",
+        "5",
+        "--max-worlds",
+        "4",
+        "--verifier",
+        ckpt,
+        "--out",
+        out,
+    ]
     assert run.main(args) == 0
     recs = what_happened(out)
-    assert [(r["config"], r["triggers"]) for r in recs] == [("learned_prompt", [{"stage": "ALIGN", "step": 8}])] * 2 + \
-        [("no_assist", [])] * 2
+    assert [(r["config"], r["triggers"]) for r in recs] == [("learned_prompt", [{"stage": "ALIGN", "step": 8}])] * 2 + [
+        ("no_assist", [])
+    ] * 2
     with store.Store.open(out) as s:
         assert s.protocol()["verifier"]["sha256"] == run.checkpoint_hash(ckpt)
     # Streamed through 2 refilled worlds: each episode's gate and GRU restart with it.
@@ -214,8 +256,13 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     assert fired, "the combined perturbations should make the teacher fire in some Rule + Prompt episode"
     stored = fired[0]
     env = run.get_env("libero_object", 0, 4)  # the run's env; padding fills the other worlds
-    v = video.replay(str(full_run), f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
-                     str(tmp_path), ScriptedPolicy(), env)
+    v = video.replay(
+        str(full_run),
+        f"libero_object:0:rule_prompt:{stored['condition']}:{stored['seed']}",
+        str(tmp_path),
+        ScriptedPolicy(),
+        env,
+    )
     assert v["matches_store"]
     assert v["tau"] == run.task_monitor(env, "rule_prompt", None).gate_cfg.tau  # the rule gate's threshold
     md = video.videos_markdown([v])
@@ -224,7 +271,10 @@ def test_report_video_replays_a_stored_episode(full_run, uninterrupted, tmp_path
     assert md.count(steps) == 2 and md.count(f"step {stored['triggers'][0]['step']}, ") == 2  # stored and replay
     gif = Image.open(v["path"])
     assert gif.n_frames == stored["steps"] // video.FRAME_EVERY
-    assert gif.size == (2 * 112 * video.VIDEO_SCALE, 112 * video.VIDEO_SCALE + video.CAPTION_HEIGHT + video.STRIP_HEIGHT)
+    assert gif.size == (
+        2 * 112 * video.VIDEO_SCALE,
+        112 * video.VIDEO_SCALE + video.CAPTION_HEIGHT + video.STRIP_HEIGHT,
+    )
     with pytest.raises(ValueError, match="suite:task:config:condition:seed"):
         video.parse_video("libero_object:0:rule_prompt")
 
@@ -234,25 +284,37 @@ def test_report_videos_section_says_when_a_replay_differs():
 
     stored = {"success": True, "steps": 81, "triggers": [{"step": 40, "stage": "GRASP"}], "device": "cuda:0"}
     replay = {"success": False, "steps": 280, "triggers": []}
-    md = video.videos_markdown([{"path": "out/video_x.gif", "matches_store": False, "stored": stored,
-                                  "record": replay, "replay_device": "cpu"}])
+    md = video.videos_markdown(
+        [
+            {
+                "path": "out/video_x.gif",
+                "matches_store": False,
+                "stored": stored,
+                "record": replay,
+                "replay_device": "cpu",
+            }
+        ]
+    )
     assert "- stored: success at step 81, 1 trigger (step 40, GRASP), on cuda:0" in md
     assert "- replay: failure after 280 steps, 0 triggers, on cpu; the replay differs from the stored record" in md
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--suites", "libero_nope"], "unknown suite 'libero_nope'"),
-    (["--conditions", "clean,earthquake"], "unknown perturbation condition 'earthquake'"),
-    (["--configs", "no_assist,magic"], "unknown configuration(s) 'magic'"),
-    (["--configs", "learned_prompt"], "pass --verifier PATH"),
-    (["--configs", "learned_prompt", "--verifier", "/nonexistent/ckpt"], "/nonexistent/ckpt does not exist"),
-    (["--tasks", "0,1", "--episodes-per-condition", "3"], "pass a multiple of 2"),
-    (["--tasks", "12"], "libero_object has tasks 0..9"),
-    (["--shard", "2/2"], "0 <= I < N"),
-    (["--shard", "half"], "--shard must be I/N"),
-    (["--tasks", "0", "--shard", "1/2"], "gets no task"),
-    (["--policy", "scripted:notice_prob=2"], "notice_prob must be in [0, 1]"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--suites", "libero_nope"], "unknown suite 'libero_nope'"),
+        (["--conditions", "clean,earthquake"], "unknown perturbation condition 'earthquake'"),
+        (["--configs", "no_assist,magic"], "unknown configuration(s) 'magic'"),
+        (["--configs", "learned_prompt"], "pass --verifier PATH"),
+        (["--configs", "learned_prompt", "--verifier", "/nonexistent/ckpt"], "/nonexistent/ckpt does not exist"),
+        (["--tasks", "0,1", "--episodes-per-condition", "3"], "pass a multiple of 2"),
+        (["--tasks", "12"], "libero_object has tasks 0..9"),
+        (["--shard", "2/2"], "0 <= I < N"),
+        (["--shard", "half"], "--shard must be I/N"),
+        (["--tasks", "0", "--shard", "1/2"], "gets no task"),
+        (["--policy", "scripted:notice_prob=2"], "notice_prob must be in [0, 1]"),
+    ],
+)
 def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
     _no_envs(monkeypatch)
     out = tmp_path / "never"
@@ -279,12 +341,51 @@ def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monk
     from corrector import loop
     from envs_mjx import perturb
 
-    with store.Store.open(out, run.protocol(loop.LoopConfig(max_steps=30), perturb.PerturbConfig(), "scripted", 2, None, "0")):
+    with store.Store.open(
+        out, run.protocol(loop.LoopConfig(max_steps=30), perturb.PerturbConfig(), "scripted", 2, None, "0")
+    ):
         pass
     assert run.main(["--out", out, "--max-steps", "20", "--episodes-per-condition", "2"]) == 2
     err = capsys.readouterr().err
     assert "another protocol" in err and "loop.max_steps: stored 30, requested 20" in err and "new --out" in err
     assert "tasks" not in err.replace("--tasks", "")  # only what differs is named
+
+
+def test_another_server_behind_the_same_address_is_refused(tmp_path, monkeypatch, capsys):
+    """The folder records the policy's identity (the server's metadata): a different server on the
+    same ws:// address cannot mix its episodes into it."""
+    from corrector import loop
+    from corrector.policy.noop import NoopPolicy
+    from corrector.policy.scripted import ScriptedPolicy
+    from corrector.policy.server import serve
+    from envs_mjx import perturb
+
+    _no_envs(monkeypatch)
+    out = str(tmp_path / "ws")
+    with serve(ScriptedPolicy(), "127.0.0.1", 0) as server:
+        uri = f"ws://127.0.0.1:{server.port}"
+        proto = run.protocol(
+            dataclasses.replace(loop.LoopConfig(max_steps=None), max_steps=20, recovery_budget=10),
+            perturb.PerturbConfig(),
+            uri,
+            2,
+            None,
+            "0",
+            run.identity(NoopPolicy()),
+        )
+        with store.Store.open(out, proto):
+            pass
+        assert run.main(GRID + ["--out", out, "--policy", uri]) == 2
+    err = capsys.readouterr().err
+    assert "another protocol" in err and 'policy_identity.policy: stored "noop", requested "scripted"' in err
+
+
+def test_a_second_writer_of_a_folder_is_refused_at_start(tmp_path, monkeypatch, capsys):
+    _no_envs(monkeypatch)
+    out = str(tmp_path / "busy")
+    with store.Store.open(out, {}) as s, s.writer():
+        assert run.main(GRID + ["--out", out]) == 2
+    assert "another process is writing" in capsys.readouterr().err
 
 
 def test_per_world_monitor_masks_triggers_and_forwards_on_step():
@@ -312,8 +413,10 @@ def test_per_world_monitor_masks_triggers_and_forwards_on_step():
             return np.ones(env.nworld, bool), np.full(env.nworld, 3), None
 
     env = types.SimpleNamespace(nworld=4)
-    mon = monitors.PerWorld({"no_assist": None, "rule_prompt": Rule(), "learned_prompt": Learned()},
-                            ["no_assist", "rule_prompt", "learned_prompt", "rule_prompt"])
+    mon = monitors.PerWorld(
+        {"no_assist": None, "rule_prompt": Rule(), "learned_prompt": Learned()},
+        ["no_assist", "rule_prompt", "learned_prompt", "rule_prompt"],
+    )
     mon.reset(env, "s0")
     mon.on_step(env, "s1", "ok", "act")
     trig, route, ctx = mon(env, "s1", 2)
@@ -347,11 +450,15 @@ print(json.dumps({"rc": [one, four], "one": what_happened(sys.argv[1] + "/one"),
 
 def test_shards_partition_the_grid_and_keep_its_seeds():
     whole = run.make_plan("libero_object,libero_spatial", None, "no_assist,rule_prompt", "clean,combined", 20)
-    shards = [run.make_plan("libero_object,libero_spatial", None, "no_assist,rule_prompt", "clean,combined", 20,
-                            (i, 3)) for i in range(3)]
+    shards = [
+        run.make_plan("libero_object,libero_spatial", None, "no_assist,rule_prompt", "clean,combined", 20, (i, 3))
+        for i in range(3)
+    ]
     for suite in whole.suites:
         got = [run._grid_keys(p, suite) for p in shards]
-        assert set.union(*got) == run._grid_keys(whole, suite) and sum(map(len, got)) == len(run._grid_keys(whole, suite))
+        assert set.union(*got) == run._grid_keys(whole, suite) and sum(map(len, got)) == len(
+            run._grid_keys(whole, suite)
+        )
         assert [p.run_tasks(suite) for p in shards] == [[0, 3, 6, 9], [1, 4, 7], [2, 5, 8]]
         assert all(p.seeds_per_task(suite) == 2 for p in shards)
     assert sum(p.total() for p in shards) == whole.total() == 2 * 10 * 2 * 2 * 2
@@ -363,10 +470,14 @@ def test_devices_all_gives_the_records_of_one_device(tmp_path):
     import subprocess
     import sys
 
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
-           "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
-    p = subprocess.run([sys.executable, "-c", DEVICES_SCRIPT, str(tmp_path)], env=env, capture_output=True,
-                       text=True, timeout=1200)
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+        "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    }
+    p = subprocess.run(
+        [sys.executable, "-c", DEVICES_SCRIPT, str(tmp_path)], env=env, capture_output=True, text=True, timeout=1200
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     out = json.loads(p.stdout.strip().splitlines()[-1])
     assert out["rc"] == [0, 0]
@@ -393,7 +504,7 @@ def test_folders_of_one_protocol_merge_into_the_whole_grid(tmp_path, uninterrupt
     grid = [a for a in GRID]
     i = grid.index("--conditions")
     for cond in ("clean", "combined"):
-        share = grid[:i + 1] + [cond] + grid[i + 2:]
+        share = grid[: i + 1] + [cond] + grid[i + 2 :]
         assert run.main(share + ["--out", str(tmp_path / cond)]) == 0
     capsys.readouterr()
     merged = str(tmp_path / "all")
@@ -402,7 +513,7 @@ def test_folders_of_one_protocol_merge_into_the_whole_grid(tmp_path, uninterrupt
     assert what_happened(merged) == uninterrupted
     assert store.merge(merged, [str(tmp_path / "clean")]) == 0
 
-    other = grid[:i + 1] + ["clean"] + grid[i + 2:]
+    other = grid[: i + 1] + ["clean"] + grid[i + 2 :]
     other[other.index("--max-steps") + 1] = "12"
     assert run.main(other + ["--out", str(tmp_path / "short")]) == 0
     with pytest.raises(store.ProtocolMismatch, match="max_steps"):
@@ -419,3 +530,31 @@ def test_the_refill_stream_order_names_every_condition():
     from envs_mjx import perturb
 
     assert sorted(run.STREAM_ORDER) == sorted(perturb.CONDITIONS)
+
+
+@pytest.mark.slow
+def test_a_policy_outage_stores_no_failures_and_a_rerun_completes_the_grid(
+    tmp_path, uninterrupted, monkeypatch, capsys
+):
+    """The server dies after the first batch: the second batch's episodes are not stored as failures,
+    the run stops (exit 3) naming the error, and once a server is back a rerun gives the whole grid."""
+    from corrector.policy import client
+    from corrector.policy.scripted import ScriptedPolicy
+    from corrector.policy.server import serve
+
+    monkeypatch.setattr(client, "CONNECT_TIMEOUT_S", 1.0)  # the dead server's one wait, kept short
+    out = str(tmp_path / "outage")
+    server = serve(ScriptedPolicy(), "127.0.0.1", 0)
+    port = server.port
+    argv = GRID + ["--out", out, "--policy", f"ws://127.0.0.1:{port}", "--max-policy-errors", "0"]
+    assert run.main(argv, after_batch=lambda n: server.close() if n == 1 else None) == 3
+    captured = capsys.readouterr()
+    result = json.loads(captured.out.strip().splitlines()[-1])
+    assert result["stopped_early"] and result["policy_failures"] > 0
+    assert "could not be run" in captured.err and "none of them was stored" in captured.err
+    stored = what_happened(out)
+    assert len(stored) == 4 and all(r["policy_error"] is None for r in stored)
+    assert stored == [r for r in uninterrupted if r in stored]
+    with serve(ScriptedPolicy(), "127.0.0.1", port):
+        assert run.main(argv) == 0
+    assert what_happened(out) == uninterrupted

@@ -67,9 +67,13 @@ def expected_chunk(obs: dict) -> np.ndarray:
 
 def libero_obs(i: int, fault: str = "none") -> dict:
     rng = np.random.default_rng(i)
-    return {"observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-            "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
-            "observation/state": np.full(8, i, np.float32), "prompt": "put the bowl on the plate", "fault": fault}
+    return {
+        "observation/image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/wrist_image": rng.integers(0, 256, (224, 224, 3), dtype=np.uint8),
+        "observation/state": np.full(8, i, np.float32),
+        "prompt": "put the bowl on the plate",
+        "fault": fault,
+    }
 
 
 @pytest.fixture
@@ -92,12 +96,15 @@ def free_port() -> int:
 
 # --- interface helpers and registry -----------------------------------------------------------------
 
+
 def test_validate_reply_messages():
     good = np.zeros((H, 7), np.float64)
     assert validate_reply({"actions": good}, 5).dtype == np.float32
     with pytest.raises(PolicyError, match=r"policy reply is a list; expected a dict with 'actions'"):
         validate_reply([good], 5)
-    with pytest.raises(PolicyError, match=re.escape("policy reply is a dict without 'actions' (keys: ['action', 'x'])")):
+    with pytest.raises(
+        PolicyError, match=re.escape("policy reply is a dict without 'actions' (keys: ['action', 'x'])")
+    ):
         validate_reply({"x": 1, "action": good}, 5)
     with pytest.raises(PolicyError, match=re.escape("policy reply has shape (10, 8); expected (H, 7)")):
         validate_reply({"actions": np.zeros((10, 8))}, 5)
@@ -126,16 +133,20 @@ def test_registry():
 
 def test_policy_spec_passes_knobs_and_names_bad_ones():
     assert registry.parse_spec("scripted") == ("scripted", {})
-    assert registry.parse_spec("scripted:notice_prob=0.6, retry=true,horizon=8") == \
-        ("scripted", {"notice_prob": 0.6, "retry": True, "horizon": 8})
+    assert registry.parse_spec("scripted:notice_prob=0.6, retry=true,horizon=8") == (
+        "scripted",
+        {"notice_prob": 0.6, "retry": True, "horizon": 8},
+    )
     p = registry.from_spec("scripted:notice_prob=0.6,check_grasp=true")
     assert (p.cfg.notice_prob, p.cfg.check_grasp, p.cfg.retry) == (0.6, True, False)
     assert registry.from_spec("noop:horizon=4").infer({})["actions"].shape == (4, 7)
-    for spec, message in [("scripted:foo=1", "no knob foo; its knobs: horizon, latch, notice_prob"),
-                          ("scripted:notice_prob=1.5", r"notice_prob must be in \[0, 1\]"),
-                          ("scripted:retry=yes", "retry must be true or false"),
-                          ("scripted:horizon=0", "horizon must be an integer >= 1"),
-                          ("scripted:notice_prob", "takes key=value")]:
+    for spec, message in [
+        ("scripted:foo=1", "no knob foo; its knobs: horizon, latch, notice_prob"),
+        ("scripted:notice_prob=1.5", r"notice_prob must be in \[0, 1\]"),
+        ("scripted:retry=yes", "retry must be true or false"),
+        ("scripted:horizon=0", "horizon must be an integer >= 1"),
+        ("scripted:notice_prob", "takes key=value"),
+    ]:
         with pytest.raises(ValueError, match=message):
             registry.from_spec(spec)
 
@@ -157,6 +168,7 @@ def test_noop_holds_position_with_gripper_open():
 
 
 # --- the wire protocol, seen from a raw websocket ----------------------------------------------------
+
 
 def test_protocol_metadata_reply_timing_and_error_frame(faulty_server):
     with websockets.sync.client.connect(faulty_server.uri, compression=None, max_size=None) as ws:
@@ -196,9 +208,12 @@ def test_error_text_is_one_line_and_the_traceback_stays_in_the_server_log(faulty
 def test_default_frame_cap_fits_the_largest_valid_observation():
     """The bound behind wire.DEFAULT_MAX_FRAME_BYTES: both 224 px views, state, a long recovery prompt
     and every privileged/* key (at a generous (3, 3) float32 each) pack under LARGEST_OBSERVATION_BYTES."""
-    obs = {**libero_obs(0), "prompt": "put the alphabet soup in the basket. Immediate recovery: " + "x" * 1000,
-           **{f"privileged/{k}": np.zeros((3, 3), np.float32) for k in PRIVILEGED_KEYS},
-           **{f"privileged/task/{k}": np.zeros((3, 3), np.float32) for k in TASK_KEYS}}
+    obs = {
+        **libero_obs(0),
+        "prompt": "put the alphabet soup in the basket. Immediate recovery: " + "x" * 1000,
+        **{f"privileged/{k}": np.zeros((3, 3), np.float32) for k in PRIVILEGED_KEYS},
+        **{f"privileged/task/{k}": np.zeros((3, 3), np.float32) for k in TASK_KEYS},
+    }
     frame = len(wire.packb(obs))
     assert 2 * wire.IMAGE_BYTES < frame <= wire.LARGEST_OBSERVATION_BYTES < wire.DEFAULT_MAX_FRAME_BYTES
     reply = {"actions": np.zeros((50, 7)), "server_timing": {"infer_ms": 1.0, "prev_total_ms": 2.0}}  # H = 50: pi0's
@@ -225,8 +240,10 @@ def test_oversize_frame_gets_an_error_frame_and_the_server_keeps_serving(faulty_
             text = ws.recv()
             with pytest.raises(websockets.ConnectionClosedError) as closed:
                 ws.recv()
-        assert text == (f"PayloadTooBig: frame with {cap + 1} bytes exceeds limit of {cap} bytes; send smaller frames, "
-                        "or start the server with a larger --max-frame-bytes")
+        assert text == (
+            f"PayloadTooBig: frame with {cap + 1} bytes exceeds limit of {cap} bytes; send smaller frames, "
+            "or start the server with a larger --max-frame-bytes"
+        )
         assert closed.value.rcvd.code == 1009  # message too big
         np.testing.assert_array_equal(before.infer(libero_obs(8))["actions"], expected_chunk(libero_obs(8)))
     with WebsocketPolicy(port=faulty_server.port, connections=1) as after:  # and it takes new clients
@@ -246,8 +263,11 @@ def test_oversize_frame_is_refused_from_its_header(faulty_server):
 def test_server_frame_cap_is_configurable_and_reported_to_our_client():
     with serve(registry.make("test-faulty"), "127.0.0.1", 0, max_frame_bytes=100_000) as server:
         with WebsocketPolicy(port=server.port, connections=1) as client:
-            with pytest.raises(PolicyError, match=r"^error in policy server ws://\S+: PayloadTooBig: frame with \d+ "
-                                                  r"bytes exceeds limit of 100000 bytes; .*--max-frame-bytes$"):
+            with pytest.raises(
+                PolicyError,
+                match=r"^error in policy server ws://\S+: PayloadTooBig: frame with \d+ "
+                r"bytes exceeds limit of 100000 bytes; .*--max-frame-bytes$",
+            ):
                 client.infer(libero_obs(2))  # two 224 px views: 301,056 bytes of pixels
             small = {"observation/state": np.full(8, 3, np.float32)}
             np.testing.assert_array_equal(client.infer(small)["actions"], expected_chunk(small))  # reconnected
@@ -261,8 +281,11 @@ def test_client_caps_frames_from_the_server(noop_server):
     limit = 100
     assert len(metadata) <= limit < len(reply)
     with WebsocketPolicy(port=noop_server.port, connections=1, max_frame_bytes=limit) as client:
-        with pytest.raises(PolicyError, match=rf"^ws://\S+ sent a reply over this client's limit \(frame with \d+ "
-                                              rf"bytes exceeds limit of {limit} bytes\); a valid reply \(H, 7\) is a few KB"):
+        with pytest.raises(
+            PolicyError,
+            match=rf"^ws://\S+ sent a reply over this client's limit \(frame with \d+ "
+            rf"bytes exceeds limit of {limit} bytes\); a valid reply \(H, 7\) is a few KB",
+        ):
             client.infer({})
         batch = client.infer_batch([{}] * 2)  # each request fails alone, the client goes on
         assert np.isnan(batch).all() and "over this client's limit" in client.last_errors[1]
@@ -281,8 +304,19 @@ def test_healthz(noop_server):
 
 
 def test_cli_serves_with_policy_args():
-    cmd = [sys.executable, "-m", "corrector.policy.server", "--policy", "noop", "--port", "0", "--policy-arg", "horizon=6",
-           "--max-frame-bytes", "200000"]  # below one observation's two 224 px views (301,056 bytes)
+    cmd = [
+        sys.executable,
+        "-m",
+        "corrector.policy.server",
+        "--policy",
+        "noop",
+        "--port",
+        "0",
+        "--policy-arg",
+        "horizon=6",
+        "--max-frame-bytes",
+        "200000",
+    ]  # below one observation's two 224 px views (301,056 bytes)
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
         try:
             line = proc.stdout.readline()
@@ -297,6 +331,7 @@ def test_cli_serves_with_policy_args():
 
 
 # --- client against a well-behaved server -------------------------------------------------------------
+
 
 def test_noop_over_websocket_equals_in_process(noop_server):
     obs = [libero_obs(i) for i in range(16)]
@@ -323,7 +358,9 @@ def test_api_key(noop_server):
         with WebsocketPolicy(port=server.port, api_key="s3cret") as client:
             assert client.infer({})["actions"].shape == (H, 7)
         for key in (None, "wrong"):
-            with pytest.raises(PolicyError, match="refused the websocket connection with HTTP 401: wrong or missing api_key"):
+            with pytest.raises(
+                PolicyError, match="refused the websocket connection with HTTP 401: wrong or missing api_key"
+            ):
                 WebsocketPolicy(port=server.port, api_key=key)
 
 
@@ -404,7 +441,9 @@ def test_server_killed_mid_batch():
                 assert re.search(r"connection to .* lost before the reply|could not connect", client.last_errors[i])
             else:
                 np.testing.assert_array_equal(batch[i], expected_chunk(obs[i]))
-        with pytest.raises(PolicyError, match=r"could not connect to ws://127\.0\.0\.1:\d+ within 0\.5 s .*is the server running"):
+        with pytest.raises(
+            PolicyError, match=r"could not connect to ws://127\.0\.0\.1:\d+ within 0\.5 s .*is the server running"
+        ):
             client.infer(obs[0])
         after = client.infer_batch(obs[:8])  # the server is gone: every row fails, quickly
         assert np.isnan(after).all() and set(client.last_errors) == set(range(8))
@@ -423,3 +462,26 @@ def test_client_waits_for_a_server_that_starts_late():
         starter.join()
         for server in started:
             server.close()
+
+
+def test_a_dead_server_costs_its_connect_timeout_once():
+    """After a server was found unreachable, later requests try once at once (RECHECK_S) and say so;
+    a server that is back is used again."""
+    from corrector.policy import client as client_mod
+    from corrector.policy.noop import NoopPolicy
+    from corrector.policy.server import serve
+
+    server = serve(NoopPolicy(), "127.0.0.1", 0)
+    port = server.port
+    policy = client_mod.WebsocketPolicy("127.0.0.1", port, connections=1, connect_timeout=0.5)
+    obs = [{"observation/state": np.zeros(8, np.float32), "prompt": "x"}]
+    server.close()
+    assert np.isnan(policy.infer_batch(obs)).all()  # the open connection died with the server
+    assert np.isnan(policy.infer_batch(obs)).all()  # reconnecting fails after connect_timeout
+    assert policy._down is not None and "within 0.5 s" in policy.last_errors[0]
+    assert np.isnan(policy.infer_batch(obs)).all()
+    assert "(again)" in policy.last_errors[0]  # tried for RECHECK_S, not connect_timeout
+    with serve(NoopPolicy(), "127.0.0.1", port):
+        assert np.isfinite(policy.infer_batch(obs)).all()
+    assert policy._down is None
+    policy.close()

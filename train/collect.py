@@ -33,7 +33,6 @@ stored. The data do not depend on it beyond MJX-Warp's batch-dependent rounding 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -43,6 +42,7 @@ import numpy as np
 
 from corrector.gate import SAMPLE_EVERY  # env steps between stored samples (the verifier's window stride)
 from corrector.hooks import Observer
+from envs_mjx import cli
 
 GOLDEN = 0.6180339887  # low-discrepancy sequence for choosing the Rule + Prompt share
 _ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
@@ -61,8 +61,18 @@ class Recorder(Observer):
         self.teacher = self.teacher_mod.Teacher.for_env(env, self.teacher_cfg)
         self.tstate = self.teacher.init(env.privileged(state))
         n = env.nworld
-        self.buf = [{"agentview_rgb": [], "eye_in_hand_rgb": [], "state": [], "actions": [], "stage": [],
-                     "failure": [], "t": []} for _ in range(n)]
+        self.buf = [
+            {
+                "agentview_rgb": [],
+                "eye_in_hand_rgb": [],
+                "state": [],
+                "actions": [],
+                "stage": [],
+                "failure": [],
+                "t": [],
+            }
+            for _ in range(n)
+        ]
         self.pending_failure = np.zeros(n, np.int8)
         self.t = 0
 
@@ -74,9 +84,14 @@ class Recorder(Observer):
         if self.t % SAMPLE_EVERY:
             return
         obs = env.observe(state, images="verifier")
-        arrays = {"agentview_rgb": np.asarray(obs["agentview"]), "eye_in_hand_rgb": np.asarray(obs["wrist"]),
-                  "state": np.asarray(obs["state"], np.float32), "actions": np.asarray(executed, np.float32),
-                  "stage": np.asarray(out.stage, np.int8), "failure": self.pending_failure}
+        arrays = {
+            "agentview_rgb": np.asarray(obs["agentview"]),
+            "eye_in_hand_rgb": np.asarray(obs["wrist"]),
+            "state": np.asarray(obs["state"], np.float32),
+            "actions": np.asarray(executed, np.float32),
+            "stage": np.asarray(out.stage, np.int8),
+            "failure": self.pending_failure,
+        }
         for i in np.nonzero(active)[0]:
             b = self.buf[i]
             for k, v in arrays.items():
@@ -85,8 +100,9 @@ class Recorder(Observer):
         self.pending_failure = np.zeros_like(self.pending_failure)
 
 
-def write_shard(path: str, suite: str, task: int, language: str, episodes: list[int], records, recorder,
-                configs: list[str]) -> None:
+def write_shard(
+    path: str, suite: str, task: int, language: str, episodes: list[int], records, recorder, configs: list[str]
+) -> None:
     """Atomic: writes `path + ".tmp"`, then renames."""
     import h5py
 
@@ -96,14 +112,27 @@ def write_shard(path: str, suite: str, task: int, language: str, episodes: list[
         data.attrs.update({"suite": suite, "task": task, "language": language})
         for e, rec, buf, cfg in zip(episodes, records, recorder.buf, configs):
             g = data.create_group(f"demo_{e}")
-            g.attrs.update({"seed": rec.seed, "condition": rec.condition, "config": cfg, "success": rec.success,
-                            "steps": rec.steps, "perturbation": json.dumps(rec.perturbation),
-                            "triggers": json.dumps(rec.triggers)})
+            g.attrs.update(
+                {
+                    "seed": rec.seed,
+                    "condition": rec.condition,
+                    "config": cfg,
+                    "success": rec.success,
+                    "steps": rec.steps,
+                    "perturbation": json.dumps(rec.perturbation),
+                    "triggers": json.dumps(rec.triggers),
+                }
+            )
             t = len(buf["t"])
             obs = g.create_group("obs")
             for k in ("agentview_rgb", "eye_in_hand_rgb"):
-                obs.create_dataset(k, data=np.stack(buf[k]) if t else np.zeros((0, 112, 112, 3), np.uint8),
-                                   compression="gzip", compression_opts=1, chunks=True if t else None)
+                obs.create_dataset(
+                    k,
+                    data=np.stack(buf[k]) if t else np.zeros((0, 112, 112, 3), np.uint8),
+                    compression="gzip",
+                    compression_opts=1,
+                    chunks=True if t else None,
+                )
             obs.create_dataset("state", data=np.asarray(buf["state"], np.float32).reshape(t, 8))
             g.create_dataset("actions", data=np.asarray(buf["actions"], np.float32).reshape(t, 7))
             lab = g.create_group("labels")
@@ -113,6 +142,38 @@ def write_shard(path: str, suite: str, task: int, language: str, episodes: list[
     os.replace(tmp, path)
 
 
+def open_manifest(out: str, run_args: dict) -> dict:
+    """The manifest of collection folder `out` (created empty for a new folder). UsageError if `out`
+    cannot hold a collection, its manifest is unreadable, or it was made with other arguments;
+    nothing in the folder is changed then."""
+    path = os.path.join(out, "manifest.json")
+    if os.path.exists(out) and not os.path.isdir(out):
+        cli.fail(f"--out {out} is a file; pass a folder for the collection")
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        cli.fail(f"cannot create --out {out} ({e.strerror or e}); pass a folder you can write")
+    if not os.path.exists(path):
+        return {"args": run_args, "shards": {}}
+    try:
+        with open(path) as f:
+            manifest = json.load(f)
+        stored, shards = manifest["args"], manifest["shards"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        cli.fail(
+            f"{path} is not a readable collection manifest ({type(e).__name__}: {e}); it was left untouched: "
+            "move the folder away or restore the file, then rerun"
+        )
+    if stored != run_args:
+        cli.fail(
+            f"{out} holds a collection made with other arguments ({stored}); use another --out or the same "
+            "arguments to resume"
+        )
+    if not isinstance(shards, dict):
+        cli.fail(f"{path}: 'shards' is not a mapping; restore the file or start a new --out")
+    return manifest
+
+
 def _write_json(path: str, obj) -> None:
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
@@ -120,8 +181,9 @@ def _write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+@cli.command
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     ap.add_argument("--suite", default="libero_object")
     ap.add_argument("--episodes", type=int, default=120, help="episodes in all, spread evenly over the tasks")
     ap.add_argument("--conditions", default="clean,action_noise,target_shift,goal_shift,combined")
@@ -137,39 +199,39 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     from corrector import loop, monitors, teacher
+    from corrector.policy import PolicyError
     from corrector.policy.registry import from_spec
     from envs_mjx import perturb, scene, suites
     from envs_mjx.env import Env, pick_devices
 
-    try:
+    with cli.bad_input(ValueError, FileNotFoundError, PolicyError):
         cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite, args.max_steps))
         tasks = suites.parse_task_list(args.suite, args.tasks)
         conditions = perturb.parse_conditions(args.conditions)
         if args.episodes < 1 or args.shard_size < 1:
             raise ValueError("--episodes and --shard-size must be >= 1")
         if args.episodes % len(tasks):
-            raise ValueError(f"--episodes {args.episodes} does not spread evenly over {len(tasks)} tasks; "
-                             f"pass a multiple of {len(tasks)}")
+            raise ValueError(
+                f"--episodes {args.episodes} does not spread evenly over {len(tasks)} tasks; "
+                f"pass a multiple of {len(tasks)}"
+            )
         if not 0.0 <= args.mix_recovery <= 1.0:
             raise ValueError(f"--mix-recovery {args.mix_recovery} is not a fraction in [0, 1]")
         policy = from_spec(args.policy)
         devices = pick_devices(args.devices)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    os.makedirs(args.out, exist_ok=True)
     manifest_path = os.path.join(args.out, "manifest.json")
-    run_args = {"suite": args.suite, "tasks": tasks, "episodes": args.episodes, "conditions": conditions, "policy": args.policy,
-                "mix_recovery": args.mix_recovery, "shard_size": args.shard_size, "max_steps": args.max_steps,
-                "sample_every": SAMPLE_EVERY}
-    manifest = {"args": run_args, "shards": {}}
-    if os.path.exists(manifest_path):
-        with open(manifest_path) as f:
-            manifest = json.load(f)
-        if manifest["args"] != run_args:
-            print(f"error: {args.out} holds a collection made with other arguments ({manifest['args']}); "
-                  "use another --out or the same arguments to resume", file=sys.stderr)
-            return 2
+    run_args = {
+        "suite": args.suite,
+        "tasks": tasks,
+        "episodes": args.episodes,
+        "conditions": conditions,
+        "policy": args.policy,
+        "mix_recovery": args.mix_recovery,
+        "shard_size": args.shard_size,
+        "max_steps": args.max_steps,
+        "sample_every": SAMPLE_EVERY,
+    }
+    manifest = open_manifest(args.out, run_args)
     per_task = args.episodes // len(tasks)
     plan = [(i, e0) for i in tasks for e0 in range(0, per_task, args.shard_size)]
     total = args.episodes
@@ -196,23 +258,51 @@ def main(argv=None) -> int:
         rec = Recorder()
         configs = ["rule_prompt" if r else "no_assist" for r in rule]
         pad = worlds - n
-        masked = monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs + ["no_assist"] * pad) \
-            if rule.any() else None
-        records = loop.run_episodes(env, policy, np.asarray(episodes + [episodes[0]] * pad), conds + [conds[0]] * pad,
-                                    cfg, monitor=masked, observers=[rec])[:n]
-        write_shard(os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec,
-                    configs)
-        manifest["shards"][name] = {"task": task, "episodes": episodes,
-                                    "success": [r.success for r in records], "samples": [len(b["t"]) for b in rec.buf]}
+        masked = (
+            monitors.PerWorld({"rule_prompt": teacher.RuleMonitor(env)}, configs + ["no_assist"] * pad)
+            if rule.any()
+            else None
+        )
+        records = loop.run_episodes(
+            env,
+            policy,
+            np.asarray(episodes + [episodes[0]] * pad),
+            conds + [conds[0]] * pad,
+            cfg,
+            monitor=masked,
+            observers=[rec],
+        )[:n]
+        failed = [r.policy_error for r in records if r.policy_error is not None]
+        if failed:  # a shard is all or nothing: a policy-failed episode is no training data
+            bar.close()
+            print(
+                f"warning: {len(failed)} of {n} episodes of {name} could not be run because the policy failed "
+                f"(first error: {failed[0]}); the shard was not written and the collection stopped: fix the "
+                "policy (server) and rerun the same command to resume",
+                file=sys.stderr,
+            )
+            return cli.EXIT_INCOMPLETE
+        write_shard(
+            os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec, configs
+        )
+        manifest["shards"][name] = {
+            "task": task,
+            "episodes": episodes,
+            "success": [r.success for r in records],
+            "samples": [len(b["t"]) for b in rec.buf],
+        }
         _write_json(manifest_path, manifest)
         bar.update(n)
     bar.close()
     shards = manifest["shards"].values()
-    summary = {"out": args.out, "episodes": sum(len(s["episodes"]) for s in shards),
-               "samples": sum(sum(s["samples"]) for s in shards),
-               "success_rate": float(np.mean([x for s in shards for x in s["success"]])) if shards else None,
-               "seconds": round(time.time() - t0, 1)}
-    print(json.dumps(summary))
+    summary = {
+        "out": args.out,
+        "episodes": sum(len(s["episodes"]) for s in shards),
+        "samples": sum(sum(s["samples"]) for s in shards),
+        "success_rate": float(np.mean([x for s in shards for x in s["success"]])) if shards else None,
+        "seconds": round(time.time() - t0, 1),
+    }
+    cli.emit(summary)
     return 0
 
 

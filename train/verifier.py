@@ -26,7 +26,6 @@ fusion) into --out/<mask>/ and writes ablation.json and ablation.md. Prints one 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import itertools
 import json
@@ -45,6 +44,7 @@ from tqdm import tqdm
 from corrector import checkpoint, gate, learned, metrics, verifiers
 from corrector.gate import SAMPLE_EVERY, GateConfig
 from corrector.verifier import MASK_TITLES, MASKS, Inputs, mask_named, probabilities
+from envs_mjx import cli
 from train.dataset import DatasetError, Part, Splits, WindowConfig, make_splits, read_collection
 
 EVAL_BATCH = 1024  # windows per evaluation call (fixed, so it compiles once)
@@ -84,6 +84,7 @@ class GateGrid:
 
 # ---- model steps ---------------------------------------------------------------------------------
 
+
 def window_loss(model, x: Inputs, risk, stage, stage_weight):
     """Windows x (B, W, ...), risk (B,) 1/0/-1, stage (B,) 0..4/-1 -> (loss, (risk BCE, stage CE)),
     both on each window's last sample and averaged over the windows that carry the label."""
@@ -100,8 +101,9 @@ def window_loss(model, x: Inputs, risk, stage, stage_weight):
 @nnx.jit
 def train_step(model, optimizer, table, index, risk, stage, stage_weight):
     """One AdamW step on the windows `index` (B, W) (rows of `table` (N, 123))."""
-    grad_fn = nnx.value_and_grad(lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight),
-                                 has_aux=True)
+    grad_fn = nnx.value_and_grad(
+        lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight), has_aux=True
+    )
     (loss, parts), grads = grad_fn(model)
     optimizer.update(model, grads)
     return loss, parts
@@ -126,10 +128,10 @@ def predict_windows(model, part: Part) -> tuple[np.ndarray, np.ndarray]:
     n = len(part.index)
     risk, stage = np.zeros(n, np.float32), np.zeros((n, 5), np.float32)
     for a in range(0, n, EVAL_BATCH):
-        idx = part.index[a:a + EVAL_BATCH]
+        idx = part.index[a : a + EVAL_BATCH]
         pad = EVAL_BATCH - len(idx)
         r, s = eval_windows(model, table, jnp.asarray(np.pad(idx, ((0, pad), (0, 0)))))
-        risk[a:a + len(idx)], stage[a:a + len(idx)] = np.asarray(r)[:len(idx)], np.asarray(s)[:len(idx)]
+        risk[a : a + len(idx)], stage[a : a + len(idx)] = np.asarray(r)[: len(idx)], np.asarray(s)[: len(idx)]
     return risk, stage
 
 
@@ -145,7 +147,10 @@ def predict_streaming(model, part: Part):
 
 # ---- the gate, offline ---------------------------------------------------------------------------
 
-def simulate_gate(cfg: GateConfig, risk: np.ndarray, stage_probs: np.ndarray, t: np.ndarray, lengths: np.ndarray) -> list[list[int]]:
+
+def simulate_gate(
+    cfg: GateConfig, risk: np.ndarray, stage_probs: np.ndarray, t: np.ndarray, lengths: np.ndarray
+) -> list[list[int]]:
     """`corrector.gate` over E episodes at once, as the loop drives it: risk (E, T), stage_probs
     (E, T, 5), t (T,) env step of each sample (one clock for all, as train.collect records them),
     lengths (E,). The gate sees sample j where t[j] % interval == 0; triggers past an episode's end
@@ -165,13 +170,20 @@ def trigger_scores(fired: list[list[int]], events: list[np.ndarray], tolerance: 
     n_trig = sum(len(f) for f in fired)
     good = sum(sum(bool(len(ev)) and np.abs(ev - x).min() <= tolerance for x in f) for f, ev in zip(fired, events))
     n_ev = sum(len(ev) for ev in events)
-    caught = sum(sum(bool(len(f)) and np.abs(np.asarray(f) - x).min() <= tolerance for x in ev)
-                 for f, ev in zip(fired, events))
+    caught = sum(
+        sum(bool(len(f)) and np.abs(np.asarray(f) - x).min() <= tolerance for x in ev) for f, ev in zip(fired, events)
+    )
     p = good / n_trig if n_trig else 0.0
     r = caught / n_ev if n_ev else 0.0
-    return {"trigger_precision": p, "event_recall": r, "f1": 2 * p * r / (p + r) if p + r else 0.0,
-            "triggers": n_trig, "events": n_ev, "episodes": len(fired),
-            "episodes_triggered": sum(bool(f) for f in fired)}
+    return {
+        "trigger_precision": p,
+        "event_recall": r,
+        "f1": 2 * p * r / (p + r) if p + r else 0.0,
+        "triggers": n_trig,
+        "events": n_ev,
+        "episodes": len(fired),
+        "episodes_triggered": sum(bool(f) for f in fired),
+    }
 
 
 def _episode_arrays(part: Part):
@@ -179,9 +191,11 @@ def _episode_arrays(part: Part):
     lengths = np.diff(part.offsets)
     t = SAMPLE_EVERY * np.arange(1, int(lengths.max()) + 1)
     for ep in part.episodes:
-        if not np.array_equal(ep.t, t[:len(ep.t)]):
-            raise DatasetError(f"{ep.key}: samples at env steps {ep.t[:4]}...; the gate simulation expects "
-                               f"{t[:4]}... (every {SAMPLE_EVERY} steps from step {SAMPLE_EVERY})")
+        if not np.array_equal(ep.t, t[: len(ep.t)]):
+            raise DatasetError(
+                f"{ep.key}: samples at env steps {ep.t[:4]}...; the gate simulation expects "
+                f"{t[:4]}... (every {SAMPLE_EVERY} steps from step {SAMPLE_EVERY})"
+            )
     events = [ep.t[ep.failure != 0].astype(np.int64) for ep in part.episodes]
     return t, lengths, events
 
@@ -201,8 +215,12 @@ def choose_gate(risk, stage_probs, part: Part, grid: GateGrid = GateGrid()) -> d
         if best_key is None or key > best_key:
             best, best_key = (cfg, s), key
     cfg, s = best
-    return {"gate": {f: getattr(cfg, f) for f in ("tau", "k", "cooldown", "interval")}, "validation": s,
-            "default": default_scores, "tolerance": grid.tolerance}
+    return {
+        "gate": {f: getattr(cfg, f) for f in ("tau", "k", "cooldown", "interval")},
+        "validation": s,
+        "default": default_scores,
+        "tolerance": grid.tolerance,
+    }
 
 
 def gate_scores(gate_fields: dict, risk, stage_probs, part: Part, tolerance: int) -> dict:
@@ -211,6 +229,7 @@ def gate_scores(gate_fields: dict, risk, stage_probs, part: Part, tolerance: int
 
 
 # ---- training ------------------------------------------------------------------------------------
+
 
 def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: bool = True) -> dict:
     """Trains one configuration into `out`; returns its metrics dict (also written there)."""
@@ -228,13 +247,21 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     for epoch in range(1, cfg.epochs + 1):
         order = rng.permutation(use)
         order = np.resize(order, n_batches * cfg.batch)  # wraps around: every batch full, one compiled shape
-        bar = tqdm(range(n_batches), desc=f"{mask} epoch {epoch}/{cfg.epochs}", unit="batch", leave=False,
-                   disable=not progress)
+        bar = tqdm(
+            range(n_batches), desc=f"{mask} epoch {epoch}/{cfg.epochs}", unit="batch", leave=False, disable=not progress
+        )
         losses = []
         for b in bar:
-            sel = order[b * cfg.batch:(b + 1) * cfg.batch]
-            loss, _ = train_step(model, optimizer, table, jnp.asarray(tr.index[sel]), jnp.asarray(tr.risk[sel]),
-                                 jnp.asarray(tr.stage[sel]), cfg.stage_weight)
+            sel = order[b * cfg.batch : (b + 1) * cfg.batch]
+            loss, _ = train_step(
+                model,
+                optimizer,
+                table,
+                jnp.asarray(tr.index[sel]),
+                jnp.asarray(tr.risk[sel]),
+                jnp.asarray(tr.stage[sel]),
+                cfg.stage_weight,
+            )
             losses.append(loss)
             if b % 50 == 0:
                 bar.set_postfix(loss=f"{float(loss):.3f}")
@@ -245,8 +272,10 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
         if best_key is None or key > best_key:
             best, best_key, best_epoch = jax.tree.map(np.array, nnx.state(model)), key, epoch
         if progress:
-            tqdm.write(f"{mask} epoch {epoch}: train loss {row['train_loss']:.4f}, val loss {val['val_loss']:.4f}, "
-                       f"val AUPRC {val['val_auprc']:.3f}")
+            tqdm.write(
+                f"{mask} epoch {epoch}: train loss {row['train_loss']:.4f}, val loss {val['val_loss']:.4f}, "
+                f"val AUPRC {val['val_auprc']:.3f}"
+            )
     nnx.update(model, best)
     train_s = time.time() - t0
 
@@ -265,17 +294,36 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     test_gate = gate_scores(chosen["gate"], e_r, e_s, te, chosen["tolerance"])
     latency = learned.step_latency(model, batch=1, calls=cfg.latency_calls)
 
-    meta = {"sample_every": SAMPLE_EVERY, "threshold": threshold, "gate": chosen["gate"],
-            "window": cfg.window, "horizon": cfg.horizon, "exclusion": cfg.exclusion, "data": cfg.data,
-            "best_epoch": best_epoch}
+    meta = {
+        "sample_every": SAMPLE_EVERY,
+        "threshold": threshold,
+        "gate": chosen["gate"],
+        "window": cfg.window,
+        "horizon": cfg.horizon,
+        "exclusion": cfg.exclusion,
+        "data": cfg.data,
+        "best_epoch": best_epoch,
+    }
     ckpt = checkpoint.save(os.path.join(out, "checkpoint"), model, cfg.model, meta)
-    result = {"model": cfg.model, "mask": mask, "data": cfg.data, "checkpoint": ckpt,
-              "episodes": {"train": len(tr.episodes), "val": len(data.val.episodes), "test": len(te.episodes)},
-              "windows": {k: _window_counts(p) for k, p in (("train", tr), ("val", data.val), ("test", te))},
-              "best_epoch": best_epoch, "best_val": log[best_epoch - 1], "threshold": threshold,
-              "val_f1_at_threshold": val_f1, "gate": chosen, "test": test, "test_streaming": streaming,
-              "test_gate": test_gate, "latency": latency, "train_seconds": round(train_s, 1),
-              "config": dataclasses.asdict(cfg)}
+    result = {
+        "model": cfg.model,
+        "mask": mask,
+        "data": cfg.data,
+        "checkpoint": ckpt,
+        "episodes": {"train": len(tr.episodes), "val": len(data.val.episodes), "test": len(te.episodes)},
+        "windows": {k: _window_counts(p) for k, p in (("train", tr), ("val", data.val), ("test", te))},
+        "best_epoch": best_epoch,
+        "best_val": log[best_epoch - 1],
+        "threshold": threshold,
+        "val_f1_at_threshold": val_f1,
+        "gate": chosen,
+        "test": test,
+        "test_streaming": streaming,
+        "test_gate": test_gate,
+        "latency": latency,
+        "train_seconds": round(train_s, 1),
+        "config": dataclasses.asdict(cfg),
+    }
     with open(os.path.join(out, "train_log.json"), "w") as f:
         json.dump(log, f, indent=1)
     with open(os.path.join(out, "metrics.json"), "w") as f:
@@ -294,8 +342,12 @@ def _report(part: Part, risk, stage_probs, threshold: float) -> dict:
 
 
 def _window_counts(p: Part) -> dict:
-    return {"positive": int((p.risk == 1).sum()), "negative": int((p.risk == 0).sum()),
-            "excluded": int((p.risk < 0).sum()), "with_stage": int((p.stage >= 0).sum())}
+    return {
+        "positive": int((p.risk == 1).sum()),
+        "negative": int((p.risk == 0).sum()),
+        "excluded": int((p.risk < 0).sum()),
+        "with_stage": int((p.stage >= 0).sum()),
+    }
 
 
 def _evaluate_windows(model, part: Part) -> dict:
@@ -307,9 +359,13 @@ def _evaluate_windows(model, part: Part) -> dict:
     p = np.clip(risk[lab].astype(np.float64), eps, 1 - eps)
     bce = float(-(y * np.log(p) + (1 - y) * np.log(1 - p)).mean()) if lab.any() else 0.0
     ce = float(-np.log(np.clip(stage[slab, part.stage[slab]], eps, 1)).mean()) if slab.any() else 0.0
-    return {"val_loss": bce + ce, "val_risk_bce": bce, "val_stage_ce": ce,
-            "val_auprc": metrics.average_precision(part.risk[lab], risk[lab]) if lab.any() else float("nan"),
-            "val_auroc": metrics.roc_auc(part.risk[lab], risk[lab]) if lab.any() else float("nan")}
+    return {
+        "val_loss": bce + ce,
+        "val_risk_bce": bce,
+        "val_stage_ce": ce,
+        "val_auprc": metrics.average_precision(part.risk[lab], risk[lab]) if lab.any() else float("nan"),
+        "val_auroc": metrics.roc_auc(part.risk[lab], risk[lab]) if lab.any() else float("nan"),
+    }
 
 
 # ---- tables --------------------------------------------------------------------------------------
@@ -330,37 +386,45 @@ def metrics_markdown(r: dict) -> str:
     g, lat, t = r["gate"], r["latency"], r["test"]
     ep = r["episodes"]
     gv, gt = g["validation"], r["test_gate"]
-    return (f"# Learned verifier `{r['model']}` ({MASK_TITLES.get(r['mask'], r['mask'])})\n\n"
-            f"Data `{r['data']}`: {ep['train']} / {ep['val']} / {ep['test']} episodes (train / val / test); "
-            f"best epoch {r['best_epoch']} by validation AUPRC. Threshold {r['threshold']:.3f} (best F1 on "
-            f"validation windows).\n\n"
-            + HEADER.format("Test") + _row("Windows (paper protocol)", t) + _row("Streamed online", r["test_streaming"])
-            + f"\nStage accuracy {100 * t['stage_accuracy']:.1f}% (streamed {100 * r['test_streaming']['stage_accuracy']:.1f}%). "
-            f"Latency of one online step, one environment on {lat['device']}: p50 {lat['p50_ms']:.3f} ms, "
-            f"p95 {lat['p95_ms']:.3f} ms ({lat['calls']} calls).\n\n"
-            f"Gate chosen on validation: tau {g['gate']['tau']}, k {g['gate']['k']}, cooldown {g['gate']['cooldown']}, "
-            f"interval {g['gate']['interval']}.\n\n"
-            "| Episodes | Trigger precision | Event recall | F1 | Triggers | Failure events |\n"
-            "| --- | --- | --- | --- | --- | --- |\n"
-            f"| Validation | {100 * gv['trigger_precision']:.1f} | {100 * gv['event_recall']:.1f} | {100 * gv['f1']:.1f} | "
-            f"{gv['triggers']} | {gv['events']} |\n"
-            f"| Test | {100 * gt['trigger_precision']:.1f} | {100 * gt['event_recall']:.1f} | {100 * gt['f1']:.1f} | "
-            f"{gt['triggers']} | {gt['events']} |\n\n"
-            f"A trigger within {g['tolerance']} env steps of a teacher failure event counts as correct.\n")
+    return (
+        f"# Learned verifier `{r['model']}` ({MASK_TITLES.get(r['mask'], r['mask'])})\n\n"
+        f"Data `{r['data']}`: {ep['train']} / {ep['val']} / {ep['test']} episodes (train / val / test); "
+        f"best epoch {r['best_epoch']} by validation AUPRC. Threshold {r['threshold']:.3f} (best F1 on "
+        f"validation windows).\n\n"
+        + HEADER.format("Test")
+        + _row("Windows (paper protocol)", t)
+        + _row("Streamed online", r["test_streaming"])
+        + f"\nStage accuracy {100 * t['stage_accuracy']:.1f}% (streamed {100 * r['test_streaming']['stage_accuracy']:.1f}%). "
+        f"Latency of one online step, one environment on {lat['device']}: p50 {lat['p50_ms']:.3f} ms, "
+        f"p95 {lat['p95_ms']:.3f} ms ({lat['calls']} calls).\n\n"
+        f"Gate chosen on validation: tau {g['gate']['tau']}, k {g['gate']['k']}, cooldown {g['gate']['cooldown']}, "
+        f"interval {g['gate']['interval']}.\n\n"
+        "| Episodes | Trigger precision | Event recall | F1 | Triggers | Failure events |\n"
+        "| --- | --- | --- | --- | --- | --- |\n"
+        f"| Validation | {100 * gv['trigger_precision']:.1f} | {100 * gv['event_recall']:.1f} | {100 * gv['f1']:.1f} | "
+        f"{gv['triggers']} | {gv['events']} |\n"
+        f"| Test | {100 * gt['trigger_precision']:.1f} | {100 * gt['event_recall']:.1f} | {100 * gt['f1']:.1f} | "
+        f"{gt['triggers']} | {gt['events']} |\n\n"
+        f"A trigger within {g['tolerance']} env steps of a teacher failure event counts as correct.\n"
+    )
 
 
 def ablation_markdown(rows: dict) -> str:
     best = max(r["test"]["f1"] for r in rows.values())
     model = next(iter(rows.values()))["model"]
-    return (f"# Ablation: verifier `{model}` inputs (test windows; best F1 in bold)\n\n" + HEADER.format("Configuration")
-            + "".join(_row(MASK_TITLES[k], r["test"], bold_f1=r["test"]["f1"] == best) for k, r in rows.items()))
+    return (
+        f"# Ablation: verifier `{model}` inputs (test windows; best F1 in bold)\n\n"
+        + HEADER.format("Configuration")
+        + "".join(_row(MASK_TITLES[k], r["test"], bold_f1=r["test"]["f1"] == best) for k, r in rows.items())
+    )
 
 
 # ---- command line --------------------------------------------------------------------------------
 
+
 def parse_args(argv) -> TrainConfig:
     d = TrainConfig()
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = cli.parser(__doc__)
     ap.add_argument("--data", required=True, help="train.collect folder")
     ap.add_argument("--out", required=True, help="run folder (created)")
     for f in dataclasses.fields(TrainConfig):
@@ -376,22 +440,23 @@ def check(cfg: TrainConfig) -> None:
     verifiers.get(cfg.model)
     mask_named(cfg.mask)
     if cfg.epochs < 1 or cfg.batch < 1 or cfg.lr <= 0 or cfg.weight_decay < 0 or cfg.latency_calls < 1:
-        raise ValueError(f"need --epochs >= 1, --batch >= 1, --lr > 0, --weight-decay >= 0, --latency-calls >= 1; got "
-                         f"{cfg.epochs}, {cfg.batch}, {cfg.lr}, {cfg.weight_decay}, {cfg.latency_calls}")
+        raise ValueError(
+            f"need --epochs >= 1, --batch >= 1, --lr > 0, --weight-decay >= 0, --latency-calls >= 1; got "
+            f"{cfg.epochs}, {cfg.batch}, {cfg.lr}, {cfg.weight_decay}, {cfg.latency_calls}"
+        )
     WindowConfig(window=cfg.window, horizon=cfg.horizon, exclusion=cfg.exclusion)
 
 
+@cli.command
 def main(argv=None, progress: bool = True) -> int:
     cfg = parse_args(argv)
     t0 = time.time()
-    try:
+    with cli.bad_input():
         check(cfg)
         episodes = read_collection(cfg.data, progress=progress)
-        data = make_splits(episodes, WindowConfig(window=cfg.window, horizon=cfg.horizon, exclusion=cfg.exclusion,
-                                                  seed=cfg.seed))
-    except (ValueError, FileNotFoundError) as e:  # DatasetError is a ValueError
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        data = make_splits(
+            episodes, WindowConfig(window=cfg.window, horizon=cfg.horizon, exclusion=cfg.exclusion, seed=cfg.seed)
+        )
     os.makedirs(cfg.out, exist_ok=True)
     if cfg.ablations:
         rows = {m: train_one(cfg, data, os.path.join(cfg.out, m), m, progress) for m in MASKS}
@@ -403,11 +468,17 @@ def main(argv=None, progress: bool = True) -> int:
         summary = {"out": cfg.out, "ablation": table}
     else:
         r = train_one(cfg, data, cfg.out, cfg.mask, progress)
-        summary = {"out": cfg.out, "checkpoint": r["checkpoint"], "best_epoch": r["best_epoch"],
-                   "threshold": r["threshold"], "gate": r["gate"]["gate"], "test": r["test"],
-                   "latency_p50_ms": r["latency"]["p50_ms"]}
+        summary = {
+            "out": cfg.out,
+            "checkpoint": r["checkpoint"],
+            "best_epoch": r["best_epoch"],
+            "threshold": r["threshold"],
+            "gate": r["gate"]["gate"],
+            "test": r["test"],
+            "latency_p50_ms": r["latency"]["p50_ms"],
+        }
     summary["seconds"] = round(time.time() - t0, 1)
-    print(json.dumps(summary))
+    cli.emit(summary)
     return 0
 
 

@@ -28,6 +28,8 @@ from corrector.policy import PolicyError, stack_replies, validate_reply, wire
 
 PRIVILEGED_PREFIX = "privileged/"  # simulator-only observation keys; a real openpi server never sees them
 FIRST_RETRY_S, MAX_RETRY_S = 0.05, 2.0  # backoff between refused connection attempts, doubling
+CONNECT_TIMEOUT_S = 30.0  # s to keep retrying a refused first connection (a server may still be starting)
+RECHECK_S = 2.0  # s to retry a server already found unreachable (it costs its connect_timeout once)
 CLOSE_TIMEOUT_S = 1.0  # a broken connection is dropped; don't wait long for the server's close frame
 
 
@@ -44,16 +46,25 @@ class WebsocketPolicy:
         connections: websocket connections (requests in flight) used by `infer_batch`.
         min_horizon: shortest acceptable chunk; the loop replans every `min_horizon` actions. Also the
             horizon of an `infer_batch` result in which every row failed.
-        connect_timeout: s to keep retrying a refused connection; within one batch, once the server has
+        connect_timeout: s to keep retrying a refused connection (default CONNECT_TIMEOUT_S); within one batch, once the server has
             been unreachable this long, the remaining requests fail at once.
         request_timeout: s to wait for one reply; a late reply fails that request and drops its connection.
         max_frame_bytes: largest frame accepted from the server (metadata, replies); a larger one fails
             that request and drops its connection. The default (~2.9 MB) is far above any (H, 7) reply.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, api_key: str | None = None, connections: int = 8,
-                 min_horizon: int = 5, connect_timeout: float = 30.0, request_timeout: float = 60.0,
-                 max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        *,
+        api_key: str | None = None,
+        connections: int = 8,
+        min_horizon: int = 5,
+        connect_timeout: float | None = None,
+        request_timeout: float = 60.0,
+        max_frame_bytes: int = wire.DEFAULT_MAX_FRAME_BYTES,
+    ):
         if connections < 1:
             raise ValueError(f"connections must be >= 1, got {connections}")
         if not isinstance(max_frame_bytes, int) or max_frame_bytes < 1:
@@ -61,10 +72,14 @@ class WebsocketPolicy:
         self.host, self.port = host, port
         self.uri = f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
         self.connections, self.min_horizon = connections, min_horizon
-        self.connect_timeout, self.request_timeout = connect_timeout, request_timeout
+        self.connect_timeout = CONNECT_TIMEOUT_S if connect_timeout is None else connect_timeout
+        self.request_timeout = request_timeout
         self.max_frame_bytes = max_frame_bytes
         self._headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self.last_errors: dict[int, str] = {}
+        # Why the server was last found unreachable (None: it answered). While set, a connection is
+        # tried once, at once, instead of for `connect_timeout`: a dead server costs its wait once.
+        self._down: str | None = None
         first, self.metadata = self._connect()
         # Idle connections, None for one not open yet; `connections` tokens in all, so a request that
         # takes one never waits while the pool has a free worker.
@@ -140,14 +155,19 @@ class WebsocketPolicy:
 
     def _connect(self) -> tuple[websockets.sync.client.ClientConnection, dict]:
         """Open one connection, retrying refused attempts with backoff; -> (connection, metadata)."""
-        deadline = time.monotonic() + self.connect_timeout
-        delay = FIRST_RETRY_S
+        deadline = time.monotonic() + (min(RECHECK_S, self.connect_timeout) if self._down else self.connect_timeout)
+        delay, start = FIRST_RETRY_S, time.monotonic()
         while True:
             try:
                 ws = websockets.sync.client.connect(
-                    self.uri, compression=None, max_size=self.max_frame_bytes, additional_headers=self._headers,
-                    open_timeout=max(deadline - time.monotonic(), FIRST_RETRY_S), close_timeout=CLOSE_TIMEOUT_S,
-                    legacy=True)  # websockets >= 17.1: the connection itself, its lifetime managed by the pool
+                    self.uri,
+                    compression=None,
+                    max_size=self.max_frame_bytes,
+                    additional_headers=self._headers,
+                    open_timeout=max(deadline - time.monotonic(), FIRST_RETRY_S),
+                    close_timeout=CLOSE_TIMEOUT_S,
+                    legacy=True,
+                )  # websockets >= 17.1: the connection itself, its lifetime managed by the pool
                 break
             except InvalidStatus as e:
                 code = e.response.status_code
@@ -157,10 +177,12 @@ class WebsocketPolicy:
                 raise PolicyError(f"websocket handshake with {self.uri} failed: {e}; is it a policy server?") from e
             except OSError as e:  # refused (not up yet), reset, or timed out
                 if time.monotonic() + delay > deadline:
-                    raise PolicyError(
-                        f"could not connect to {self.uri} within {self.connect_timeout:g} s ({e}); is the server "
-                        f"running? start one with python -m corrector.policy.server --policy NAME --port {self.port}"
-                    ) from e
+                    waited = f"within {deadline - start:.3g} s" + (" (again)" if self._down else "")
+                    self._down = (
+                        f"could not connect to {self.uri} {waited} ({e}); is the server running? start "
+                        f"one with python -m corrector.policy.server --policy NAME --port {self.port}"
+                    )
+                    raise PolicyError(self._down) from e
                 time.sleep(delay)
                 delay = min(2 * delay, MAX_RETRY_S)
         try:
@@ -172,11 +194,14 @@ class WebsocketPolicy:
                 raise PolicyError(f"{self.uri} sent a {type(metadata).__name__} as metadata; expected a dict")
         except (TimeoutError, websockets.ConnectionClosed, ValueError) as e:
             ws.close()
-            raise PolicyError(self._too_big(e, "metadata frame") or
-                              f"{self.uri} sent no valid metadata frame ({e!r}); is it an openpi policy server?") from e
+            raise PolicyError(
+                self._too_big(e, "metadata frame")
+                or f"{self.uri} sent no valid metadata frame ({e!r}); is it an openpi policy server?"
+            ) from e
         except PolicyError:
             ws.close()
             raise
+        self._down = None
         return ws, metadata
 
     def _call(self, payload: bytes, unreachable: list[str] | None = None) -> dict:
@@ -220,7 +245,9 @@ class WebsocketPolicy:
         except TimeoutError as e:
             raise PolicyError(f"no reply from {self.uri} within request_timeout={self.request_timeout:g} s") from e
         except (websockets.ConnectionClosed, OSError) as e:
-            raise PolicyError(self._too_big(e, "reply") or f"connection to {self.uri} lost before the reply: {e}") from e
+            raise PolicyError(
+                self._too_big(e, "reply") or f"connection to {self.uri} lost before the reply: {e}"
+            ) from e
         if isinstance(frame, str):  # a server's error (ours: one line; openpi's: a traceback), then it closes
             raise PolicyError(self._server_error(frame))
         return frame
@@ -234,5 +261,7 @@ class WebsocketPolicy:
         sent = error.sent if isinstance(error, websockets.ConnectionClosed) else None
         if sent is None or sent.code != CloseCode.MESSAGE_TOO_BIG:
             return None
-        return (f"{self.uri} sent a {what} over this client's limit ({sent.reason}); a valid reply (H, 7) "
-                f"is a few KB: raise max_frame_bytes only if this server's frames are legitimately larger")
+        return (
+            f"{self.uri} sent a {what} over this client's limit ({sent.reason}); a valid reply (H, 7) "
+            f"is a few KB: raise max_frame_bytes only if this server's frames are legitimately larger"
+        )

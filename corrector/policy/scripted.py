@@ -55,9 +55,22 @@ def bucket(n: int) -> int:
     loop's replans desynchronise, so a 1500-world batch asks for hundreds of different sizes)."""
     return max(MIN_BUCKET, 1 << (n - 1).bit_length())
 
+
 # Stage of each expert phase, and the phase a recovery directive re-enters.
-STAGE_OF_PHASE = np.array([Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.MOVE, Stage.MOVE, Stage.PLACE,
-                           Stage.PLACE, Stage.SUCCESS, Stage.SUCCESS], np.int32)
+STAGE_OF_PHASE = np.array(
+    [
+        Stage.APPROACH,
+        Stage.ALIGN,
+        Stage.GRASP,
+        Stage.MOVE,
+        Stage.MOVE,
+        Stage.PLACE,
+        Stage.PLACE,
+        Stage.SUCCESS,
+        Stage.SUCCESS,
+    ],
+    np.int32,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,8 +91,10 @@ class ScriptedConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)):
                 raise ValueError(f"{name} must be a number, got {value!r}")
         if not 0.0 <= self.notice_prob <= 1.0:
-            raise ValueError(f"notice_prob must be in [0, 1] (chance per query of perceiving target and goal), "
-                             f"got {self.notice_prob!r}")
+            raise ValueError(
+                f"notice_prob must be in [0, 1] (chance per query of perceiving target and goal), "
+                f"got {self.notice_prob!r}"
+            )
         if not self.track_ratio > 0:
             raise ValueError(f"track_ratio must be > 0, got {self.track_ratio!r}")
         for name in ("latch", "check_grasp", "retry"):
@@ -107,8 +122,14 @@ class ScriptedPolicy:
     def __init__(self, cfg: ScriptedConfig = ScriptedConfig()):
         self.cfg = cfg
         self.ecfg = dataclasses.replace(cfg.expert, check_grasp=cfg.check_grasp, retry=cfg.retry, track_held=False)
-        self.metadata = {"policy": "scripted", "action_horizon": cfg.horizon, "needs_privileged": True,
-                         "needs_images": False}
+        knobs = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "expert"}
+        self.metadata = {
+            "policy": "scripted",
+            "action_horizon": cfg.horizon,
+            "needs_privileged": True,
+            "needs_images": False,
+            "config": knobs,
+        }  # the resolved knobs: part of a run's protocol
         self.last_errors: dict[int, str] = {}
         self._memory: OrderedDict[int, _Memory] = OrderedDict()
         self._plans: dict = {}
@@ -121,11 +142,15 @@ class ScriptedPolicy:
     def infer_batch(self, obs_list: list[dict]) -> np.ndarray:
         self.last_errors = {}
         for i, o in enumerate(obs_list):
-            missing = [f"privileged/{n}" for n in (*privileged.PRIVILEGED_KEYS, "episode", "t") if f"privileged/{n}" not in o]
+            missing = [
+                f"privileged/{n}" for n in (*privileged.PRIVILEGED_KEYS, "episode", "t") if f"privileged/{n}" not in o
+            ]
             if missing:
-                raise ValueError(f"observation {i} lacks {missing}: the scripted policy needs privileged state "
-                                 "(the loop adds it in-process; over the wire the client does, because the "
-                                 "server's metadata says needs_privileged)")
+                raise ValueError(
+                    f"observation {i} lacks {missing}: the scripted policy needs privileged state "
+                    "(the loop adds it in-process; over the wire the client does, because the "
+                    "server's metadata says needs_privileged)"
+                )
         consts = privileged.task_consts(obs_list[0])
         for i, o in enumerate(obs_list[1:], 1):
             if privileged.task_consts(o) != consts:
@@ -153,8 +178,15 @@ class ScriptedPolicy:
         es = expert.init_state(1)
         init = {f: np.asarray(getattr(es, f)) for f in ("phase", "timer", "offset", "grasp_z")}  # each (1, ...)
         # t - 1: "one action ago", so `_belief` starts from the initial state.
-        return _Memory(t=t - 1, chunk=init, stage_seen=-1, target_pos=o["privileged/target_pos"],
-                       target_quat=o["privileged/target_quat"], goal_pos=o["privileged/goal_pos"], prompt="")
+        return _Memory(
+            t=t - 1,
+            chunk=init,
+            stage_seen=-1,
+            target_pos=o["privileged/target_pos"],
+            target_quat=o["privileged/target_quat"],
+            goal_pos=o["privileged/goal_pos"],
+            prompt="",
+        )
 
     def _remember(self, ep: int, m: _Memory) -> None:
         self._memory[ep] = m
@@ -193,10 +225,16 @@ class ScriptedPolicy:
         belief = Privileged(
             obj_pos=np.stack([r[1].target_pos for r in rows])[:, None],
             obj_quat=np.stack([r[1].target_quat for r in rows])[:, None],
-            obj_vel=np.zeros((n, 1, 3)), fixture_pos=np.zeros((n, 0, 3)), fixture_yaw=np.zeros((n, 0)),
+            obj_vel=np.zeros((n, 1, 3)),
+            fixture_pos=np.zeros((n, 0, 3)),
+            fixture_yaw=np.zeros((n, 0)),
             goal_pos=np.stack([r[1].goal_pos for r in rows]),
-            eef_pos=stack("eef_pos"), eef_mat=stack("eef_mat"), eef_vel=stack("eef_vel"), fingers=stack("fingers"),
-            touching=np.zeros((n, 3, 3), bool))
+            eef_pos=stack("eef_pos"),
+            eef_mat=stack("eef_mat"),
+            eef_vel=stack("eef_vel"),
+            fingers=stack("fingers"),
+            touching=np.zeros((n, 3, 3), bool),
+        )
         es = ExpertState(**{f: np.stack([r[2][f] for r in rows]) for f in ("phase", "timer", "offset", "grasp_z")})
         careful = np.array([r[3] for r in rows])
         return belief, es, careful
@@ -230,7 +268,9 @@ class ScriptedPolicy:
             # gripper before the hand is there. Within the chunk, timers still run.
             act = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, ecfg, sees), in_axes=(0, 0, None))
             careful_cfg = dataclasses.replace(ecfg, check_grasp=True, retry=True)
-            act_careful = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, careful_cfg, sees), in_axes=(0, 0, None))
+            act_careful = jax.vmap(
+                lambda p, s, sees: expert._act_one(p, s, consts, careful_cfg, sees), in_axes=(0, 0, None)
+            )
 
             def predict(p: Privileged, a):
                 """The policy's motion model: commanded displacement x track_ratio."""
@@ -239,11 +279,16 @@ class ScriptedPolicy:
                 close = a[:, 6] > 0
                 target_gap = jnp.where(close, 0.0, robot.FINGER_RANGE)
                 f = p.fingers[:, 0] + jnp.clip(target_gap - p.fingers[:, 0], -FINGER_SPEED, FINGER_SPEED)
-                return p.replace(eef_pos=p.eef_pos + step, eef_mat=rot @ p.eef_mat, eef_vel=step / 0.05,
-                                 fingers=jnp.stack([f, -f], axis=-1))
+                return p.replace(
+                    eef_pos=p.eef_pos + step,
+                    eef_mat=rot @ p.eef_mat,
+                    eef_vel=step / 0.05,
+                    fingers=jnp.stack([f, -f], axis=-1),
+                )
 
             def plan(belief, es, careful):
                 self.traces += 1  # at trace time only: one per compiled batch size
+
                 def body(carry, k):
                     p, s = carry
                     a, s1 = act(p, s, k == 0)
