@@ -21,18 +21,9 @@ cells success % with the absolute change against No Assistance in points, "(+12.
 mean of the condition columns; its interval is Wilson's on the pooled counts. "all" pools the
 episodes of every suite.
 
-Gate diagnostics, per configuration and condition, each episode paired with the No Assistance
-episode of the same (suite, task, condition, seed) when the store has it:
-
-- trigger precision: true triggers / triggers of paired episodes, where a trigger is *true* when its
-  paired No Assistance episode failed (the episode needed help; which step fired is not judged);
-- recovery success: episodes with >= 1 trigger that succeeded / episodes with >= 1 trigger;
-- interventions per episode and recovery actions per episode (means over all episodes);
-- median trigger step: the env step at which triggers fired (early ones, in the window where
-  target shifts happen, are a verifier reacting to the time in the episode more than to the scene);
-- false triggers: triggers on episodes No Assistance solved, per solved episode, and the share of
-  solved episodes with any; rescued / broken: episodes No Assistance failed that succeed / solved
-  that fail.
+Gate diagnostics (trigger precision, recovery success, interventions and recovery actions per
+episode, median trigger step, false triggers, rescued / broken), each episode paired with the No
+Assistance episode of the same (suite, task, condition, seed): defined in `eval.stats`.
 
 Videos re-simulate the episode from its seed under the folder's protocol (the same episode id, so
 the stand-in policy draws the same), both 112 px views side by side (agent view, wrist), every
