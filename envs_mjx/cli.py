@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import importlib
 import json
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -72,6 +73,28 @@ def bad_input(*kinds: type[BaseException]) -> Iterator[None]:
 def fail(message: str) -> None:
     """Stops the command for bad input: `message` says what was wrong and what to do."""
     raise UsageError(message)
+
+
+def add_allow_module(ap: argparse.ArgumentParser) -> None:
+    """`--allow-module PKG.MOD` (repeatable): the explicit opt-in to import the user's own modules
+    (e.g. ones that register verifier variants). A checkpoint never imports code by itself."""
+    ap.add_argument(
+        "--allow-module",
+        action="append",
+        default=[],
+        metavar="PKG.MOD",
+        help="import this module of yours first (it registers a verifier variant a checkpoint names); "
+        "repeatable; nothing is imported because a file names it",
+    )
+
+
+def import_allowed(modules: Sequence[str]) -> None:
+    """Imports the `--allow-module` modules; UsageError naming one that cannot be imported."""
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError as e:
+            fail(f"--allow-module {name}: cannot import it ({e}); pass a module on the Python path")
 
 
 def emit(result: dict) -> None:

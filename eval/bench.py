@@ -303,9 +303,11 @@ def main(argv=None):
     v = sub.add_parser("verifier", help="latency of one online Learned Verifier step")
     v.add_argument("--model", default="gru", help="registered verifier variant (fresh weights)")
     v.add_argument("--checkpoint", default=None, help="a train.verifier checkpoint or run folder instead")
+    cli.add_allow_module(v)
     v.add_argument("--batch", type=int, default=1, help="environments per step (4096 for the GPU figure)")
     v.add_argument("--calls", type=int, default=1000)
     args = ap.parse_args(argv)
+    cli.import_allowed(getattr(args, "allow_module", []))
     if args.what == "verifier":
         if args.batch < 1 or args.calls < 1:
             ap.error("--batch and --calls must be >= 1")

@@ -125,6 +125,7 @@ def _parser() -> argparse.ArgumentParser:
         help="instead of a report: how FOLDER's episodes agree with OTHER's (text and a JSON line)",
     )
     ap.add_argument("--video", action="append", default=[], help="suite:task:config:condition:seed (repeatable)")
+    cli.add_allow_module(ap)
     ap.add_argument("--policy", default=None, help="policy for the videos (default: the folder's)")
     ap.add_argument(
         "--verifier",
@@ -137,6 +138,7 @@ def _parser() -> argparse.ArgumentParser:
 @cli.command
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    cli.import_allowed(args.allow_module)
     with cli.bad_input():
         if args.compare:
             return _compare(args.folder, args.compare)

@@ -339,6 +339,13 @@ def check_verifier(configs, path: str | None) -> dict | None:
         import corrector.learned  # noqa: F401  (fail here, before any env is built)
     except ImportError as e:
         raise ConfigError(f"learned_prompt needs corrector.learned, which failed to import ({e})") from None
+    from corrector import checkpoint, verifiers
+
+    try:  # the variant it names must be registered (or its module allowed): checked before any env is built
+        meta = checkpoint.read_meta(path)
+        verifiers.get(meta.get("model") if isinstance(meta, dict) else None)
+    except (ValueError, TypeError, OSError) as e:
+        raise ConfigError(f"verifier checkpoint {path}: {e}") from None
     return {"path": os.path.abspath(path), "sha256": checkpoint_hash(path)}
 
 
@@ -524,6 +531,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
         help="per suite, configuration and condition, spread evenly over the tasks",
     )
     ap.add_argument("--verifier", default=None, help="learned verifier checkpoint (needed by learned_prompt)")
+    cli.add_allow_module(ap)
     ap.add_argument("--policy", default=DEFAULTS["policy"], help="embedded policy name or ws://host:port")
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
     ap.add_argument(
@@ -565,6 +573,7 @@ def main(argv=None, after_batch=None) -> int:
     ap = cli.parser(__doc__)
     add_arguments(ap)
     args = ap.parse_args(argv)
+    cli.import_allowed(args.allow_module)
     with cli.bad_input(ConfigError, store_mod.StoreError):
         return _run(args, after_batch)
 

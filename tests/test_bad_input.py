@@ -6,7 +6,9 @@ so none of these compiles a scene)."""
 from __future__ import annotations
 
 import importlib
+import json
 import os
+import shutil
 
 import pytest
 
@@ -48,6 +50,9 @@ CASES = [
     ("eval.run", lambda p: ["--out", str(p / "r"), "--policy", "scripted:notice_prob=abc"], "notice_prob"),
     ("eval.run", lambda p: ["--out", str(p / "r"), "--max-policy-errors", "-1"], "--max-policy-errors"),
     ("eval.run", lambda p: ["--out", str(p / "r"), "--suites", "libero_nowhere"], "libero_nowhere"),
+    ("eval.run", lambda p: ["--configs", "learned_prompt", "--verifier", _evil_checkpoint(p), "--out", str(p / "r")],
+     "--allow-module somepkg.evil"),
+    ("eval.run", lambda p: ["--allow-module", "nope.mod", "--out", str(p / "r")], "--allow-module nope.mod"),
     ("train.collect", lambda p: ["--out", _write(p / "afile", b"x")], "is a file"),
     ("train.collect", lambda p: ["--out", _manifest(p / "c", b"{not json")], "not a readable collection manifest"),
     ("train.collect", lambda p: ["--out", str(p / "c"), "--policy", "scripted:horizon=abc"], "horizon"),
@@ -63,6 +68,16 @@ CASES = [
     ("corrector.policy.server", lambda p: ["--policy", "noop", "--policy-arg", "hz=3"], "takes no argument 'hz'"),
     ("corrector.policy.server", lambda p: ["--max-frame-bytes", "0"], "--max-frame-bytes"),
 ]
+
+
+def _evil_checkpoint(root) -> str:
+    """A copy of a shipped checkpoint whose verifier.json names a module no one allowed."""
+    src = os.path.join(os.path.dirname(__file__), "..", "docs", "results", "verifiers", "object", "checkpoint")
+    dst = root / "evil"
+    shutil.copytree(src, dst)
+    meta = json.loads((dst / "verifier.json").read_text())
+    (dst / "verifier.json").write_text(json.dumps({**meta, "model": "somepkg.evil:gru"}))
+    return str(dst)
 
 
 def _manifest(folder, content: bytes) -> str:

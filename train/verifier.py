@@ -432,7 +432,10 @@ def parse_args(argv) -> TrainConfig:
             continue
         ap.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(d, f.name)), default=getattr(d, f.name))
     ap.add_argument("--ablations", action="store_true", help="train all five input configurations")
-    return TrainConfig(**vars(ap.parse_args(argv)))
+    cli.add_allow_module(ap)
+    args = vars(ap.parse_args(argv))
+    cli.import_allowed(args.pop("allow_module"))  # a --model pkg.mod:name variant needs its module allowed
+    return TrainConfig(**args)
 
 
 def check(cfg: TrainConfig) -> None:
@@ -449,6 +452,7 @@ def check(cfg: TrainConfig) -> None:
 
 @cli.command
 def main(argv=None, progress: bool = True) -> int:
+    """`python -m train.verifier`; `progress` False hides the bars (tests)."""
     cfg = parse_args(argv)
     t0 = time.time()
     with cli.bad_input():
