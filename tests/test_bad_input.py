@@ -50,8 +50,11 @@ CASES = [
     ("eval.run", lambda p: ["--out", str(p / "r"), "--policy", "scripted:notice_prob=abc"], "notice_prob"),
     ("eval.run", lambda p: ["--out", str(p / "r"), "--max-policy-errors", "-1"], "--max-policy-errors"),
     ("eval.run", lambda p: ["--out", str(p / "r"), "--suites", "libero_nowhere"], "libero_nowhere"),
-    ("eval.run", lambda p: ["--configs", "learned_prompt", "--verifier", _evil_checkpoint(p), "--out", str(p / "r")],
-     "--allow-module somepkg.evil"),
+    (
+        "eval.run",
+        lambda p: ["--configs", "learned_prompt", "--verifier", _evil_checkpoint(p), "--out", str(p / "r")],
+        "--allow-module somepkg.evil",
+    ),
     ("eval.run", lambda p: ["--allow-module", "nope.mod", "--out", str(p / "r")], "--allow-module nope.mod"),
     ("train.collect", lambda p: ["--out", _write(p / "afile", b"x")], "is a file"),
     ("train.collect", lambda p: ["--out", _manifest(p / "c", b"{not json")], "not a readable collection manifest"),
