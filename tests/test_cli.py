@@ -78,7 +78,8 @@ def entry_points() -> list[pathlib.Path]:
         p
         for pkg in PACKAGES
         for p in (ROOT / pkg).rglob("*.py")
-        if re.search(r'^if __name__ == "__main__":', p.read_text(), flags=re.M)
+        if str(p.relative_to(ROOT)) not in FOREIGN
+        and re.search(r'^if __name__ == "__main__":', p.read_text(), flags=re.M)
     )
 
 

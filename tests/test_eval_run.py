@@ -464,6 +464,7 @@ def test_shards_partition_the_grid_and_keep_its_seeds():
     assert sum(p.total() for p in shards) == whole.total() == 2 * 10 * 2 * 2 * 2
 
 
+@pytest.mark.slow  # runs eval.run in a subprocess (four host devices), which the conftest guard cannot see
 def test_devices_all_gives_the_records_of_one_device(tmp_path):
     """Four host-platform devices (XLA_FLAGS): one batch of 8 worlds split 2 per device gives the
     records of one device running the same pieces as batches of 2."""
