@@ -11,6 +11,8 @@ from envs_mjx import cli
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("envs_mjx", "corrector", "train", "eval")
+# Scripts run by another interpreter (the original LIBERO's venv), which cannot import the project.
+FOREIGN = {"envs_mjx/reference_worker.py"}
 
 
 @cli.command
