@@ -274,10 +274,6 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     )
 
 
-# The names corrector.policy (privileged, scripted) still reads; drop once it uses the public ones.
-_TaskConsts, _consts, _act_one = TaskConsts, task_consts, act_one
-
-
 def rollout(
     env: Env,
     keys: jax.Array,

@@ -21,7 +21,7 @@ TASK_KEYS = ("half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "rob
 def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
     """Batch `Privileged` (N worlds) -> one dict of `privileged/*` keys (without episode and t)
     per world in `idx` (default: all)."""
-    k = expert._consts(env)
+    k = expert.task_consts(env)
     idx = np.arange(priv.eef_pos.shape[0]) if idx is None else np.asarray(idx)
     a = {
         "target_pos": priv.obj_pos[:, k.target],
@@ -46,10 +46,10 @@ def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
     return [{**{f"privileged/{n}": v[j] for n, v in a.items()}, **task} for j in range(len(idx))]
 
 
-def task_consts(obs: dict) -> expert._TaskConsts:
+def task_consts(obs: dict) -> expert.TaskConsts:
     g = lambda n: obs[f"privileged/task/{n}"]  # noqa: E731
     rim = np.asarray(g("rim_dir"), np.float64)
-    return expert._TaskConsts(
+    return expert.TaskConsts(
         target=0,
         half=tuple(float(v) for v in g("half")),
         grasp="rim" if bool(g("grasp_rim")) else "body",

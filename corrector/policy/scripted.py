@@ -266,10 +266,10 @@ class ScriptedPolicy:
             # Stage changes that need to see a position reached are decided on the observation at
             # query time only: a motion model running ahead of the lagging arm would close the
             # gripper before the hand is there. Within the chunk, timers still run.
-            act = jax.vmap(lambda p, s, sees: expert._act_one(p, s, consts, ecfg, sees), in_axes=(0, 0, None))
+            act = jax.vmap(lambda p, s, sees: expert.act_one(p, s, consts, ecfg, sees), in_axes=(0, 0, None))
             careful_cfg = dataclasses.replace(ecfg, check_grasp=True, retry=True)
             act_careful = jax.vmap(
-                lambda p, s, sees: expert._act_one(p, s, consts, careful_cfg, sees), in_axes=(0, 0, None)
+                lambda p, s, sees: expert.act_one(p, s, consts, careful_cfg, sees), in_axes=(0, 0, None)
             )
 
             def predict(p: Privileged, a):
