@@ -276,6 +276,17 @@ def bench_verifier(model: str, checkpoint: str | None, batch: int, calls: int) -
     }
 
 
+def _counts(text: str, flag: str) -> list[int]:
+    """ "1024,4096" -> [1024, 4096]; ValueError saying what to pass."""
+    try:
+        counts = [int(x) for x in text.split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise ValueError(f"{flag} {text!r}: expected comma-separated positive integers such as 1024,4096")
+    return counts
+
+
 @cli.command
 def main(argv=None):
     ap = cli.parser(__doc__)
@@ -343,13 +354,12 @@ def main(argv=None):
     rows = []
     from envs_mjx.env import pick_devices
 
-    try:
+    with cli.bad_input():
         pools = [None] if args.devices is None else [pick_devices(c) for c in args.devices.split(",")]
-    except ValueError as e:
-        ap.error(str(e))
+        worlds = _counts(args.worlds, "--worlds")
     for devs in pools:
         c = len(devs) if devs else None
-        for w in [int(x) for x in args.worlds.split(",")]:
+        for w in worlds:
             total = w * (c or 1)
             r = bench_env(args.suite, args.task, total, args.steps, args.render, devs)
             base = next((b for b in rows if b["worlds"] // b["devices"] == w), None) if c else None
