@@ -259,7 +259,7 @@ def _given_folder(entry: CacheEntry, folder: pathlib.Path) -> pathlib.Path:
 
 
 @contextlib.contextmanager
-def _locked(path: pathlib.Path, busy_message: str) -> Iterator[None]:
+def locked(path: pathlib.Path, busy_message: str) -> Iterator[None]:
     """An exclusive lock on ``path`` (created if needed), held for the block, across processes.
 
     Prints ``busy_message`` if another process holds it, then waits.
@@ -281,7 +281,7 @@ def _fetch(entry: CacheEntry, target: pathlib.Path) -> None:
     root = target.parent
     root.mkdir(parents=True, exist_ok=True)
     busy = f"waiting for another process fetching {entry.what} into {target}"
-    with _locked(root / f".{entry.folder}.lock", busy):
+    with locked(root / f".{entry.folder}.lock", busy):
         if target.is_dir():  # another process fetched it while we waited
             return
         partial_prefix = f".{entry.folder}.partial-"

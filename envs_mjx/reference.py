@@ -38,8 +38,6 @@ worker runs single-threaded BLAS (``OMP_NUM_THREADS=1`` unless set), so its step
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import json
 import os
 import pathlib
@@ -47,7 +45,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -232,25 +230,10 @@ def ensure_venv() -> pathlib.Path:
         return _python(venv)
     if not _stamp_matches(venv):
         venv.parent.mkdir(parents=True, exist_ok=True)
-        with _locked(venv.parent / f".{VENV_FOLDER}.lock", f"waiting for another process creating {venv}"):
+        with libero_data.locked(venv.parent / f".{VENV_FOLDER}.lock", f"waiting for another process creating {venv}"):
             if not _stamp_matches(venv):  # another process may have built it while we waited
                 _build(venv)
     return _python(venv)
-
-
-@contextlib.contextmanager
-def _locked(path: pathlib.Path, busy_message: str) -> Iterator[None]:
-    """An exclusive lock on ``path`` for the block, across processes; says so if it has to wait."""
-    with open(path, "a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            _progress(busy_message)
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _build(venv: pathlib.Path) -> None:
