@@ -144,17 +144,23 @@ def controller_check(suite: str, task: int, init: int, steps: int, workdir: path
     stem = libero_data.task_order(suite)[task]
     state = libero_data.init_states(suite, stem)[init]
     if state.shape != (1 + m.nq + m.nv,):
-        raise ValueError(f"{suite} task {task}: initial state has {state.shape[0]} values; the model has 1 + {m.nq} + {m.nv}")
+        raise ValueError(
+            f"{suite} task {task}: initial state has {state.shape[0]} values; the model has 1 + {m.nq} + {m.nv}"
+        )
     cfg = osc.OSCConfig()
     consts = osc.model_consts(m, cfg)
     mx = mjx.put_model(m, impl="warp")
     dx = mjx.make_data(m, impl="warp", naconmax=NACONMAX, njmax=NJMAX)
-    dx = dx.replace(time=jnp.asarray(state[0]), qpos=jnp.asarray(state[1 : 1 + m.nq]), qvel=jnp.asarray(state[1 + m.nq :]))
+    dx = dx.replace(
+        time=jnp.asarray(state[0]), qpos=jnp.asarray(state[1 : 1 + m.nq]), qvel=jnp.asarray(state[1 + m.nq :])
+    )
+
+    fingers = np.asarray([m.jnt_qposadr[m.joint(n).id] for n in ("gripper0_finger_joint1", "gripper0_finger_joint2")])
 
     @jax.jit
     def run(dx, actions):
         dx = mjx.forward(mx, dx)
-        ctl = osc.reset(cfg, consts, dx)
+        ctl = osc.libero_reset(cfg, consts, mx, dx)  # LIBERO's controller after set_init_state
 
         def body(carry, action):
             d, c = carry
@@ -164,7 +170,6 @@ def controller_check(suite: str, task: int, init: int, steps: int, workdir: path
         (_, _), (eef, grip) = jax.lax.scan(body, (dx, ctl), actions)
         return dx.site_xpos[consts.site], eef, grip
 
-    fingers = np.asarray([m.jnt_qposadr[m.joint(n).id] for n in ("gripper0_finger_joint1", "gripper0_finger_joint2")])
     t0 = time.time()
     eef0, eef, grip = jax.block_until_ready(run(dx, jnp.asarray(actions, dtype=jnp.float32)))
     port_eef = np.concatenate([np.asarray(eef0)[None], np.asarray(eef)])
@@ -178,10 +183,10 @@ def controller_check(suite: str, task: int, init: int, steps: int, workdir: path
         "name": stem,
         "init": init,
         "steps": steps,
-        "hand_error_mm_mean": round(float(hand_mm[1:].mean()), 3),
-        "hand_error_mm_max": round(float(hand_mm[1:].max()), 3),
-        "hand_error_mm_per_step": np.round(hand_mm, 3).tolist(),
-        "gripper_error_mm_max": round(float(grip_mm.max()), 4),
+        "hand_error_mm_mean": round(float(hand_mm[1:].mean()), 4),
+        "hand_error_mm_max": round(float(hand_mm[1:].max()), 4),
+        "hand_error_mm_per_step": np.round(hand_mm, 4).tolist(),
+        "gripper_error_mm_max": round(float(grip_mm.max()), 5),
         "reference_hand_travel_mm_per_step_mean": round(float(travel.mean()), 2),
         "targets_met": bool(hand_mm[1:].mean() <= HAND_MEAN_MM and hand_mm[1:].max() <= HAND_MAX_MM),
         "warp_seconds": round(time.time() - t0, 1),
@@ -225,8 +230,8 @@ def main(argv=None) -> int:
                 r = controller_check(args.suite, t, args.init, args.steps, workdir)
                 rows.append(r)
                 print(
-                    f"{args.suite} task {t}: hand error {r['hand_error_mm_mean']:.2f} mm mean, "
-                    f"{r['hand_error_mm_max']:.2f} mm max over {r['steps']} steps (targets {HAND_MEAN_MM}, "
+                    f"{args.suite} task {t}: hand error {r['hand_error_mm_mean']:.4f} mm mean, "
+                    f"{r['hand_error_mm_max']:.4f} mm max over {r['steps']} steps (targets {HAND_MEAN_MM}, "
                     f"{HAND_MAX_MM}); gripper {r['gripper_error_mm_max']:.3f} mm max",
                     flush=True,
                 )
