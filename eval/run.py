@@ -120,9 +120,8 @@ STREAM_ORDER = ("combined", "action_noise", "target_shift", "goal_shift", "clean
 COMMIT_EVERY_S = 5.0  # a refilled stream commits the episodes that ended at most this often
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
-_ENVS: collections.OrderedDict = (
-    collections.OrderedDict()
-)  # (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
+# (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
+_ENVS: collections.OrderedDict = collections.OrderedDict()
 
 
 class ConfigError(ValueError):
@@ -638,10 +637,10 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
     commits = _Commits(store, device, failures, after_batch)
     stopped = None
     with store, tqdm(total=plan.total(), unit="ep", desc="eval.run", dynamic_ncols=True) as bar:
-        if store.errored():
+        errored = store.errored()
+        if errored:
             bar.write(
-                f"{args.out}: {store.errored()} stored episodes carry a policy error; running them again",
-                file=sys.stderr,
+                f"{args.out}: {errored} stored episodes carry a policy error; running them again", file=sys.stderr
             )
         done = {s: store.done_keys(s) for s in plan.suites}
         bar.update(sum(len(done[s] & grid[s]) for s in plan.suites))

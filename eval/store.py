@@ -101,16 +101,14 @@ class Store:
         once learned_prompt joins a run). Without `protocol` the store must exist (for reading).
         """
         path = os.path.join(folder, FILENAME)
-        if os.path.exists(folder) and not os.path.isdir(folder):
-            raise StoreError(f"{folder} is a file, not a results folder; pass a folder path to --out")
+        _results_folder(folder, create=protocol is not None)
         if protocol is None and not os.path.exists(path):
             raise FileNotFoundError(f"no {FILENAME} in {folder}; write one with python -m eval.run --out {folder}")
         if os.path.exists(path):
             _check_header(path)
         try:
-            os.makedirs(folder, exist_ok=True)
             conn = sqlite3.connect(path, timeout=LOCK_TIMEOUT_S)
-        except (OSError, sqlite3.OperationalError) as e:
+        except sqlite3.OperationalError as e:
             raise StoreError(f"cannot create {path} ({e}); pass an --out folder you can write") from e
         try:
             with conn:
@@ -224,12 +222,7 @@ def writer_lock(folder: str, shard: str | None = None) -> Iterator[None]:
     of the same `shard`, "I/N") fails at once with StoreError, before it changes anything. Shards of
     one folder write side by side (their keys are disjoint); a run without a shard excludes every
     other writer. The lock is an advisory `flock`, released when the process ends however it ends."""
-    if os.path.exists(folder) and not os.path.isdir(folder):
-        raise StoreError(f"{folder} is a file, not a results folder; pass a folder path to --out")
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError as e:
-        raise StoreError(f"cannot create {folder} ({e.strerror or e}); pass an --out folder you can write") from e
+    _results_folder(folder, create=True)
     path = os.path.join(folder, LOCK_NAME)
     files = []
     try:
@@ -273,6 +266,17 @@ def row(
         "device": device,
         "finished_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
+
+
+def _results_folder(folder: str, create: bool) -> None:
+    """StoreError if `folder` is a file; with `create`, makes it (StoreError if it cannot be made)."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise StoreError(f"{folder} is a file, not a results folder; pass a folder path to --out")
+    if create:
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as e:
+            raise StoreError(f"cannot create {folder} ({e.strerror or e}); pass an --out folder you can write") from e
 
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"  # the first 16 bytes of every SQLite 3 database file
