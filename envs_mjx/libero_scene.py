@@ -1,0 +1,474 @@
+"""LIBERO's scenes compiled from LIBERO's own assets: the MuJoCo model the original LIBERO builds.
+
+    scene = libero_scene.build("libero_object", 0)
+    scene.model            # mujoco.MjModel in LIBERO's joint order: its initial states load directly
+    scene.objects          # movable objects, LIBERO's order ("alphabet_soup_1", ...)
+    scene.fixtures         # fixtures, LIBERO's order ("wooden_cabinet_1", ...)
+
+The original builds a scene by assembling MJCF trees (robosuite 1.4's ``MujocoXML`` merging,
+LIBERO's problem classes, arenas and object classes) and compiling the result; this module makes
+the same tree from the same files, following the rules in :mod:`envs_mjx.mjcf`:
+
+1. the world template (robosuite's ``base.xml``: solver options, ``timestep`` 2 ms);
+2. the arena of the task's problem class (LIBERO's ``scenes/*.xml`` with its floor and wall
+   textures; the table sized and placed as LIBERO's ``TableArena``), the problem class's cameras
+   (``agentview`` ...), and one box site per workspace region of the BDDL file;
+3. robosuite's Panda (``robot0_``: joint damping, friction loss, armature as robosuite sets them)
+   with its mount (``mount0_``; LIBERO's floor scenes use robosuite's null mount) and the Panda
+   gripper (``gripper0_``), its base placed where the problem class puts it;
+4. the BDDL file's objects, then its fixtures, each from its asset file (``<name>_`` prefix,
+   root body ``<name>_main``; objects get a free joint ``<name>_joint0`` with damping 0.0005,
+   fixtures none);
+
+then places the fixtures as LIBERO's ``reset`` does with openpi's seed (:mod:`envs_mjx.libero_place`)
+and hides what the original hides after compiling. ``tests/test_libero_scene.py`` checks the
+compiled model field by field against the original's own (``python -m envs_mjx.reference
+--save-xml``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+import pathlib
+import re
+import xml.etree.ElementTree as ET
+
+import mujoco
+import numpy as np
+
+from envs_mjx import bddl, libero_data, mjcf
+from envs_mjx.bddl import ProblemClass, TaskSpec
+
+__all__ = ["LiberoScene", "ObjectKind", "Layout", "LAYOUTS", "build", "compile_xml", "object_kind"]
+
+#: robosuite's physics step (``macros.SIMULATION_TIMESTEP``) [s].
+TIMESTEP = 0.002
+#: Panda joint damping LIBERO's MountedPanda / OnTheGroundPanda set (forced) [N m s/rad].
+PANDA_DAMPING = (0.1, 0.1, 0.1, 0.1, 0.1, 0.01, 0.01)
+#: robosuite's ``RobotModel`` defaults for joints that set none: friction loss, damping [N m (s)/rad].
+ROBOT_FRICTIONLOSS = 0.1
+ROBOT_DAMPING = 0.1
+#: Free-joint damping of LIBERO's movable objects [N s/m].
+OBJECT_JOINT_DAMPING = "0.0005"
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """What one LIBERO problem class fixes about a scene (``libero/envs/problems/*.py``).
+
+    Attributes:
+        workspace: the fixture name the BDDL regions of the workspace target (``"floor"``,
+            ``"main_table"``); also the skipped fixture category's instance.
+        workspace_category: the fixture category LIBERO does not load as an object.
+        arena: ``"floor"`` (``EmptyArena``) or ``"table"`` (``TableArena``).
+        scene_xml: the arena file under the assets folder.
+        mounted: robosuite's Rethink mount under the Panda (False: robosuite's null mount).
+        workspace_offset: the problem class's workspace origin [m].
+        z_offset: height above the workspace surface that placements start at [m].
+        table_full_size: the table's full extents (table arenas) [m].
+        table_friction: the table's sliding, torsional, rolling friction.
+        cameras: camera name -> (pos [m], quat wxyz) the problem class sets.
+        floor_style, wall_style: LIBERO's texture styles (``arenas/style.py``).
+    """
+
+    workspace: str
+    workspace_category: str
+    arena: str
+    scene_xml: str
+    mounted: bool
+    workspace_offset: tuple[float, float, float]
+    z_offset: float
+    cameras: dict
+    table_full_size: tuple[float, float, float] | None = None
+    table_friction: tuple[float, float, float] = (0.6, 0.005, 0.0001)
+    floor_style: str = "light-gray"
+    wall_style: str = "light-gray-plaster"
+
+    def robot_base(self) -> np.ndarray:
+        """Where the problem class puts the robot's base (``base_xpos_offset``) [m]."""
+        if self.arena == "floor":
+            return np.array((-0.6, 0, 0), dtype=object)
+        return np.array((-0.16 - self.table_full_size[0] / 2, 0, 0), dtype=object)
+
+
+# The agent-view camera of both tabletop and floor scenes looks down at the workspace with the
+# same tilt; LIBERO's values, verbatim.
+_AGENTVIEW_QUAT = (0.6380177736282349, 0.3048497438430786, 0.30484986305236816, 0.6380177736282349)
+_GALLERY = ((2.844547668904445, 2.1279684793440667, 3.128616846013882),
+            (0.42261379957199097, 0.23374411463737488, 0.41646939516067505, 0.7702690958976746))  # fmt: skip
+
+LAYOUTS: dict[ProblemClass, Layout] = {
+    ProblemClass.FLOOR: Layout(
+        workspace="floor",
+        workspace_category="floor",
+        arena="floor",
+        scene_xml="scenes/libero_floor_base_style.xml",
+        mounted=False,
+        workspace_offset=(0, 0, -0.035),
+        z_offset=-0.025,
+        cameras={
+            "agentview": (
+                (0.8965773716836134, 5.216182733499864e-07, 0.65),
+                (0.6182166934013367, 0.3432307541370392, 0.3432314395904541, 0.6182177066802979),
+            ),
+            "frontview": ((1.0, 0.0, 0.65), (0.56, 0.43, 0.43, 0.56)),
+            "galleryview": _GALLERY,
+        },
+    ),
+    ProblemClass.TABLETOP: Layout(
+        workspace="main_table",
+        workspace_category="table",
+        arena="table",
+        scene_xml="scenes/libero_tabletop_base_style.xml",
+        mounted=True,
+        workspace_offset=(0, 0, 0.90),
+        z_offset=0.01 - 0.05,
+        table_full_size=(1.0, 1.2, 0.05),
+        cameras={
+            "agentview": ((0.6586131746834771, 0.0, 1.6103500240372423), _AGENTVIEW_QUAT),
+            "frontview": ((1.0, 0.0, 1.48), (0.56, 0.43, 0.43, 0.56)),
+            "galleryview": _GALLERY,
+        },
+    ),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectKind:
+    """How LIBERO makes one object category (its class in ``libero/envs/objects``).
+
+    Attributes:
+        category: BDDL category, e.g. ``"akita_black_bowl"``.
+        xml: the asset file, relative to the assets folder.
+        rotation: the class's placement rotation range (min, max) [rad], or per-axis ranges.
+        rotation_axis: the axis that rotation turns about (None: several, per ``rotation``).
+    """
+
+    category: str
+    xml: str
+    rotation: tuple | dict
+    rotation_axis: str | None
+
+
+_HALF_PI = np.pi / 2
+# Families: the asset folder and the family's default placement rotation (LIBERO's base classes).
+_FAMILIES = {
+    "hope": ("stable_hope_objects/{c}/{c}.xml", (_HALF_PI, _HALF_PI), "x"),
+    "scanned": ("stable_scanned_objects/{c}/{c}.xml", (_HALF_PI, _HALF_PI), "x"),
+    "turbosquid": ("turbosquid_objects/{c}/{c}.xml", (0, 0), "x"),
+    "articulated": ("articulated_objects/{c}.xml", (np.pi / 4, _HALF_PI), "x"),
+}
+# category -> family, and the classes that override their family's rotation (LIBERO's values).
+_CATEGORIES = {
+    **dict.fromkeys(
+        ("alphabet_soup", "bbq_sauce", "butter", "chocolate_pudding", "cookies", "cream_cheese", "ketchup",
+         "milk", "new_salad_dressing", "orange_juice", "salad_dressing", "tomato_sauce"), "hope"),
+    **dict.fromkeys(
+        ("akita_black_bowl", "basket", "chefmate_8_frypan", "glazed_rim_porcelain_ramekin", "plate",
+         "white_bowl"), "scanned"),
+    **dict.fromkeys(
+        ("black_book", "desk_caddy", "moka_pot", "porcelain_mug", "red_coffee_mug", "white_yellow_mug",
+         "wine_bottle", "wine_rack", "wooden_tray", "wooden_two_layer_shelf", "yellow_book"), "turbosquid"),
+    **dict.fromkeys(("flat_stove", "microwave", "white_cabinet", "wooden_cabinet"), "articulated"),
+}  # fmt: skip
+_ROTATIONS = {
+    "alphabet_soup": ((_HALF_PI, _HALF_PI), "z"),
+    "butter": ((0.0, 0.0), "x"),
+    "chocolate_pudding": ((0.0, 0.0), "x"),
+    "cream_cheese": ((0.0, 0.0), "x"),
+    "new_salad_dressing": ({"x": (_HALF_PI, _HALF_PI), "z": (_HALF_PI, _HALF_PI)}, None),
+    "black_book": ((-_HALF_PI, -np.pi / 4), "x"),
+    "yellow_book": ((-_HALF_PI, -np.pi / 4), "x"),
+    "porcelain_mug": ((-_HALF_PI, -_HALF_PI), "x"),
+    "red_coffee_mug": ((-_HALF_PI, -_HALF_PI), "x"),
+    "white_yellow_mug": ((-_HALF_PI, -_HALF_PI), "x"),
+    "flat_stove": ((0, 0), "y"),
+}
+
+
+def object_kind(category: str) -> ObjectKind:
+    """LIBERO's recipe for ``category``; a clear error for a category it has no class for here."""
+    family = _CATEGORIES.get(category)
+    if family is None:
+        raise ValueError(
+            f"object category {category!r} is not one the port can build yet; known: {', '.join(sorted(_CATEGORIES))}"
+        )
+    pattern, rotation, axis = _FAMILIES[family]
+    rotation, axis = _ROTATIONS.get(category, (rotation, axis))
+    return ObjectKind(category, pattern.format(c=category), rotation, axis)
+
+
+@dataclasses.dataclass(frozen=True)
+class LiberoScene:
+    """One LIBERO task's compiled scene.
+
+    Attributes:
+        suite: e.g. ``"libero_object"``.
+        task_index: the task's index in LIBERO's benchmark order.
+        stem: the BDDL file's stem (LIBERO's task name).
+        spec: the parsed BDDL task.
+        language: LIBERO's ``task.language`` (what openpi sends as the prompt).
+        model: the compiled model, fixtures placed.
+        xml: the MJCF it was compiled from (fixture poses as compiled, before placement).
+        objects: movable objects, LIBERO's order; root body ``<name>_main``, free joint
+            ``<name>_joint0``.
+        fixtures: fixtures (no free joint), LIBERO's order, the floor / table excluded.
+        kinds: category recipe per object and fixture name.
+    """
+
+    suite: str
+    task_index: int
+    stem: str
+    spec: TaskSpec
+    language: str
+    model: mujoco.MjModel
+    xml: str
+    objects: tuple[str, ...]
+    fixtures: tuple[str, ...]
+    kinds: dict
+
+    def root_body(self, name: str) -> str:
+        return f"{name}_main"
+
+
+# --------------------------------------------------------------------------
+# The parts
+# --------------------------------------------------------------------------
+
+
+def _named_part(path, prefix: str, collision_rgba) -> tuple[mjcf.Part, dict]:
+    """robosuite's ``MujocoXMLModel``: unnamed geoms named ``g<k>_col`` / ``g<k>_vis`` (counted
+    per kind, depth first), every name prefixed, collision geoms recoloured. Returns the part and
+    {root_body, joints (elements), base_offset}."""
+    part = mjcf.Part.load(path)
+    counters = {"col": 0, "vis": 0}
+    for geom in part.root.iter("geom"):
+        if geom.get("name") is None:
+            kind = {None: "col", "0": "col", "1": "vis"}.get(geom.get("group"))
+            if kind is None:
+                raise ValueError(f"{path}: unnamed geom of group {geom.get('group')}; robosuite names only 0 / 1")
+            geom.set("name", f"g{counters[kind]}_{kind}")
+            counters[kind] += 1
+    roots = list(part.worldbody.findall("body"))
+    if len(roots) != 1:
+        raise ValueError(f"{path}: expected one root body, found {len(roots)}")
+    joints = [j for j in part.worldbody.iter("joint") if j.get("joint") is None and j.get("joint1") is None]
+    info = {"root": roots[0], "joints": joints, "base_offset": mjcf.floats(roots[0].get("pos", "0 0 0"))}
+    mjcf.add_prefix(part.root, prefix)
+    mjcf.recolor_collision_geoms(part.worldbody, collision_rgba)
+    return part, info
+
+
+def _robot(layout: Layout) -> mjcf.Part:
+    """robosuite's Panda as LIBERO loads it: joints' defaults, mount, gripper, base placed."""
+    root = libero_data.robot_dir()
+    robot, info = _named_part(root / "robots/panda/robot.xml", "robot0_", mjcf.ROBOT_COLLISION_COLOR)
+    joints = info["joints"]
+    dof = len(joints)
+    defaults = {
+        "frictionloss": [ROBOT_FRICTIONLOSS] * dof,
+        "damping": [ROBOT_DAMPING] * dof,
+        "armature": [5.0 / (i + 1) for i in range(dof)],  # robosuite's RobotModel default
+    }
+    for attribute, values in defaults.items():
+        for joint, value in zip(joints, values):
+            if joint.get(attribute) is None:
+                joint.set(attribute, mjcf.fmt([value]))
+    for joint, value in zip(joints, PANDA_DAMPING, strict=True):
+        joint.set("damping", mjcf.fmt([value]))
+
+    if layout.mounted:
+        mount, mount_info = _named_part(root / "mounts/rethink_mount.xml", "mount0_", mjcf.MOUNT_COLLISION_COLOR)
+        mount_top = np.array((0, 0, -0.01))  # RethinkMount.top_offset [m]
+    else:
+        mount, mount_info = _named_part(root / "mounts/null_mount.xml", "mount0_", mjcf.MOUNT_COLLISION_COLOR)
+        mount_top = np.array((0, 0, 0))
+    mount_info["root"].set("pos", mjcf.fmt(info["base_offset"] - mount_top))
+    robot.merge(mount, into_body=info["root"].get("name"))
+    gripper, _ = _named_part(root / "grippers/panda_gripper.xml", "gripper0_", mjcf.GRIPPER_COLLISION_COLOR)
+    robot.merge(gripper, into_body="robot0_right_hand")
+    bottom = (mount_info["base_offset"] - mount_top) + info["base_offset"]
+    info["root"].set("pos", mjcf.fmt(layout.robot_base() - bottom))
+    return robot
+
+
+def _texture_file(old: str, style_file: str) -> str:
+    return "/".join(old.split("/")[:-1] + [style_file])
+
+
+_FLOOR_STYLES = {"light-gray": "light-gray-floor-tile.png"}
+_WALL_STYLES = {"light-gray-plaster": "light-gray-plaster.png"}
+
+
+def _arena(layout: Layout, spec: TaskSpec) -> tuple[mjcf.Part, ET.Element]:
+    """LIBERO's arena for the problem class -> (part, the body workspace regions go into)."""
+    part = mjcf.Part.load(libero_data.assets_dir() / layout.scene_xml)
+    floor = part.worldbody.find("./geom[@name='floor']")
+    mjcf.recolor_collision_geoms(
+        part.worldbody, mjcf.ENVIRONMENT_COLLISION_COLOR, exclude=lambda e: e.get("name") == "floor"
+    )
+    if layout.arena == "table":
+        full = np.array(layout.table_full_size)
+        half = full / 2
+        offset = layout.workspace_offset
+        bottom = np.zeros(3)
+        center = bottom + np.array([0, 0, -half[2]]) + offset
+        table = part.worldbody.find("./body[@name='table']")
+        floor.set("pos", mjcf.fmt(bottom))
+        table.set("pos", mjcf.fmt(center))
+        collision = table.find("./geom[@name='table_collision']")
+        collision.set("size", mjcf.fmt(half))
+        collision.set("friction", mjcf.fmt(layout.table_friction))
+        table.find("./geom[@name='table_visual']").set("size", mjcf.fmt(half))
+        table.find("./site[@name='table_top']").set("pos", mjcf.fmt(np.array([0, 0, half[2]])))
+        for k, (dx, dy) in enumerate(((0.1, 0.1), (-0.1, 0.1), (-0.1, -0.1), (0.1, -0.1))):
+            leg = table.find(f"./geom[@name='table_leg{k + 1}_visual']")
+            x = 0
+            if half[0] > abs(dx * 2.0):
+                x += np.sign(dx) * half[0] - dx
+            y = 0
+            if half[1] > abs(dy * 2.0):
+                y += np.sign(dy) * half[1] - dy
+            z = (offset[2] - half[2]) / 2.0
+            leg.set("pos", mjcf.fmt([x, y, -z]))
+            leg.set("size", mjcf.fmt([0.025, z]))
+        region_body = table
+    else:
+        region_body = part.worldbody.find("./body[@name='floor']")
+    for name, style, styles in (("texplane", layout.floor_style, _FLOOR_STYLES), ("tex-wall", layout.wall_style, _WALL_STYLES)):
+        texture = part.asset.find(f"./texture[@name='{name}']")
+        texture.set("file", _texture_file(texture.get("file"), styles[style]))
+    # Arena.set_origin([0, 0, 0]) rewrites every top-level position (same values, robosuite's format).
+    for node in part.worldbody.findall("./*[@pos]"):
+        node.set("pos", mjcf.fmt(mjcf.floats(node.get("pos")) + np.zeros(3)))
+    for camera, (pos, quat) in layout.cameras.items():
+        found = mjcf.find(part.worldbody, "camera", name=camera)
+        if found is None:
+            part.worldbody.append(mjcf.element("camera", name=camera, pos=pos, quat=quat))
+        else:
+            found.set("pos", mjcf.fmt(pos))
+            found.set("quat", mjcf.fmt(quat))
+    return part, region_body
+
+
+def _workspace_sites(layout: Layout, spec: TaskSpec, body: ET.Element) -> None:
+    """One box site per workspace region (LIBERO's ``TargetZone``): centred on the range, 7 mm
+    half-height, 2 cm up; coloured with the region's rgba (default invisible blue)."""
+    for full_name, region in spec.regions.items():
+        if layout.workspace not in full_name:
+            continue
+        if not region.ranges:
+            raise ValueError(f"{spec.path}: workspace region {full_name} has no :ranges")
+        x0, y0, x1, y1 = region.ranges[0]
+        size = ((x1 - x0) / 2, (y1 - y0) / 2, 0.007)
+        pos = ((x1 + x0) / 2, (y1 + y0) / 2, 0.02)
+        rgba = region.rgba if region.rgba is not None else (0, 0, 1, 0)
+        body.append(mjcf.element("site", name=full_name, pos=pos, quat=(1, 0, 0, 0), rgba=list(rgba), size=size, type="box"))
+
+
+def _object(name: str, kind: ObjectKind, free: bool) -> tuple[mjcf.Part, ET.Element]:
+    """robosuite's ``MujocoXMLObject`` with LIBERO's settings (``obj_type="all"``, no duplicated
+    collision geoms): the file's ``object`` body renamed ``main``, geoms of groups 0 / 1 kept
+    (unnamed ones named ``g<i>``), the free joint (objects) and ``default_site`` added, every name
+    prefixed ``<name>_``. Returns (part for its assets, the body to add to the world)."""
+    part = mjcf.Part.load(libero_data.assets_dir() / kind.xml)
+    source = part.worldbody.find("./body/body[@name='object']")
+    if source is None:
+        raise ValueError(f"{part.path}: no <body name='object'> under the root body")
+    obj = ET.fromstring(ET.tostring(source))
+    obj.set("name", "main")
+    pairs = [(parent, child) for parent in obj.iter() for child in parent if child.tag == "geom"]
+    pairs = _geoms_depth_first(obj)
+    for i, (parent, geom) in enumerate(pairs):
+        if geom.get("group") is None or int(geom.get("group")) not in (0, 1):
+            parent.remove(geom)
+        elif geom.get("name") is None:
+            geom.set("name", f"g{i}")
+    if free:
+        obj.append(mjcf.element("joint", type="free", damping=OBJECT_JOINT_DAMPING, name="joint0"))
+    obj.append(
+        mjcf.element("site", pos="0 0 0", size="0.002 0.002 0.002", rgba="1 0 0 0", type="sphere", group="0", name="default_site")
+    )
+    prefix = f"{name}_"
+    mjcf.add_prefix(obj, prefix)
+    mjcf.add_prefix(part.root, prefix)
+    return part, obj
+
+
+def _geoms_depth_first(root: ET.Element, parent: ET.Element | None = None) -> list:
+    pairs = []
+    if parent is not None and root.tag == "geom":
+        pairs.append((parent, root))
+    for child in root:
+        pairs += _geoms_depth_first(child, root)
+    return pairs
+
+
+def _grouped(names: dict[str, str]) -> list[tuple[str, str]]:
+    """(instance, category) in LIBERO's order: categories in first-seen order, each category's
+    instances as its *last* declaration lists them (LIBERO's parser overwrites a repeat)."""
+    by_category: dict[str, list[str]] = {}
+    # TaskSpec keeps the declaration order per instance; rebuild LIBERO's dict of lists.
+    for instance, category in names.items():
+        by_category.setdefault(category, []).append(instance)
+    return [(i, c) for c, instances in by_category.items() for i in instances]
+
+
+# --------------------------------------------------------------------------
+# Assembly
+# --------------------------------------------------------------------------
+
+
+def compile_xml(spec: TaskSpec) -> tuple[str, tuple[str, ...], tuple[str, ...], dict]:
+    """The MJCF the original compiles for ``spec`` -> (xml, objects, fixtures, kinds)."""
+    layout = LAYOUTS.get(spec.problem_class)
+    if layout is None:
+        raise ValueError(
+            f"{spec.path}: problem class {spec.problem_class.value} is not built yet; the port builds "
+            f"{', '.join(p.value for p in LAYOUTS)} (LIBERO-Object, -Spatial, -Goal)"
+        )
+    world = mjcf.Part.load(libero_data.robot_dir() / "base.xml")
+    world.root.find("option").set("timestep", f"{TIMESTEP}")
+    arena, region_body = _arena(layout, spec)
+    objects = [(n, c) for n, c in _grouped(spec.objects)]
+    fixtures = [(n, c) for n, c in _grouped(spec.fixtures) if c != layout.workspace_category]
+    _workspace_sites(layout, spec, region_body)
+    world.merge(arena)
+    world.merge(_robot(layout))
+    kinds = {}
+    for name, category in objects + fixtures:
+        kinds[name] = object_kind(category)
+        part, body = _object(name, kinds[name], free=(name, category) in objects)
+        world.merge_assets(part.asset)
+        world.worldbody.append(body)
+    return world.to_string(), tuple(n for n, _ in objects), tuple(n for n, _ in fixtures), kinds
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(suite: str, task_index: int) -> tuple:
+    stems = libero_data.task_order(suite)
+    if not 0 <= task_index < len(stems):
+        raise ValueError(f"{suite} has tasks 0..{len(stems) - 1}; got {task_index}")
+    spec = bddl.load_task(suite, stems[task_index])
+    xml, objects, fixtures, kinds = compile_xml(spec)
+    return stems[task_index], spec, xml, objects, fixtures, kinds
+
+
+def build(suite: str, task_index: int) -> LiberoScene:
+    """LIBERO's scene for task ``task_index`` of ``suite`` (LIBERO's benchmark order)."""
+    stem, spec, xml, objects, fixtures, kinds = _compiled(suite, task_index)
+    model = mujoco.MjModel.from_xml_string(xml)
+    return LiberoScene(
+        suite=suite,
+        task_index=task_index,
+        stem=stem,
+        spec=spec,
+        language=libero_data.task_language(stem),
+        model=model,
+        xml=xml,
+        objects=objects,
+        fixtures=fixtures,
+        kinds=kinds,
+    )
