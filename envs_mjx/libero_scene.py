@@ -52,6 +52,8 @@ ROBOT_FRICTIONLOSS = 0.1
 ROBOT_DAMPING = 0.1
 #: Free-joint damping of LIBERO's movable objects [N s/m].
 OBJECT_JOINT_DAMPING = "0.0005"
+#: The robot's root body (robosuite's Panda, prefixed).
+ROBOT_ROOT = "robot0_base"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -456,10 +458,24 @@ def _compiled(suite: str, task_index: int) -> tuple:
     return stems[task_index], spec, xml, objects, fixtures, kinds
 
 
+def hide_marker_sites(model: mujoco.MjModel, roots: tuple[str, ...]) -> None:
+    """What robosuite's reset does to marker sites (``visualize`` with every setting off: each
+    model's ``set_sites_visibility``): every visible site of the robot (its gripper included) and
+    of each object and fixture gets its alpha negated; the arena's sites are left alone."""
+    root_ids = {model.body(name).id for name in roots}
+    for i in range(model.nsite):
+        if model.body_rootid[model.site_bodyid[i]] in root_ids and model.site_rgba[i, 3] > 0:
+            model.site_rgba[i, 3] = -model.site_rgba[i, 3]
+
+
 def build(suite: str, task_index: int) -> LiberoScene:
     """LIBERO's scene for task ``task_index`` of ``suite`` (LIBERO's benchmark order)."""
     stem, spec, xml, objects, fixtures, kinds = _compiled(suite, task_index)
-    model = mujoco.MjModel.from_xml_string(xml)
+    try:
+        model = mujoco.MjModel.from_xml_string(xml)
+    except ValueError as err:
+        raise ValueError(f"{suite} task {task_index} ({stem}): MuJoCo rejected the compiled scene: {err}") from err
+    hide_marker_sites(model, (ROBOT_ROOT, *(f"{name}_main" for name in objects + fixtures)))
     return LiberoScene(
         suite=suite,
         task_index=task_index,
