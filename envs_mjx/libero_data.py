@@ -66,6 +66,7 @@ __all__ = [
     "LiberoDataError",
     "Wheel",
     "assets_dir",
+    "available",
     "robot_dir",
     "cache_root",
     "data_dir",
@@ -257,6 +258,13 @@ def robot_dir() -> pathlib.Path:
         LiberoDataError: as :func:`data_dir`, with ``VLA_CORRECTOR_ROBOSUITE_MODELS``.
     """
     return ensure(ROBOT)
+
+
+def available(entry: CacheEntry) -> bool:
+    """Whether ``entry``'s folder is there (its env variable's or the cache's) without fetching."""
+    override = os.environ.get(entry.env)
+    folder = pathlib.Path(override).expanduser() if override else cache_root() / entry.folder
+    return folder.is_dir()
 
 
 def ensure(entry: CacheEntry) -> pathlib.Path:

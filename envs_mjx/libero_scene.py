@@ -30,9 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
-import pathlib
-import re
 import xml.etree.ElementTree as ET
 
 import mujoco
@@ -339,7 +336,10 @@ def _arena(layout: Layout, spec: TaskSpec) -> tuple[mjcf.Part, ET.Element]:
         region_body = table
     else:
         region_body = part.worldbody.find("./body[@name='floor']")
-    for name, style, styles in (("texplane", layout.floor_style, _FLOOR_STYLES), ("tex-wall", layout.wall_style, _WALL_STYLES)):
+    for name, style, styles in (
+        ("texplane", layout.floor_style, _FLOOR_STYLES),
+        ("tex-wall", layout.wall_style, _WALL_STYLES),
+    ):
         texture = part.asset.find(f"./texture[@name='{name}']")
         texture.set("file", _texture_file(texture.get("file"), styles[style]))
     # Arena.set_origin([0, 0, 0]) rewrites every top-level position (same values, robosuite's format).
@@ -367,7 +367,9 @@ def _workspace_sites(layout: Layout, spec: TaskSpec, body: ET.Element) -> None:
         size = ((x1 - x0) / 2, (y1 - y0) / 2, 0.007)
         pos = ((x1 + x0) / 2, (y1 + y0) / 2, 0.02)
         rgba = region.rgba if region.rgba is not None else (0, 0, 1, 0)
-        body.append(mjcf.element("site", name=full_name, pos=pos, quat=(1, 0, 0, 0), rgba=list(rgba), size=size, type="box"))
+        body.append(
+            mjcf.element("site", name=full_name, pos=pos, quat=(1, 0, 0, 0), rgba=list(rgba), size=size, type="box")
+        )
 
 
 def _object(name: str, kind: ObjectKind, free: bool) -> tuple[mjcf.Part, ET.Element]:
@@ -391,7 +393,9 @@ def _object(name: str, kind: ObjectKind, free: bool) -> tuple[mjcf.Part, ET.Elem
     if free:
         obj.append(mjcf.element("joint", type="free", damping=OBJECT_JOINT_DAMPING, name="joint0"))
     obj.append(
-        mjcf.element("site", pos="0 0 0", size="0.002 0.002 0.002", rgba="1 0 0 0", type="sphere", group="0", name="default_site")
+        mjcf.element(
+            "site", pos="0 0 0", size="0.002 0.002 0.002", rgba="1 0 0 0", type="sphere", group="0", name="default_site"
+        )
     )
     prefix = f"{name}_"
     mjcf.add_prefix(obj, prefix)
@@ -488,3 +492,67 @@ def build(suite: str, task_index: int) -> LiberoScene:
         fixtures=fixtures,
         kinds=kinds,
     )
+
+
+# --------------------------------------------------------------------------
+# Comparing two compiled models
+# --------------------------------------------------------------------------
+
+#: Model fields that legitimately differ between two builds of the same scene: where the asset
+#: files live (path strings and their addresses) and the names buffer's layout.
+PATH_FIELDS = frozenset({"mesh_pathadr", "tex_pathadr", "hfield_pathadr", "skin_pathadr", "npaths", "nbuffer"})
+#: Model fields derived from a fixture's pose that robosuite leaves stale when it moves a fixture
+#: after compiling (they do not enter the dynamics of a static body).
+STALE_AFTER_PLACEMENT = frozenset(
+    {"body_ipos", "body_iquat", "body_sameframe", "cam_poscom0", "light_poscom0", "cam_pos0", "light_pos0"}
+)
+
+_COUNTS = ("nq", "nv", "nu", "nbody", "njnt", "ngeom", "nsite", "ncam", "nlight", "nmesh", "nmat", "ntex", "neq", "ntendon", "nsensor")  # fmt: skip
+_NAMED = {"body": "nbody", "joint": "njnt", "geom": "ngeom", "site": "nsite", "camera": "ncam", "light": "nlight",
+          "mesh": "nmesh", "material": "nmat", "texture": "ntex", "actuator": "nu"}  # fmt: skip
+
+
+def names(model: mujoco.MjModel, kind: str) -> list[str]:
+    """Names of every element of ``kind`` ("body", "geom", ...), in model order."""
+    obj = mujoco.mju_str2Type(kind)
+    return [mujoco.mj_id2name(model, obj, i) for i in range(getattr(model, _NAMED[kind]))]
+
+
+def model_differences(model: mujoco.MjModel, other: mujoco.MjModel, ignore=PATH_FIELDS, atol: float = 0.0) -> dict:
+    """Where two compiled models differ: {"counts" | "<kind> names" | field: description}.
+
+    Compares element counts, the names of bodies, joints, geoms, sites, cameras, lights, meshes,
+    materials, textures and actuators in order, and every numeric array of the model (options
+    included) by max |difference| (> ``atol``). Empty when the models are the same up to
+    ``ignore``.
+    """
+    out: dict = {}
+    counts = {c: (getattr(model, c), getattr(other, c)) for c in _COUNTS if getattr(model, c) != getattr(other, c)}
+    if counts:
+        return {"counts": counts}
+    for kind in _NAMED:
+        a, b = names(model, kind), names(other, kind)
+        if a != b:
+            first = next(i for i, (x, y) in enumerate(zip(a, b)) if x != y)
+            out[f"{kind} names"] = f"first difference at {first}: {a[first]!r} vs {b[first]!r}"
+    for holder, prefix in ((model, ""), (model.opt, "opt."), (model.vis.global_, "vis.global.")):
+        twin = other if holder is model else other.opt if prefix == "opt." else other.vis.global_
+        for field in dir(holder):
+            if field.startswith("_") or prefix + field in ignore or field in ignore:
+                continue
+            try:
+                a, b = getattr(holder, field), getattr(twin, field)
+            except Exception:  # noqa: BLE001 - properties some builds lack
+                continue
+            if isinstance(a, (int, float)) and not isinstance(a, bool):
+                a, b = np.asarray(a), np.asarray(b)
+            if not isinstance(a, np.ndarray) or not np.issubdtype(a.dtype, np.number):
+                continue
+            if a.shape != b.shape:
+                out[prefix + field] = f"shape {a.shape} vs {b.shape}"
+                continue
+            if a.size:
+                d = float(np.max(np.abs(a.astype(np.float64) - b.astype(np.float64))))
+                if d > atol:
+                    out[prefix + field] = d
+    return out
