@@ -21,8 +21,15 @@ open) run in the original (`reference.serve`: model dump + rollout, one env buil
 the hand (`gripper0_grip_site`) position error against the original's `state_robot0_eef_pos` at
 the end of each control step (mean, max [mm]; targets 2 and 5 mm) and the finger qpos error [mm].
 
-The port-side checks of issue "LIBERO itself in MJX" (hand, objects, gripper, success and images
-along the same action sequences) join this command as the port builds LIBERO's scenes.
+`--replay`: `envs_mjx.replay` (osc + `libero_obs` observations, goal test and frames) against the
+original along the same actions, per task: from `--inits`' first state `--steps` free-space actions,
+from its second a reach-grasp-lift of the task's target (:func:`grasp_rollout`, closed loop on the
+port, the same actions then sent to the original); hand error (observed mid-step as LIBERO does, and
+at the end of the step) [mm], gripper [mm], objects (untouched: the hand never within 10 cm; touched:
+listed) [mm, deg], success agreement, frame RMSE per view at the start and the end [of 255, target
+20], and each init's first frames against the original's of every init (nearest its own?).
+
+    python -m envs_mjx.crosscheck --replay --suite libero_goal --tasks 0,4 --inits 0,1,2 --steps 16
 """
 
 from __future__ import annotations
@@ -194,10 +201,194 @@ def controller_check(suite: str, task: int, init: int, steps: int, workdir: path
     }
 
 
+#: Replay check: an object is "untouched" when the original's hand stays this far from it [m]
+#: (its motion is then its own settling: LIBERO's initial states are not at rest).
+UNTOUCHED_M = 0.10
+#: Replay check: frames per view must be within this RMSE of the original's [of 255].
+IMAGE_RMSE_MAX = 20.0
+#: Replay check: the grasp sequence's phases [control steps]: above the target, down, close, lift.
+GRASP_PHASES = (("above", 12), ("down", 8), ("close", 6), ("lift", 8))
+#: Replay check: heights of the grasp's hand targets above the target object's root body [m].
+GRASP_HEIGHTS = {"above": 0.12, "down": 0.01, "close": 0.01, "lift": 0.16}
+
+
+def _grasp_target(scene, obs0: dict) -> str:
+    """The grasp's target: the task's first object of interest that moves, else the object
+    nearest the hand (horizontally) at the initial state."""
+    for name in scene.spec.obj_of_interest:
+        if name in scene.objects:
+            return name
+    hand = np.asarray(obs0["robot0_eef_pos"])
+    return min(scene.objects, key=lambda n: float(np.linalg.norm(np.asarray(obs0[f"{n}_pos"])[:2] - hand[:2])))
+
+
+def grasp_rollout(rp, scene, init_state: np.ndarray) -> tuple[np.ndarray, dict, str]:
+    """A reach-grasp-lift of the task's target object (:data:`GRASP_PHASES`), closed loop on the
+    port's own observations (action = (target - hand) / 5 cm, clipped to [-1, 1]; zero rotation;
+    gripper open, then closed). Returns (actions (T, 7), the port's arrays as ``replay.rollout``
+    returns them, the target's name): the port is deterministic, so replaying those actions gives
+    the same arrays, and they go to the original unchanged."""
+    d, ctl, obs = rp.reset(init_state[None])
+    trace = {k: [np.asarray(v[0])] for k, v in obs.items()}
+    images = {f"init_{c}_image": np.asarray(v[0]) for c, v in rp.render(d).items()}
+    target = _grasp_target(scene, trace)
+    anchor = trace[f"{target}_pos"][0].copy()
+    actions = []
+    for phase, steps in GRASP_PHASES:
+        for _ in range(steps):
+            hand = trace["robot0_eef_pos"][-1]
+            goal = anchor + np.array([0.0, 0.0, GRASP_HEIGHTS[phase]])
+            if phase == "lift":
+                goal[:2] = hand[:2]
+            action = np.zeros(7)
+            action[:3] = np.clip((goal - hand) / 0.05, -1.0, 1.0)  # OSC_POSE: 1 = 5 cm per step
+            action[6] = 1.0 if phase in ("close", "lift") else -1.0
+            actions.append(action)
+            d, ctl, obs, d_obs = rp.step(d, ctl, action[None].astype(np.float32))
+            for k, v in obs.items():
+                trace[k].append(np.asarray(v[0]))
+    images |= {f"{c}_image": np.asarray(v[0]) for c, v in rp.render(d_obs).items()}
+    return np.stack(actions), {k: np.stack(v) for k, v in trace.items()} | images, target
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)))
+
+
+def _angle_deg(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Rotation angle between quaternions (..., 4) of either order and sign [deg]."""
+    dot = np.abs(np.sum(q1 * q2, axis=-1) / (np.linalg.norm(q1, axis=-1) * np.linalg.norm(q2, axis=-1)))
+    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+
+
+def compare_rollouts(port: dict, ref: dict, objects) -> dict:
+    """Figures of one replay against the original's rollout of the same actions (both as the
+    reference writes them): hand / gripper / object errors per step, success, frame RMSE."""
+    hand = 1000 * np.linalg.norm(port["robot0_eef_pos"] - ref["robot0_eef_pos"], axis=1)
+    hand_end = 1000 * np.linalg.norm(port["state_robot0_eef_pos"] - ref["state_robot0_eef_pos"], axis=1)
+    hand_deg = _angle_deg(port["robot0_eef_quat"], ref["robot0_eef_quat"])
+    grip = 1000 * np.abs(port["robot0_gripper_qpos"] - ref["robot0_gripper_qpos"]).max(axis=1)
+    untouched, touched = {}, {}
+    for name in objects:
+        moved = float(np.linalg.norm(ref[f"{name}_pos"] - ref[f"{name}_pos"][0], axis=1).max())
+        clearance = float(np.linalg.norm(ref[f"{name}_pos"] - ref["robot0_eef_pos"], axis=1).min())
+        err = 1000 * np.linalg.norm(port[f"{name}_pos"] - ref[f"{name}_pos"], axis=1)
+        deg = _angle_deg(port[f"{name}_quat"], ref[f"{name}_quat"])
+        row = {
+            "pos_mm_max": round(float(err.max()), 4),
+            "deg_max": round(float(deg.max()), 4),
+            "moved_mm": round(1000 * moved, 2),
+        }
+        (untouched if clearance > UNTOUCHED_M else touched)[name] = row
+    out = {
+        "steps": len(hand) - 1,
+        "hand_mm_mean": round(float(hand[1:].mean()), 4),
+        "hand_mm_max": round(float(hand.max()), 4),
+        "hand_mm_per_step": np.round(hand, 4).tolist(),
+        "hand_end_of_step_mm_max": round(float(hand_end.max()), 4),
+        "hand_deg_max": round(float(hand_deg.max()), 4),
+        "gripper_mm_max": round(float(grip.max()), 5),
+        "untouched_pos_mm_max": round(max((r["pos_mm_max"] for r in untouched.values()), default=0.0), 4),
+        "untouched_deg_max": round(max((r["deg_max"] for r in untouched.values()), default=0.0), 4),
+        "touched": touched,
+        "reference_success": bool(ref["success"][-1]),
+        "success_agree": None if "success" not in port else float(np.mean(port["success"] == ref["success"])),
+    }
+    for view in ("agentview", "robot0_eye_in_hand"):
+        if f"init_{view}_image" in port:
+            out[f"rmse_init_{view}"] = round(_rmse(port[f"init_{view}_image"], ref[f"init_{view}_image"]), 2)
+            out[f"rmse_end_{view}"] = round(_rmse(port[f"{view}_image"], ref[f"{view}_image"]), 2)
+    return out
+
+
+def replay_check(suite: str, task: int, inits: tuple[int, ...], steps: int, workdir: pathlib.Path) -> dict:
+    """One task's replay cross-check (``envs_mjx.replay`` against the original): from ``inits[0]``
+    :func:`free_space_actions` (``steps``), from ``inits[1 % n]`` :func:`grasp_rollout`, each
+    compared with :func:`compare_rollouts`; and the initial frames of every init in ``inits`` against
+    the original's of every init (RMSE matrix per view: a port frame must be nearest the original's
+    frame of its own state)."""
+    from envs_mjx import replay
+
+    scene = replay._scene(suite, task)
+    states = libero_data.init_states(suite, scene.stem)
+    rp = replay.Replay(scene.model, scene.objects, spec=scene.spec)
+    t0 = time.time()
+    refs: dict[int, dict] = {}
+
+    def original(init: int, actions: np.ndarray, tag: str) -> dict:
+        path = workdir / f"{suite}_{task}_init{init}_{tag}.npz"
+        reference.serve(suite, task, init, actions=actions, out=path, passive_substeps=0)
+        ref = dict(np.load(path))
+        refs.setdefault(init, ref)
+        return ref
+
+    rows = {}
+    free = free_space_actions(steps)
+    port = replay.rollout(rp, states[inits[0]], free)
+    rows["free_space"] = {"init": inits[0], **compare_rollouts(port, original(inits[0], free, "free"), scene.objects)}
+    g_init = inits[1 % len(inits)]
+    actions, port, target = grasp_rollout(rp, scene, states[g_init])
+    ref = original(g_init, actions, "grasp")
+    rows["grasp"] = {"init": g_init, "target": target, **compare_rollouts(port, ref, scene.objects)}
+    zero = np.zeros((1, 7))
+    matrix = {v: np.zeros((len(inits), len(inits))) for v in ("agentview", "robot0_eye_in_hand")}
+    for init in inits:
+        if init not in refs:
+            original(init, zero, "still")
+    for i, init in enumerate(inits):
+        frames = {c: np.asarray(v[0]) for c, v in rp.render(rp.reset(states[init][None])[0]).items()}
+        for view, m in matrix.items():
+            for j, other in enumerate(inits):
+                m[i, j] = _rmse(frames[view], refs[other][f"init_{view}_image"])
+    nearest = {v: bool(all(np.argmin(m[i]) == i for i in range(len(inits)))) for v, m in matrix.items()}
+    return {
+        "suite": suite,
+        "task": task,
+        "name": scene.stem,
+        **rows,
+        "init_frames": {
+            "inits": list(inits),
+            **{f"rmse_{v}": np.round(m, 2).tolist() for v, m in matrix.items()},
+            **{f"nearest_own_{v}": nearest[v] for v in matrix},
+            **{
+                f"margin_{v}": round(float(min(np.min(np.delete(m[i], i)) / m[i, i] for i in range(len(inits)))), 2)
+                for v, m in matrix.items()
+            },
+        },
+        "targets_met": bool(
+            all(nearest.values())
+            and all(
+                r[k] <= IMAGE_RMSE_MAX for r in rows.values() for k in r if isinstance(k, str) and k.startswith("rmse_")
+            )
+        ),
+        "seconds": round(time.time() - t0, 1),
+    }
+
+
+def _replay_line(r: dict) -> str:
+    """One task's replay figures in one line."""
+    parts = [f"{r['suite']} task {r['task']}:"]
+    for kind in ("free_space", "grasp"):
+        x = r[kind]
+        parts.append(
+            f"{kind} (init {x['init']}, {x['steps']} steps) hand {x['hand_mm_mean']:.4f}/{x['hand_mm_max']:.4f} mm, "
+            f"gripper {x['gripper_mm_max']:.3f} mm, untouched objects {x['untouched_pos_mm_max']:.3f} mm, "
+            f"RMSE agentview {x['rmse_init_agentview']}/{x['rmse_end_agentview']}, wrist "
+            f"{x['rmse_init_robot0_eye_in_hand']}/{x['rmse_end_robot0_eye_in_hand']};"
+        )
+    f = r["init_frames"]
+    parts.append(f"own init nearest: {f['nearest_own_agentview']}/{f['nearest_own_robot0_eye_in_hand']}")
+    return " ".join(parts)
+
+
 def _parser():
     ap = cli.parser(__doc__)
     ap.add_argument("--model", action="store_true", help="the model (passive physics) cross-check")
     ap.add_argument("--controller", action="store_true", help="the OSC_POSE controller cross-check (envs_mjx.osc)")
+    ap.add_argument("--replay", action="store_true", help="the replay cross-check (envs_mjx.replay, libero_obs)")
+    ap.add_argument(
+        "--inits", default="0,1,2,3", help="--replay: comma-separated initial states (first: free space; second: grasp)"
+    )
     ap.add_argument("--steps", type=int, default=40, help="control steps of the controller check (default 40)")
     ap.add_argument("--suite", required=True, choices=libero_data.SUITES)
     ap.add_argument("--tasks", default="0", help="comma-separated task indices (default 0)")
@@ -210,8 +401,8 @@ def _parser():
 @cli.command
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.model == args.controller:
-        cli.fail("say which check: --model or --controller")
+    if args.model + args.controller + args.replay != 1:
+        cli.fail("say which check: --model, --controller or --replay")
     with cli.bad_input(ValueError, reference.ReferenceEnvError):
         tasks = [reference.resolve_task(args.suite, t)[0] for t in args.tasks.split(",")]
         for t in tasks:
@@ -220,12 +411,21 @@ def main(argv=None) -> int:
             raise ValueError(f"--steps must be in 1..{reference.MAX_ACTIONS}, got {args.steps}")
         if not 1 <= args.substeps <= 10_000:
             raise ValueError(f"--substeps must be in 1..10000, got {args.substeps}")
+        inits = tuple(int(i) for i in args.inits.split(",")) if args.replay else ()
+        for t in tasks:
+            for i in inits:
+                reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], i)
         reference.ensure_venv()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for t in tasks:
             workdir = pathlib.Path(args.out or tmp) / f"{args.suite}_{t}"
             workdir.mkdir(parents=True, exist_ok=True)
+            if args.replay:
+                r = replay_check(args.suite, t, inits, args.steps, workdir)
+                rows.append(r)
+                print(_replay_line(r), flush=True)
+                continue
             if args.controller:
                 r = controller_check(args.suite, t, args.init, args.steps, workdir)
                 rows.append(r)
@@ -244,7 +444,8 @@ def main(argv=None) -> int:
                 f"MuJoCo 4 {r['warp_vs_mujoco4_max_dqpos']:.1e} (passive motion {r['passive_max_dqpos']:.2f})",
                 flush=True,
             )
-    cli.emit({"check": "controller" if args.controller else "model", "suite": args.suite, "tasks": rows})
+    check = "replay" if args.replay else "controller" if args.controller else "model"
+    cli.emit({"check": check, "suite": args.suite, "tasks": rows})
     return 0
 
 

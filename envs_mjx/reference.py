@@ -55,7 +55,10 @@ __all__ = [
     "ReferenceEnvError",
     "WorkerError",
     "check_actions",
+    "check_states",
     "ensure_venv",
+    "fixture_poses",
+    "goal_check",
     "load_actions",
     "main",
     "resolve_init",
@@ -175,6 +178,18 @@ def check_actions(actions: np.ndarray, where: str = "actions") -> np.ndarray:
             f"{where} has {bad.sum()} non-finite values, first at row {row}, column {col} ({actions[row, col]})"
         )
     return actions.astype(np.float64)
+
+
+def check_states(states: np.ndarray, width: int | None = None) -> np.ndarray:
+    """``states`` as (S, 1 + nq + nv) float64 (robosuite's flattened ``[time, qpos, qvel]``), S >= 1,
+    every value finite, else ValueError; ``width``, when given, is the task's 1 + nq + nv."""
+    states = np.asarray(states)
+    expected = f"expected (S, {width if width else '1 + nq + nv'}) floats, one flattened state per row"
+    if states.dtype.kind != "f" or states.ndim != 2 or states.shape[0] < 1 or (width and states.shape[1] != width):
+        raise ValueError(f"states have shape {states.shape} and dtype {states.dtype}; {expected}")
+    if not np.isfinite(states).all():
+        raise ValueError(f"states have {(~np.isfinite(states)).sum()} non-finite values; {expected}")
+    return states.astype(np.float64)
 
 
 def check_out(path: str | os.PathLike) -> pathlib.Path:
@@ -440,6 +455,57 @@ def save_model(
 ) -> dict:
     """Writes the original's compiled model, its joint table and a passive run into ``out_dir``."""
     return serve(suite, task, init, seed=seed, save_xml=out_dir, passive_substeps=passive_substeps)
+
+
+def goal_check(suite: str, task: str | int, states: np.ndarray, *, seed: int = DEFAULT_SEED) -> dict:
+    """LIBERO's own goal test on each flattened state (S, 1 + nq + nv) of one task.
+
+    Each state is set in the original's env (``set_state_from_flattened`` + ``forward``, as
+    ``set_init_state`` does). Returns the worker's predicate JSON (``reference_worker.py``):
+    ``goal`` (G conjuncts), ``success`` (S,) bool, ``terms`` (S, G) bool, ``ncon`` (S,), ``contacts``
+    (per state, [geom1, geom2] names touching a goal entity), ``entities`` (LIBERO's resolution of
+    each goal argument), plus the request's suite / task / seed.
+
+    Raises:
+        ValueError: bad suite, task or states (the width is checked against the task's initial
+            states, which share the layout).
+        ReferenceEnvError, WorkerError: as :func:`run_worker`.
+    """
+    request = _request(suite, task, 0, seed)
+    width = libero_data.init_states(suite, request["task"]).shape[1]
+    states = check_states(states, width)
+    with tempfile.TemporaryDirectory(prefix="vla-reference-") as tmp:
+        workdir = pathlib.Path(tmp)
+        np.save(workdir / "states.npy", states)
+        request["predicates"] = {"states": str(workdir / "states.npy"), "out": str(workdir / "predicates.json")}
+        run_worker(request, workdir)
+        out = json.loads((workdir / "predicates.json").read_text(encoding="utf-8"))
+    return {key: request[key] for key in ("suite", "task_index", "task", "seed")} | out
+
+
+def fixture_poses(suite: str, task: str | int, resets: int, *, seed: int = DEFAULT_SEED) -> dict:
+    """What each of the first ``resets`` ``env.reset()`` calls after ``env.seed(seed)`` leaves in the
+    original (``reference_worker.run_fixture_poses``): ``body_pos`` (R, F, 3) [m] / ``body_quat``
+    (R, F, 4) of each fixture's root body, ``object_qpos`` (R, O, 7), ``joint_qpos`` (R, J) of the
+    fixtures' joints, NumPy's RNG state after each reset (``rng_key`` (R, 624), ``rng_pos``,
+    ``rng_has_gauss``, ``rng_gauss``), the ``fixtures`` / ``objects`` / ``joints`` names, and the
+    request's suite / task / seed. Episode e of openpi's evaluation is reset e + 1.
+
+    Raises:
+        ValueError: bad suite, task or resets.
+        ReferenceEnvError, WorkerError: as :func:`run_worker`.
+    """
+    if int(resets) < 1:
+        raise ValueError(f"resets must be >= 1; got {resets}")
+    request = _request(suite, task, 0, seed)
+    with tempfile.TemporaryDirectory(prefix="vla-reference-") as tmp:
+        workdir = pathlib.Path(tmp)
+        request["fixture_poses"] = {"resets": int(resets), "out": str(workdir / "fixture_poses.npz")}
+        result = run_worker(request, workdir)["fixture_poses"]
+        with np.load(workdir / "fixture_poses.npz", allow_pickle=False) as arrays:
+            out = {k: arrays[k] for k in arrays.files}
+    names = {k: result[k] for k in ("fixtures", "objects", "joints")}
+    return {key: request[key] for key in ("suite", "task_index", "task", "seed")} | names | out
 
 
 # --------------------------------------------------------------------------

@@ -164,6 +164,8 @@ def test_scene_equals_the_originals_model(suite, task, tmp_path):
     reference.serve(suite, task, 0, save_xml=tmp_path, passive_substeps=0)
     original = mujoco.MjModel.from_xml_path(str(tmp_path / f"{suite}_{task}.source.xml"))
     scene = libero_scene.build(suite, task)
-    fixture_pose = libero_scene.STALE_AFTER_PLACEMENT | {"body_pos", "body_quat", "dof_M0", "dof_invweight0"}
+    fixture_pose = libero_scene.STALE_AFTER_PLACEMENT | {"body_pos", "body_quat"}
     ignore = libero_scene.PATH_FIELDS | fixture_pose
-    assert libero_scene.model_differences(scene.model, original, ignore=ignore) == {}
+    # atol: inertia-derived fields (dof_M0, body_invweight0) carry ~1e-15 of float noise from
+    # where the fixtures stood at compile time.
+    assert libero_scene.model_differences(scene.model, original, ignore=ignore, atol=1e-12) == {}
