@@ -30,12 +30,15 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import pathlib
+import re
 import xml.etree.ElementTree as ET
 
 import mujoco
 import numpy as np
 
-from envs_mjx import bddl, libero_data, mjcf
+from envs_mjx import bddl, libero_data, libero_place, mjcf
 from envs_mjx.bddl import ProblemClass, TaskSpec
 
 __all__ = ["LiberoScene", "ObjectKind", "Layout", "LAYOUTS", "build", "compile_xml", "object_kind"]
@@ -215,6 +218,7 @@ class LiberoScene:
             ``<name>_joint0``.
         fixtures: fixtures (no free joint), LIBERO's order, the floor / table excluded.
         kinds: category recipe per object and fixture name.
+        sources: the MJCF files the scene was assembled from.
     """
 
     suite: str
@@ -227,6 +231,7 @@ class LiberoScene:
     objects: tuple[str, ...]
     fixtures: tuple[str, ...]
     kinds: dict
+    sources: tuple[str, ...] = ()
 
     def root_body(self, name: str) -> str:
         return f"{name}_main"
@@ -260,10 +265,19 @@ def _named_part(path, prefix: str, collision_rgba) -> tuple[mjcf.Part, dict]:
     return part, info
 
 
+#: robosuite's model files every scene loads, relative to ``libero_data.robot_dir()``.
+ROBOT_MODELS = (
+    "robots/panda/robot.xml",
+    "mounts/rethink_mount.xml",
+    "mounts/null_mount.xml",
+    "grippers/panda_gripper.xml",
+)
+
+
 def _robot(layout: Layout) -> mjcf.Part:
     """robosuite's Panda as LIBERO loads it: joints' defaults, mount, gripper, base placed."""
     root = libero_data.robot_dir()
-    robot, info = _named_part(root / "robots/panda/robot.xml", "robot0_", mjcf.ROBOT_COLLISION_COLOR)
+    robot, info = _named_part(root / ROBOT_MODELS[0], "robot0_", mjcf.ROBOT_COLLISION_COLOR)
     joints = info["joints"]
     dof = len(joints)
     defaults = {
@@ -427,8 +441,9 @@ def _grouped(names: dict[str, str]) -> list[tuple[str, str]]:
 # --------------------------------------------------------------------------
 
 
-def compile_xml(spec: TaskSpec) -> tuple[str, tuple[str, ...], tuple[str, ...], dict]:
-    """The MJCF the original compiles for ``spec`` -> (xml, objects, fixtures, kinds)."""
+def compile_xml(spec: TaskSpec) -> tuple[str, tuple[str, ...], tuple[str, ...], dict, tuple[str, ...]]:
+    """The MJCF the original compiles for ``spec`` -> (xml, objects, fixtures, kinds, the MJCF
+    files it was assembled from)."""
     layout = LAYOUTS.get(spec.problem_class)
     if layout is None:
         raise ValueError(
@@ -443,13 +458,16 @@ def compile_xml(spec: TaskSpec) -> tuple[str, tuple[str, ...], tuple[str, ...], 
     _workspace_sites(layout, spec, region_body)
     world.merge(arena)
     world.merge(_robot(layout))
-    kinds = {}
+    kinds, sources = {}, []
     for name, category in objects + fixtures:
         kinds[name] = object_kind(category)
         part, body = _object(name, kinds[name], free=(name, category) in objects)
         world.merge_assets(part.asset)
         world.worldbody.append(body)
-    return world.to_string(), tuple(n for n, _ in objects), tuple(n for n, _ in fixtures), kinds
+        sources.append(part.path)
+    robot_dir = libero_data.robot_dir()
+    sources += [world.path, arena.path, *(str(robot_dir / f) for f in ROBOT_MODELS)]
+    return world.to_string(), tuple(n for n, _ in objects), tuple(n for n, _ in fixtures), kinds, tuple(sources)
 
 
 @functools.lru_cache(maxsize=64)
@@ -458,8 +476,7 @@ def _compiled(suite: str, task_index: int) -> tuple:
     if not 0 <= task_index < len(stems):
         raise ValueError(f"{suite} has tasks 0..{len(stems) - 1}; got {task_index}")
     spec = bddl.load_task(suite, stems[task_index])
-    xml, objects, fixtures, kinds = compile_xml(spec)
-    return stems[task_index], spec, xml, objects, fixtures, kinds
+    return (stems[task_index], spec, *compile_xml(spec))
 
 
 def hide_marker_sites(model: mujoco.MjModel, roots: tuple[str, ...]) -> None:
@@ -472,15 +489,17 @@ def hide_marker_sites(model: mujoco.MjModel, roots: tuple[str, ...]) -> None:
             model.site_rgba[i, 3] = -model.site_rgba[i, 3]
 
 
-def build(suite: str, task_index: int) -> LiberoScene:
-    """LIBERO's scene for task ``task_index`` of ``suite`` (LIBERO's benchmark order)."""
-    stem, spec, xml, objects, fixtures, kinds = _compiled(suite, task_index)
+def build(suite: str, task_index: int, episode: int | None = 0) -> LiberoScene:
+    """LIBERO's scene for task ``task_index`` of ``suite`` (LIBERO's benchmark order), its fixtures
+    where openpi's episode ``episode`` has them (the ``episode + 1``-th ``env.reset()`` after
+    ``env.seed(7)``: :mod:`envs_mjx.libero_place`); ``episode=None`` keeps the compiled poses."""
+    stem, spec, xml, objects, fixtures, kinds, sources = _compiled(suite, task_index)
     try:
         model = mujoco.MjModel.from_xml_string(xml)
     except ValueError as err:
         raise ValueError(f"{suite} task {task_index} ({stem}): MuJoCo rejected the compiled scene: {err}") from err
     hide_marker_sites(model, (ROBOT_ROOT, *(f"{name}_main" for name in objects + fixtures)))
-    return LiberoScene(
+    scene = LiberoScene(
         suite=suite,
         task_index=task_index,
         stem=stem,
@@ -491,7 +510,12 @@ def build(suite: str, task_index: int) -> LiberoScene:
         objects=objects,
         fixtures=fixtures,
         kinds=kinds,
+        sources=sources,
     )
+    if episode is None:
+        return scene
+    poses = libero_place.episode_fixtures(scene, episode, model=model)
+    return dataclasses.replace(scene, model=libero_place.place(model, poses))
 
 
 # --------------------------------------------------------------------------
@@ -556,3 +580,116 @@ def model_differences(model: mujoco.MjModel, other: mujoco.MjModel, ignore=PATH_
                 if d > atol:
                     out[prefix + field] = d
     return out
+
+
+# --------------------------------------------------------------------------
+# Command line: summaries and cache packs
+# --------------------------------------------------------------------------
+
+
+def pack_members(scenes) -> dict[str, pathlib.Path]:
+    """The cache files a set of scenes needs -> {path in the pack: file}: their BDDL files,
+    initial states and LIBERO's task map, every mesh and texture their models load, and each
+    cache folder's marker files; paths relative to the cache root (``libero_data.cache_root``), so
+    unpacking the pack there gives a cache that builds exactly these scenes."""
+    entries = (libero_data.DATA, libero_data.ASSETS, libero_data.ROBOT)
+    roots = {entry: libero_data.ensure(entry).resolve() for entry in entries}
+    members: dict[str, pathlib.Path] = {}
+
+    def add(path: pathlib.Path) -> None:
+        path = pathlib.Path(path).resolve()
+        for entry, root in roots.items():
+            if path.is_relative_to(root):
+                if path.is_dir():
+                    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+                        add(f)
+                else:
+                    members[f"{entry.folder}/{path.relative_to(root).as_posix()}"] = path
+                return
+        raise ValueError(f"{path} lies outside LIBERO's cache folders; cannot pack it")
+
+    for entry, root in roots.items():
+        for marker in entry.markers:
+            if (root / marker).is_file():
+                add(root / marker)
+    data = roots[libero_data.DATA]
+    add(data / libero_data.TASK_MAP_FILE)
+    for scene in scenes:
+        add(pathlib.Path(scene.spec.path))
+        add(data / libero_data.INIT_FOLDER / scene.suite / f"{scene.stem}{libero_data.INIT_STATES_SUFFIX}")
+        for file in (*scene.sources, *re.findall(r'file="([^"]+)"', scene.xml)):
+            add(pathlib.Path(file))
+    return members
+
+
+def write_pack(scenes, out: pathlib.Path) -> dict:
+    """A ``.tar.xz`` of :func:`pack_members` (atomic write). Returns {files, bytes, packed_bytes}."""
+    import tarfile
+    import tempfile
+
+    members = pack_members(scenes)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile(dir=out.parent, prefix=f".{out.name}.", delete=False) as tmp:
+        with tarfile.open(fileobj=tmp, mode="w:xz") as tar:
+            for name, path in sorted(members.items()):
+                tar.add(path, arcname=name)
+    os.replace(tmp.name, out)
+    return {
+        "files": len(members),
+        "bytes": sum(p.stat().st_size for p in members.values()),
+        "packed_bytes": out.stat().st_size,
+    }
+
+
+def _parser():
+    from envs_mjx import cli
+
+    ap = cli.parser(
+        "Compile LIBERO's scenes from LIBERO's assets; print one JSON line per task.\n\n"
+        "    python -m envs_mjx.libero_scene --suite libero_goal --tasks 0,3\n"
+        "    python -m envs_mjx.libero_scene --suite libero_object --tasks 0 --pack scenes.tar.xz\n\n"
+        "--pack writes the part of the cache those scenes need (task files, initial states, meshes,\n"
+        "textures) as a .tar.xz; `tar xJf PACK -C $VLA_CORRECTOR_DATA` on another machine gives a\n"
+        "cache that builds them (no download).",
+        prog="python -m envs_mjx.libero_scene",
+    )
+    ap.add_argument("--suite", required=True, choices=[s for s in libero_data.SUITES])
+    ap.add_argument("--tasks", default=None, help="comma-separated task indices (default: all of the suite)")
+    ap.add_argument("--pack", default=None, help="write the scenes' cache files to this .tar.xz")
+    ap.add_argument("--xml", default=None, help="also write each compiled MJCF to DIR/<suite>_<task>.xml")
+    return ap
+
+
+def main(argv=None) -> int:
+    import json
+
+    from envs_mjx import cli
+
+    args = _parser().parse_args(argv)
+    with cli.bad_input(ValueError, libero_data.LiberoDataError):
+        count = len(libero_data.task_order(args.suite))
+        tasks = list(range(count)) if args.tasks is None else [int(t) for t in args.tasks.split(",")]
+        bad = [t for t in tasks if not 0 <= t < count]
+        if bad:
+            raise ValueError(f"--tasks {args.tasks}: {args.suite} has tasks 0..{count - 1}")
+        scenes = [build(args.suite, t) for t in tasks]
+    for scene in scenes:
+        m = scene.model
+        if args.xml:
+            folder = pathlib.Path(args.xml)
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / f"{scene.suite}_{scene.task_index}.xml").write_text(scene.xml, encoding="utf-8")
+        print(json.dumps({
+            "suite": scene.suite, "task": scene.task_index, "name": scene.stem, "language": scene.language,
+            "nq": m.nq, "nv": m.nv, "nbody": m.nbody, "ngeom": m.ngeom, "nmesh": m.nmesh, "ntex": m.ntex,
+            "objects": list(scene.objects), "fixtures": list(scene.fixtures),
+        }))  # fmt: skip
+    if args.pack:
+        print(json.dumps({"pack": args.pack, **write_pack(scenes, pathlib.Path(args.pack))}))
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
