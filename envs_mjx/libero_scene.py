@@ -175,8 +175,14 @@ _CATEGORIES = {
          "wine_bottle", "wine_rack", "wooden_tray", "wooden_two_layer_shelf", "yellow_book"), "turbosquid"),
     **dict.fromkeys(("flat_stove", "microwave", "white_cabinet", "wooden_cabinet"), "articulated"),
 }  # fmt: skip
+_UPRIGHT = {"x": (_HALF_PI, _HALF_PI), "z": (_HALF_PI, _HALF_PI)}  # one draw per axis
 _ROTATIONS = {
     "alphabet_soup": ((_HALF_PI, _HALF_PI), "z"),
+    "tomato_sauce": ((_HALF_PI, _HALF_PI), "z"),
+    "ketchup": (_UPRIGHT, None),
+    "salad_dressing": (_UPRIGHT, None),
+    "milk": (_UPRIGHT, "x"),
+    "orange_juice": (_UPRIGHT, "x"),
     "butter": ((0.0, 0.0), "x"),
     "chocolate_pudding": ((0.0, 0.0), "x"),
     "cream_cheese": ((0.0, 0.0), "x"),

@@ -8,7 +8,6 @@ comparison with the original's own model needs the reference venv (slow).
 
 from __future__ import annotations
 
-import os
 import textwrap
 import xml.etree.ElementTree as ET
 
@@ -21,12 +20,7 @@ from envs_mjx import bddl, libero_data, libero_scene, mjcf, reference
 SUITES = ("libero_object", "libero_spatial", "libero_goal")
 ALL_TASKS = [(s, t) for s in SUITES for t in range(10)]
 
-needs_assets = pytest.mark.skipif(
-    not os.environ.get("VLA_CORRECTOR_TEST_ASSETS")
-    and not (libero_data.available(libero_data.ASSETS) and libero_data.available(libero_data.ROBOT)),
-    reason="LIBERO's assets / robosuite's models not cached: python -m envs_mjx.libero_data --assets; --robot "
-    "(or set VLA_CORRECTOR_TEST_ASSETS=1 to download them)",
-)
+needs_assets = pytest.mark.needs_assets  # tests/conftest.py: skipped without the cached assets
 needs_venv = pytest.mark.skipif(
     not reference.venv_ready(), reason="no reference venv: python -m envs_mjx.reference --create"
 )
@@ -159,13 +153,15 @@ def test_workspace_regions_are_sites_on_the_workspace():
 @needs_venv
 @pytest.mark.parametrize("suite,task", [("libero_object", 7), ("libero_spatial", 4), ("libero_goal", 8)])
 def test_scene_equals_the_originals_model(suite, task, tmp_path):
-    """Every numeric field of the compiled model equals the one the original builds (robosuite's
-    MJCF with LIBERO's runtime fixture poses), paths aside."""
+    """Every numeric field of the compiled model, fixture poses included, equals the one the
+    original builds (robosuite's MJCF with the fixture poses of openpi's first reset after
+    ``env.seed(7)``), paths aside."""
     reference.serve(suite, task, 0, save_xml=tmp_path, passive_substeps=0)
     original = mujoco.MjModel.from_xml_path(str(tmp_path / f"{suite}_{task}.source.xml"))
     scene = libero_scene.build(suite, task)
-    fixture_pose = libero_scene.STALE_AFTER_PLACEMENT | {"body_pos", "body_quat"}
-    ignore = libero_scene.PATH_FIELDS | fixture_pose
-    # atol: inertia-derived fields (dof_M0, body_invweight0) carry ~1e-15 of float noise from
-    # where the fixtures stood at compile time.
+    # The original's source MJCF is compiled with the fixtures already moved, so fields derived
+    # at compile time from their poses differ from the env's (and the port's) stale ones.
+    ignore = libero_scene.PATH_FIELDS | libero_scene.STALE_AFTER_PLACEMENT
+    # atol: inertia-derived fields (dof_M0, body_invweight0) carry ~1e-15 of float noise for the
+    # same reason.
     assert libero_scene.model_differences(scene.model, original, ignore=ignore, atol=1e-12) == {}
