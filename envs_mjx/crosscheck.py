@@ -21,19 +21,25 @@ open) run in the original (`reference.serve`: model dump + rollout, one env buil
 the hand (`gripper0_grip_site`) position error against the original's `state_robot0_eef_pos` at
 the end of each control step (mean, max [mm]; targets 2 and 5 mm) and the finger qpos error [mm].
 
-`--replay`: `envs_mjx.replay` (osc + `libero_obs` observations, goal test and frames) against the
-original along the same actions, per task: from `--inits`' first state `--steps` free-space actions,
-from its second a reach-grasp-lift of the task's target (:func:`grasp_rollout`, closed loop on the
-port, the same actions then sent to the original); hand error (observed mid-step as LIBERO does, and
-at the end of the step) [mm], gripper [mm], objects (untouched: the hand never within 10 cm; touched:
-listed) [mm, deg], success agreement, frame RMSE per view at the start and the end [of 255, target
-20], and each init's first frames against the original's of every init (nearest its own?).
+`--replay`: `envs_mjx.replay` (osc + `libero_obs` observations, goal test and frames) on the
+scene this project compiles (`envs_mjx.libero_scene.build`; LIBERO's assets and robosuite's models
+cached: `python -m envs_mjx.libero_data --assets`, `--robot`) against the original along the same
+actions. The scene's fixtures are put where the original's env has them
+(`libero_predicates.in_reference_frame`; how far, as `fixture_offset`: 0 where
+`envs_mjx.libero_place` put them there already), so the figures are the replay's own. Per task:
+from `--inits`' first state `--steps` free-space actions, from its second a reach-grasp-lift of
+the task's target (:func:`grasp_rollout`, closed loop on the port, the same actions then sent to
+the original); hand error (observed mid-step as LIBERO does, and at the end of the step) [mm],
+gripper [mm], objects (untouched: the hand never within 10 cm; touched: listed) [mm, deg], success
+agreement, frame RMSE per view at the start and the end [of 255, target 20], and each init's
+first frames against the original's of every init (nearest its own?).
 
     python -m envs_mjx.crosscheck --replay --suite libero_goal --tasks 0,4 --inits 0,1,2 --steps 16
 """
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import sys
 import tempfile
@@ -307,9 +313,11 @@ def replay_check(suite: str, task: int, inits: tuple[int, ...], steps: int, work
     compared with :func:`compare_rollouts`; and the initial frames of every init in ``inits`` against
     the original's of every init (RMSE matrix per view: a port frame must be nearest the original's
     frame of its own state)."""
-    from envs_mjx import replay
+    from envs_mjx import libero_predicates, replay
 
     scene = replay._scene(suite, task)
+    model, offset = libero_predicates.in_reference_frame(scene.model, suite, task)
+    scene = dataclasses.replace(scene, model=model)
     states = libero_data.init_states(suite, scene.stem)
     rp = replay.Replay(scene.model, scene.objects, spec=scene.spec)
     t0 = time.time()
@@ -345,6 +353,7 @@ def replay_check(suite: str, task: int, inits: tuple[int, ...], steps: int, work
         "suite": suite,
         "task": task,
         "name": scene.stem,
+        "fixture_offset": offset,
         **rows,
         "init_frames": {
             "inits": list(inits),
@@ -377,7 +386,9 @@ def _replay_line(r: dict) -> str:
             f"{x['rmse_init_robot0_eye_in_hand']}/{x['rmse_end_robot0_eye_in_hand']};"
         )
     f = r["init_frames"]
-    parts.append(f"own init nearest: {f['nearest_own_agentview']}/{f['nearest_own_robot0_eye_in_hand']}")
+    parts.append(f"own init nearest: {f['nearest_own_agentview']}/{f['nearest_own_robot0_eye_in_hand']};")
+    moved = r["fixture_offset"]
+    parts.append(f"fixtures moved to the original's by {moved['pos_m'] * 1000:.3g} mm / {moved['deg']:.3g} deg")
     return " ".join(parts)
 
 
@@ -403,7 +414,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.model + args.controller + args.replay != 1:
         cli.fail("say which check: --model, --controller or --replay")
-    with cli.bad_input(ValueError, reference.ReferenceEnvError):
+    with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
         tasks = [reference.resolve_task(args.suite, t)[0] for t in args.tasks.split(",")]
         for t in tasks:
             reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], args.init)
@@ -415,6 +426,10 @@ def main(argv=None) -> int:
         for t in tasks:
             for i in inits:
                 reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], i)
+        if args.replay:
+            from envs_mjx import replay
+
+            replay.check_assets(args.suite, tasks[0])  # one cache for every task
         reference.ensure_venv()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

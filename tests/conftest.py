@@ -5,7 +5,14 @@ Compiling an MJX env on CPU takes about a minute, so test modules share one (`ob
 enforced: tests that use a slow fixture are marked `slow` at collection, and any other test that
 reaches `mjx.put_model` without the mark fails, saying to add it. (Commands run in a subprocess
 escape that check: mark such tests by hand.)
+
+`@pytest.mark.needs_assets`: the test builds LIBERO's scenes (`envs_mjx.libero_scene.build`) and
+is skipped unless LIBERO's assets and robosuite's robot models are cached (`python -m
+envs_mjx.libero_data --assets`, `--robot`, ~550 MB) or VLA_CORRECTOR_TEST_ASSETS=1 lets it
+download them.
 """
+
+import os
 
 import pytest
 
@@ -24,10 +31,37 @@ def object_env():
     return Env(scene.build_scene(suites.load("libero_object", 0)), nworld=2)
 
 
+NEEDS_ASSETS_REASON = (
+    "LIBERO's assets / robosuite's models not cached: python -m envs_mjx.libero_data --assets; --robot "
+    "(or set VLA_CORRECTOR_TEST_ASSETS=1 to download them)"
+)
+
+
+def assets_ready() -> bool:
+    """Whether tests marked ``needs_assets`` run: the cache holds both, or (VLA_CORRECTOR_TEST_ASSETS
+    set) they are fetched now, once."""
+    from envs_mjx import libero_data
+
+    if os.environ.get("VLA_CORRECTOR_TEST_ASSETS"):
+        libero_data.ensure(libero_data.ASSETS)
+        libero_data.ensure(libero_data.ROBOT)
+        return True
+    return libero_data.available(libero_data.ASSETS) and libero_data.available(libero_data.ROBOT)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs_assets: builds LIBERO's scenes; skipped without LIBERO's assets")
+
+
 def pytest_collection_modifyitems(config, items):
+    ready = None
     for item in items:
         if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
+        if item.get_closest_marker("needs_assets") is not None:
+            ready = assets_ready() if ready is None else ready
+            if not ready:
+                item.add_marker(pytest.mark.skip(reason=NEEDS_ASSETS_REASON))
 
 
 @pytest.fixture(autouse=True)
