@@ -48,6 +48,8 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from envs_mjx import arm as arm_mod
+
 __all__ = [
     "OSCConfig",
     "OSCConsts",
@@ -88,6 +90,16 @@ class OSCConfig:
     arm_joints: tuple[str, ...] = tuple(f"robot0_joint{i}" for i in range(1, 8))
     arm_actuators: tuple[str, ...] = tuple(f"robot0_torq_j{i}" for i in range(1, 8))
     gripper_actuators: tuple[str, ...] = ("gripper0_gripper_finger_joint1", "gripper0_gripper_finger_joint2")
+    robot_root: str = "robot0_base"
+    # Where the controller's view of the arm (eef pose, Jacobian, inertia, bias) comes from each
+    # substep: "tree" = the robot's own rigid-body tree in JAX (envs_mjx.arm; the same quantities,
+    # one full forward per substep saved), "forward" = a full ``mjx.forward`` of the scene first,
+    # as robosuite's ``sim.forward()``.
+    arm_dynamics: str = "tree"
+
+    def __post_init__(self):
+        if self.arm_dynamics not in ("tree", "forward"):
+            raise ValueError(f"arm_dynamics {self.arm_dynamics!r}: expected 'tree' or 'forward'")
 
     @property
     def kd(self) -> float:
@@ -109,6 +121,8 @@ class OSCConsts(NamedTuple):
     grip_mid: np.ndarray  # (2,) [m] finger ctrlrange midpoints
     grip_half: np.ndarray  # (2,) [m] finger ctrlrange half widths
     mass_index: np.ndarray  # (7, 7) addresses of the arm block in the CSR mass matrix (-1: zero)
+    tree: arm_mod.ArmTables  # the robot's own tree (``arm_dynamics="tree"``)
+    tree_arm: np.ndarray  # (7,) positions of the arm's dofs among the tree's
 
 
 class ArmState(NamedTuple):
@@ -171,6 +185,8 @@ def model_consts(m, cfg: OSCConfig = OSCConfig()) -> OSCConsts:
         grip_mid=0.5 * (grip_range[:, 1] + grip_range[:, 0]),
         grip_half=0.5 * (grip_range[:, 1] - grip_range[:, 0]),
         mass_index=mass_index,
+        tree=(tree := arm_mod.tables(m, cfg.robot_root, cfg.eef_site)),
+        tree_arm=np.array([list(tree.dof).index(k) for k in dof], dtype=np.int32),
     )
 
 
@@ -227,6 +243,26 @@ def arm_state(mx, consts: OSCConsts, d) -> ArmState:
     return ArmState(pos, ori, jac, arm_mass(mx, consts, d), d.qpos[consts.qpos], d.qvel[consts.dof])
 
 
+def tree_state(consts: OSCConsts, d) -> tuple[ArmState, jax.Array]:
+    """:class:`ArmState` and the arm's ``qfrc_bias`` (7,) [N m] from ``d``'s qpos / qvel alone (the
+    robot's tree, :mod:`envs_mjx.arm`): what :func:`arm_state` reads after a full forward."""
+    q, qd, pos, ori, jac, mass, bias = arm_mod.dynamics(consts.tree, d.qpos, d.qvel)
+    k = consts.tree_arm
+    view = ArmState(pos, ori, jac[:, k], mass[np.ix_(k, k)], q[k], qd[k])
+    return jax.tree.map(lambda x: x.astype(d.qpos.dtype), view), bias[k].astype(d.qpos.dtype)
+
+
+def _live(cfg: OSCConfig, mx, consts: OSCConsts, d, state: OSCState) -> tuple[ArmState, jax.Array, object]:
+    """The controller's view of the arm and the live bias for one substep of ``d`` (not forwarded),
+    and the data to step from: with ``arm_dynamics="forward"`` the forwarded data, else ``d``."""
+    if cfg.arm_dynamics == "forward":
+        d = mjx.forward(mx, d)
+        fresh, bias = arm_state(mx, consts, d), d.qfrc_bias[consts.dof]
+    else:
+        fresh, bias = tree_state(consts, d)
+    return _seen(state, fresh), bias, d
+
+
 def reset(cfg: OSCConfig, consts: OSCConsts, mx, d) -> OSCState:
     """Controller state whose goal is the current eef pose of forwarded data ``d``, gripper state 0
     (robosuite's ``reset_goal`` and ``GripperModel.__init__``), reading fresh state from the first
@@ -259,7 +295,10 @@ def libero_reset(cfg: OSCConfig, consts: OSCConsts, mx, d) -> OSCState:
 
 def view(mx, consts: OSCConsts, d, state: OSCState) -> ArmState:
     """The arm state the controller sees: the cached one while ``state.stale``, else ``d``'s."""
-    fresh = arm_state(mx, consts, d)
+    return _seen(state, arm_state(mx, consts, d))
+
+
+def _seen(state: OSCState, fresh: ArmState) -> ArmState:
     return jax.tree.map(lambda c, f: jnp.where(state.stale, c, f), state.cache, fresh)
 
 
@@ -304,12 +343,14 @@ def gripper_ctrl(cfg: OSCConfig, consts: OSCConsts, state: OSCState) -> tuple[ja
 
 
 def control(cfg: OSCConfig, consts: OSCConsts, mx, d, state: OSCState) -> tuple[jax.Array, OSCState]:
-    """``d.ctrl`` (nu,) for one substep from forwarded data ``d``, and the updated state."""
-    return _control(cfg, consts, d, view(mx, consts, d, state), state)
+    """``d.ctrl`` (nu,) for one substep from data ``d`` (its qpos / qvel; forwarded when
+    ``cfg.arm_dynamics == "forward"``), and the updated state."""
+    arm, bias, d = _live(cfg, mx, consts, d, state)
+    return _control(cfg, consts, d, arm, bias, state)
 
 
-def _control(cfg: OSCConfig, consts: OSCConsts, d, arm: ArmState, state: OSCState) -> tuple[jax.Array, OSCState]:
-    tau = arm_torques(cfg, consts, arm, d.qfrc_bias[consts.dof], state)
+def _control(cfg: OSCConfig, consts: OSCConsts, d, arm: ArmState, bias, state: OSCState) -> tuple[jax.Array, OSCState]:
+    tau = arm_torques(cfg, consts, arm, bias, state)
     fingers, state = gripper_ctrl(cfg, consts, state._replace(stale=jnp.zeros_like(state.stale)))
     ctrl = d.ctrl.at[consts.arm_act].set(tau.astype(d.ctrl.dtype))
     return ctrl.at[consts.grip_act].set(fingers.astype(d.ctrl.dtype)), state
@@ -317,17 +358,17 @@ def _control(cfg: OSCConfig, consts: OSCConsts, d, arm: ArmState, state: OSCStat
 
 def step(mx, d, state: OSCState, action: jax.Array, cfg: OSCConfig, consts: OSCConsts):
     """One 20 Hz control step: goal from ``action`` (7,), then ``cfg.substeps`` physics substeps
-    (``lax.scan``), each ``mjx.forward`` -> :func:`control` -> ``mjx.step`` as robosuite's
-    ``env.step`` (``sim.forward``, ``_pre_action``, ``sim.step``). Returns (data, state) after the
-    last substep; ``d`` need not be forwarded. Jit it closing over cfg and consts (static), e.g.
-    ``jax.jit(lambda d, s, a: osc.step(mx, d, s, a, cfg, consts))``; vmap over d, state, action."""
+    (``lax.scan``), each: the controller's view of the arm (:func:`_live`) -> torques -> ``mjx.step``,
+    as robosuite's ``env.step`` (``sim.forward``, ``_pre_action``, ``sim.step``). Returns (data,
+    state) after the last substep; ``d`` need not be forwarded. Jit it closing over cfg and consts
+    (static), e.g. ``jax.jit(lambda d, s, a: osc.step(mx, d, s, a, cfg, consts))``; vmap over d,
+    state, action."""
 
     def substep(carry, first):
         d, state = carry
-        d = mjx.forward(mx, d)
-        arm = view(mx, consts, d, state)
+        arm, bias, d = _live(cfg, mx, consts, d, state)
         state = jax.lax.cond(first, lambda s: set_goal(cfg, arm, action, s), lambda s: s, state)
-        ctrl, state = _control(cfg, consts, d, arm, state)
+        ctrl, state = _control(cfg, consts, d, arm, bias, state)
         return (mjx.step(mx, d.replace(ctrl=ctrl)), state), None
 
     firsts = jnp.arange(cfg.substeps) == 0

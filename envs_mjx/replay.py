@@ -177,7 +177,6 @@ class Replay:
             d_obs, ctl = osc.step(mx, d, ctl, action, before, consts)  # goal + 24 substeps
             d = d_obs
             for _ in range(cfg.substeps - OBSERVE_SUBSTEP):  # the rest, as osc.step's later substeps
-                d = mjx.forward(mx, d)
                 ctrl, ctl = osc.control(cfg, consts, mx, d, ctl)
                 d = mjx.step(mx, d.replace(ctrl=ctrl))
             return d, ctl, d_obs

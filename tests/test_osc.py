@@ -5,6 +5,7 @@ the controller cross-check against the original LIBERO (needs the reference venv
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
 import jax.numpy as jnp
@@ -77,6 +78,8 @@ CONSTS = osc.OSCConsts(
     grip_mid=np.array([0.02, -0.02]),
     grip_half=np.array([0.02, 0.02]),
     mass_index=np.arange(49).reshape(7, 7),
+    tree=None,  # the toy arm has no MuJoCo tree: these tests feed the controller its view directly
+    tree_arm=np.arange(7),
 )
 
 
@@ -135,9 +138,15 @@ def test_view_uses_cache_only_while_stale(monkeypatch):
     np.testing.assert_allclose(osc.view(None, CONSTS, None, stale._replace(stale=jnp.asarray(False))).pos, [0, 2, 0])
     # the first control clears the flag
     monkeypatch.setattr(osc, "arm_torques", lambda *args: jnp.zeros(7))
+    monkeypatch.setattr(osc.mjx, "forward", lambda mx, d: d)
     d = types.SimpleNamespace(ctrl=jnp.zeros(9), qfrc_bias=jnp.zeros(9))
-    _, after = osc.control(CFG, CONSTS, None, d, stale)
+    _, after = osc.control(dataclasses.replace(CFG, arm_dynamics="forward"), CONSTS, None, d, stale)
     assert not bool(after.stale)
+
+
+def test_unknown_arm_dynamics_is_refused():
+    with pytest.raises(ValueError, match="expected 'tree' or 'forward'"):
+        osc.OSCConfig(arm_dynamics="fast")
 
 
 @pytest.mark.slow
@@ -158,7 +167,7 @@ def toy_panda_xml() -> str:
     for i in range(1, 8):
         axis = "0 0 1" if i % 2 else "0 1 0"
         body += (
-            f'<body name="l{i}" pos="0 0 0.1"><joint name="robot0_joint{i}" axis="{axis}"/>'
+            f'<body name="{"robot0_base" if i == 1 else f"l{i}"}" pos="0 0 0.1"><joint name="robot0_joint{i}" axis="{axis}"/>'
             f'<geom type="capsule" size="0.03 0.05" mass="{1.0 + 0.1 * i}"/>'
         )
         close += "</body>"
