@@ -2,6 +2,7 @@
 
     python -m eval.bench env --suite libero_object --worlds 4096 --steps 200 [--render none|policy|schedule]
     python -m eval.bench env --suite libero_object --worlds 4096 --devices 1,2,4,8 --render schedule
+    python -m eval.bench libero --suite libero_object --worlds 8192 --steps 50 [--render schedule] [--profile]
     python -m eval.bench controller --suite libero_object --worlds 16 --steps 40
     python -m eval.bench policy --transport inprocess --batch 1024 --iters 20 [--policy noop]
     python -m eval.bench policy --transport websocket --batch 64 --connections 8 [--policy noop]
@@ -113,6 +114,131 @@ def bench_env(suite: str, task: int, worlds: int, steps: int, render: str, devic
         "device_kind": jax.devices()[0].device_kind,
         "devices": len(devices) if devices else 1,
     }
+
+
+#: Physics settings ``bench libero`` can override (LIBERO's: Newton, 100 iterations, 50 line-search
+#: iterations, elliptic cones).
+SOLVER_SETTINGS = ("iterations", "ls_iterations", "cone")
+
+
+def _libero_model(suite: str, task: int, settings: dict):
+    import mujoco
+
+    from envs_mjx import libero_scene
+
+    scene = libero_scene.build(suite, task)
+    m = scene.model
+    for key, value in settings.items():
+        if value is None:
+            continue
+        if key == "cone":
+            m.opt.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[
+                value
+            ]
+        else:
+            setattr(m.opt, key, int(value))
+    return scene, m
+
+
+def bench_libero(suite: str, task: int, worlds: int, steps: int, render: str, settings: dict, profile: bool) -> dict:
+    """Env steps/s on LIBERO's own scene (``envs_mjx.libero_scene``): LIBERO's initial states
+    (episode e from state e mod 50), random OSC_POSE actions through ``envs_mjx.osc.step`` (25
+    substeps of 2 ms, torques recomputed every substep), renders as :func:`bench_env`'s. With
+    ``profile``, also the time of the step's parts over the same batch: one ``mjx.forward``, one
+    ``mjx.step`` (its own forward + integration), the controller maths, each x25 per env step."""
+    import numpy as np
+    from mujoco import mjx
+
+    from envs_mjx import libero_data, libero_obs, osc
+
+    scene, m = _libero_model(suite, task, settings)
+    states = libero_data.init_states(suite, scene.stem)
+    states = states[np.arange(worlds) % len(states)]
+    cfg = osc.OSCConfig()
+    consts = osc.model_consts(m, cfg)
+    mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
+    nacon, njmax = 256, 1024  # per world: ~210 contacts at LIBERO's initial states (compound boxes)
+
+    @jax.jit
+    def reset(states):
+        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=nacon * worlds, njmax=njmax))(jnp.arange(worlds))
+        s = states.astype(d.qpos.dtype)
+        d = d.replace(time=s[:, 0], qpos=s[:, 1 : 1 + m.nq], qvel=s[:, 1 + m.nq :])
+        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)
+        return d, jax.vmap(lambda d: osc.libero_reset(cfg, consts, mx, d))(d)
+
+    step = jax.jit(jax.vmap(lambda d, c, a: osc.step(mx, d, c, a, cfg, consts)))
+    act_key = jax.random.PRNGKey(1)
+
+    @jax.jit
+    def actions(t):
+        a = 0.5 * jax.random.uniform(jax.random.fold_in(act_key, t), (worlds, 7), minval=-1, maxval=1)
+        return a.at[:, 6].set(jnp.where(t % 40 < 20, -1.0, 1.0))
+
+    renderers = {}
+    if render in ("policy", "schedule"):
+        renderers[POLICY_EVERY] = libero_obs.Renderer(m, worlds, libero_obs.ObsConfig(resolution=POLICY_RES))
+    if render == "schedule":
+        renderers[VERIFIER_EVERY] = libero_obs.Renderer(
+            m, worlds, libero_obs.ObsConfig(resolution=VERIFIER_RES, samples_per_pixel=1)
+        )
+
+    def run(n, d, c):
+        out = None
+        for t in range(n):
+            d, c = step(d, c, actions(t))
+            for every, r in renderers.items():
+                if t % every == 0:
+                    out = r(mx, d)
+        jax.block_until_ready(d.qpos)
+        if out is not None:
+            jax.block_until_ready(out)
+        return d, c
+
+    t0 = time.time()
+    d, c = jax.block_until_ready(reset(jnp.asarray(states)))
+    reset_s = time.time() - t0
+    contacts0 = int(np.asarray(d._impl.nacon).ravel()[0])
+    t0 = time.time()
+    d, c = run(max(POLICY_EVERY * VERIFIER_EVERY, 2), d, c)
+    compile_s = time.time() - t0
+    t0 = time.time()
+    d, c = run(steps, d, c)
+    wall = time.time() - t0
+    out = {
+        "bench": "libero",
+        "suite": suite,
+        "task": task,
+        "scene": scene.stem,
+        "worlds": worlds,
+        "steps": steps,
+        "render": render,
+        "settings": {k: v for k, v in settings.items() if v is not None} or "LIBERO's",
+        "env_steps_per_s": worlds * steps / wall,
+        "wall_s": wall,
+        "reset_and_compile_s": reset_s,
+        "step_compile_s": compile_s,
+        "contacts_per_world_at_init": contacts0 / worlds,
+        "contacts_per_world_now": int(np.asarray(d._impl.nacon).ravel()[0]) / worlds,
+        "overflow_flags": overflow_names(d),
+        "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
+    }
+    if profile:
+        fwd = jax.jit(jax.vmap(lambda d: mjx.forward(mx, d)))
+        stp = jax.jit(jax.vmap(lambda d: mjx.step(mx, d)))
+        ctl = jax.jit(jax.vmap(lambda d, c: osc.control(cfg, consts, mx, d, c)))
+        parts = {"forward": lambda: fwd(d), "step": lambda: stp(d), "controller": lambda: ctl(d, c)}
+        for name, fn in parts.items():
+            jax.block_until_ready(fn())
+            t0 = time.time()
+            for _ in range(10):
+                r = fn()
+            jax.block_until_ready(r)
+            # x25: one env step holds 25 of each
+            out[f"profile_{name}_ms_per_env_step"] = (time.time() - t0) / 10 * 1000 * cfg.substeps
+        out["profile_env_step_ms"] = wall / steps * 1000
+    return out
 
 
 def bench_controller(suite: str, task: int, worlds: int, steps: int, seed: int = 0) -> dict:
@@ -300,6 +426,16 @@ def main(argv=None):
     e.add_argument(
         "--devices", default=None, help="comma-separated local device counts (weak scaling: --worlds per device)"
     )
+    lb = sub.add_parser("libero", help="env steps per second on LIBERO's own scenes (envs_mjx.libero_scene)")
+    lb.add_argument("--suite", default="libero_object")
+    lb.add_argument("--task", type=int, default=0)
+    lb.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
+    lb.add_argument("--steps", type=int, default=50)
+    lb.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    lb.add_argument("--iterations", type=int, default=None, help="solver iterations (LIBERO: 100)")
+    lb.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (LIBERO: 50)")
+    lb.add_argument("--cone", default=None, choices=["elliptic", "pyramidal"], help="friction cone (LIBERO: elliptic)")
+    lb.add_argument("--profile", action="store_true", help="also time forward / step / controller separately")
     c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
     c.add_argument("--suite", default="libero_object")
     c.add_argument("--task", type=int, default=0)
@@ -341,6 +477,19 @@ def main(argv=None):
             f"({r['cpus']} CPUs)"
         )
         cli.emit(r)
+        return 0
+    if args.what == "libero":
+        with cli.bad_input():
+            worlds = _counts(args.worlds, "--worlds")
+        settings = {"iterations": args.iterations, "ls_iterations": args.ls_iterations, "cone": args.cone}
+        for n in worlds:
+            r = bench_libero(args.suite, args.task, n, args.steps, args.render, settings, args.profile)
+            print(
+                f"{r['scene']} ({r['settings']}), {n} worlds, render {r['render']}: {r['env_steps_per_s']:,.0f} env steps/s "
+                f"({r['contacts_per_world_now']:.0f} contacts/world; compile {r['step_compile_s']:.0f} s) on {r['device_kind']}",
+                flush=True,
+            )
+            cli.emit(r)
         return 0
     if args.what == "controller":
         r = bench_controller(args.suite, args.task, args.worlds, args.steps)
