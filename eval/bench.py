@@ -140,7 +140,16 @@ def _libero_model(suite: str, task: int, settings: dict):
     return scene, m
 
 
-def bench_libero(suite: str, task: int, worlds: int, steps: int, render: str, settings: dict, profile: bool) -> dict:
+def bench_libero(
+    suite: str,
+    task: int,
+    worlds: int,
+    steps: int,
+    render: str,
+    settings: dict,
+    profile: bool,
+    arm_dynamics: str = "tree",
+) -> dict:
     """Env steps/s on LIBERO's own scene (``envs_mjx.libero_scene``): LIBERO's initial states
     (episode e from state e mod 50), random OSC_POSE actions through ``envs_mjx.osc.step`` (25
     substeps of 2 ms, torques recomputed every substep), renders as :func:`bench_env`'s. With
@@ -154,7 +163,7 @@ def bench_libero(suite: str, task: int, worlds: int, steps: int, render: str, se
     scene, m = _libero_model(suite, task, settings)
     states = libero_data.init_states(suite, scene.stem)
     states = states[np.arange(worlds) % len(states)]
-    cfg = osc.OSCConfig()
+    cfg = osc.OSCConfig(arm_dynamics=arm_dynamics)
     consts = osc.model_consts(m, cfg)
     mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
     nacon, njmax = 256, 1024  # per world: ~210 contacts at LIBERO's initial states (compound boxes)
@@ -214,6 +223,7 @@ def bench_libero(suite: str, task: int, worlds: int, steps: int, render: str, se
         "steps": steps,
         "render": render,
         "settings": {k: v for k, v in settings.items() if v is not None} or "LIBERO's",
+        "arm_dynamics": arm_dynamics,
         "env_steps_per_s": worlds * steps / wall,
         "wall_s": wall,
         "reset_and_compile_s": reset_s,
@@ -436,6 +446,9 @@ def main(argv=None):
     lb.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (LIBERO: 50)")
     lb.add_argument("--cone", default=None, choices=["elliptic", "pyramidal"], help="friction cone (LIBERO: elliptic)")
     lb.add_argument("--profile", action="store_true", help="also time forward / step / controller separately")
+    lb.add_argument(
+        "--arm-dynamics", default="tree", choices=["tree", "forward"], help="the controller's view of the arm (osc)"
+    )
     c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
     c.add_argument("--suite", default="libero_object")
     c.add_argument("--task", type=int, default=0)
@@ -483,9 +496,11 @@ def main(argv=None):
             worlds = _counts(args.worlds, "--worlds")
         settings = {"iterations": args.iterations, "ls_iterations": args.ls_iterations, "cone": args.cone}
         for n in worlds:
-            r = bench_libero(args.suite, args.task, n, args.steps, args.render, settings, args.profile)
+            r = bench_libero(
+                args.suite, args.task, n, args.steps, args.render, settings, args.profile, args.arm_dynamics
+            )
             print(
-                f"{r['scene']} ({r['settings']}), {n} worlds, render {r['render']}: {r['env_steps_per_s']:,.0f} env steps/s "
+                f"{r['scene']} ({r['settings']}, arm {r['arm_dynamics']}), {n} worlds, render {r['render']}: {r['env_steps_per_s']:,.0f} env steps/s "
                 f"({r['contacts_per_world_now']:.0f} contacts/world; compile {r['step_compile_s']:.0f} s) on {r['device_kind']}",
                 flush=True,
             )
