@@ -1,7 +1,13 @@
 """Cross-checks against the original LIBERO (the reference, `envs_mjx.reference`).
 
+    python -m envs_mjx.crosscheck --scene --suite libero_goal [--tasks 0,3]
     python -m envs_mjx.crosscheck --model --suite libero_object [--tasks 0,3] [--init 0] [--out DIR]
     python -m envs_mjx.crosscheck --controller --suite libero_object [--tasks 0] [--steps 40]
+
+`--scene`: the port's compiled scene (`libero_scene.build`, fixtures placed for openpi's first
+episode) against the model the original builds for the same task (`env.seed(7)`, `env.reset()`):
+every numeric field of the two `MjModel`s, fixture poses included, asset paths aside (and the few
+fields MuJoCo derives at compile time from where a fixture stood before robosuite moved it).
 
 `--model`: the physics of LIBERO's own model in this project's simulators. For each task the
 reference builds the model the original builds (`reference.save_model`: robosuite's MJCF with
@@ -392,8 +398,42 @@ def _replay_line(r: dict) -> str:
     return " ".join(parts)
 
 
+def scene_check(suite: str, task: int, workdir: pathlib.Path) -> dict:
+    """The compiled scene (``libero_scene.build``, openpi's episode 0) against the model the
+    original builds (``reference.serve(save_xml=...)``'s source MJCF, seed 7, one reset): every
+    numeric field, fixture poses included, paths aside (``libero_scene.model_differences``)."""
+    import mujoco
+
+    from envs_mjx import libero_scene
+
+    reference.serve(suite, task, 0, save_xml=workdir, passive_substeps=0)
+    original = mujoco.MjModel.from_xml_path(str(workdir / f"{suite}_{task}.source.xml"))
+    scene = libero_scene.build(suite, task)
+    ignore = libero_scene.PATH_FIELDS | libero_scene.STALE_AFTER_PLACEMENT
+    diffs = libero_scene.model_differences(scene.model, original, ignore=ignore, atol=SCENE_ATOL)
+    m = scene.model
+    return {
+        "suite": suite,
+        "task": task,
+        "name": scene.stem,
+        "nq": m.nq,
+        "nbody": m.nbody,
+        "ngeom": m.ngeom,
+        "nmesh": m.nmesh,
+        "fixtures": list(scene.fixtures),
+        "differences": {k: (v if isinstance(v, (str, dict)) else float(v)) for k, v in diffs.items()},
+        "identical": not diffs,
+    }
+
+
+#: Scene check: float noise allowed in fields the compiler derives from where fixtures stood when
+#: compiled (``dof_M0``, ``body_invweight0``: ~1e-15).
+SCENE_ATOL = 1e-12
+
+
 def _parser():
     ap = cli.parser(__doc__)
+    ap.add_argument("--scene", action="store_true", help="the compiled scene against the original's model")
     ap.add_argument("--model", action="store_true", help="the model (passive physics) cross-check")
     ap.add_argument("--controller", action="store_true", help="the OSC_POSE controller cross-check (envs_mjx.osc)")
     ap.add_argument("--replay", action="store_true", help="the replay cross-check (envs_mjx.replay, libero_obs)")
@@ -412,8 +452,8 @@ def _parser():
 @cli.command
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.model + args.controller + args.replay != 1:
-        cli.fail("say which check: --model, --controller or --replay")
+    if args.scene + args.model + args.controller + args.replay != 1:
+        cli.fail("say which check: --scene, --model, --controller or --replay")
     with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
         tasks = [reference.resolve_task(args.suite, t)[0] for t in args.tasks.split(",")]
         for t in tasks:
@@ -426,7 +466,7 @@ def main(argv=None) -> int:
         for t in tasks:
             for i in inits:
                 reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], i)
-        if args.replay:
+        if args.replay or args.scene:
             from envs_mjx import replay
 
             replay.check_assets(args.suite, tasks[0])  # one cache for every task
@@ -436,6 +476,15 @@ def main(argv=None) -> int:
         for t in tasks:
             workdir = pathlib.Path(args.out or tmp) / f"{args.suite}_{t}"
             workdir.mkdir(parents=True, exist_ok=True)
+            if args.scene:
+                r = scene_check(args.suite, t, workdir)
+                rows.append(r)
+                verdict = "identical" if r["identical"] else f"differs in {', '.join(r['differences'])}"
+                print(
+                    f"{args.suite} task {t}: {r['nbody']} bodies, {r['ngeom']} geoms, nq {r['nq']}: {verdict}",
+                    flush=True,
+                )
+                continue
             if args.replay:
                 r = replay_check(args.suite, t, inits, args.steps, workdir)
                 rows.append(r)
@@ -459,7 +508,7 @@ def main(argv=None) -> int:
                 f"MuJoCo 4 {r['warp_vs_mujoco4_max_dqpos']:.1e} (passive motion {r['passive_max_dqpos']:.2f})",
                 flush=True,
             )
-    check = "replay" if args.replay else "controller" if args.controller else "model"
+    check = "scene" if args.scene else "replay" if args.replay else "controller" if args.controller else "model"
     cli.emit({"check": check, "suite": args.suite, "tasks": rows})
     return 0
 

@@ -156,12 +156,7 @@ def test_scene_equals_the_originals_model(suite, task, tmp_path):
     """Every numeric field of the compiled model, fixture poses included, equals the one the
     original builds (robosuite's MJCF with the fixture poses of openpi's first reset after
     ``env.seed(7)``), paths aside."""
-    reference.serve(suite, task, 0, save_xml=tmp_path, passive_substeps=0)
-    original = mujoco.MjModel.from_xml_path(str(tmp_path / f"{suite}_{task}.source.xml"))
-    scene = libero_scene.build(suite, task)
-    # The original's source MJCF is compiled with the fixtures already moved, so fields derived
-    # at compile time from their poses differ from the env's (and the port's) stale ones.
-    ignore = libero_scene.PATH_FIELDS | libero_scene.STALE_AFTER_PLACEMENT
-    # atol: inertia-derived fields (dof_M0, body_invweight0) carry ~1e-15 of float noise for the
-    # same reason.
-    assert libero_scene.model_differences(scene.model, original, ignore=ignore, atol=1e-12) == {}
+    from envs_mjx import crosscheck
+
+    r = crosscheck.scene_check(suite, task, tmp_path)
+    assert r["identical"], r["differences"]
