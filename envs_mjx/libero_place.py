@@ -50,7 +50,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from envs_mjx import libero_data
+from envs_mjx import cli, libero_data
 from envs_mjx.bddl import ProblemClass
 
 __all__ = ["Footprint", "ResetDraw", "OPENPI_SEED", "reset_draws", "episode_fixtures", "place"]
@@ -621,9 +621,10 @@ def _parser():
     return parser
 
 
-def _main(argv=None) -> int:
+@cli.command
+def main(argv=None) -> int:
     """Prints each task's fixture poses per reset (or, with --check, its differences to the original)."""
-    from envs_mjx import cli, libero_scene
+    from envs_mjx import libero_scene
 
     args = _parser().parse_args(argv)
     with cli.bad_input(ValueError):
@@ -644,12 +645,6 @@ def _main(argv=None) -> int:
         print(json.dumps({"task": task, "stem": scene.stem, "result": entry}), flush=True)
     cli.emit({"suite": args.suite, "seed": args.seed, "resets": args.resets, "tasks": report})
     return 0
-
-
-def main(argv=None) -> int:
-    from envs_mjx import cli
-
-    return cli.command(_main)(argv)
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from envs_mjx import bddl, libero_data, libero_place, mjcf
+from envs_mjx import bddl, cli, libero_data, libero_place, mjcf
 from envs_mjx.bddl import ProblemClass, TaskSpec
 
 __all__ = ["LiberoScene", "ObjectKind", "Layout", "LAYOUTS", "build", "compile_xml", "object_kind"]
@@ -648,8 +648,6 @@ def write_pack(scenes, out: pathlib.Path) -> dict:
 
 
 def _parser():
-    from envs_mjx import cli
-
     ap = cli.parser(
         "Compile LIBERO's scenes from LIBERO's assets; print one JSON line per task.\n\n"
         "    python -m envs_mjx.libero_scene --suite libero_goal --tasks 0,3\n"
@@ -666,10 +664,9 @@ def _parser():
     return ap
 
 
+@cli.command
 def main(argv=None) -> int:
     import json
-
-    from envs_mjx import cli
 
     args = _parser().parse_args(argv)
     with cli.bad_input(ValueError, libero_data.LiberoDataError):
