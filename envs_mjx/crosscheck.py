@@ -33,14 +33,14 @@ cached: `python -m envs_mjx.libero_data --assets`, `--robot`) against the origin
 actions. The scene's fixtures are put where the original's env has them
 (`libero_predicates.in_reference_frame`; how far, as `fixture_offset`: 0 where
 `envs_mjx.libero_place` put them there already), so the figures are the replay's own. Per task:
-from `--inits`' first state `--steps` free-space actions, from its second a reach-grasp-lift of
+from `--init-states`' first state `--steps` free-space actions, from its second a reach-grasp-lift of
 the task's target (:func:`grasp_rollout`, closed loop on the port, the same actions then sent to
 the original); hand error (observed mid-step as LIBERO does, and at the end of the step) [mm],
 gripper [mm], objects (untouched: the hand never within 10 cm; touched: listed) [mm, deg], success
 agreement, frame RMSE per view at the start and the end [of 255, target 20], and each init's
 first frames against the original's of every init (nearest its own?).
 
-    python -m envs_mjx.crosscheck --replay --suite libero_goal --tasks 0,4 --inits 0,1,2 --steps 16
+    python -m envs_mjx.crosscheck --replay --suite libero_goal --tasks 0,4 --init-states 0:3 --steps 16
 """
 
 from __future__ import annotations
@@ -438,7 +438,11 @@ def _parser():
     ap.add_argument("--controller", action="store_true", help="the OSC_POSE controller cross-check (envs_mjx.osc)")
     ap.add_argument("--replay", action="store_true", help="the replay cross-check (envs_mjx.replay, libero_obs)")
     ap.add_argument(
-        "--inits", default="0,1,2,3", help="--replay: comma-separated initial states (first: free space; second: grasp)"
+        "--init-states",
+        "--inits",
+        dest="inits",
+        default="0:4",
+        help="--replay: LIBERO initial states, A:B or 0,3,7 (first: free space; second: grasp; all: frames)",
     )
     ap.add_argument("--steps", type=int, default=40, help="control steps of the controller check (default 40)")
     ap.add_argument("--suite", required=True, choices=libero_data.SUITES)
@@ -462,7 +466,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--steps must be in 1..{reference.MAX_ACTIONS}, got {args.steps}")
         if not 1 <= args.substeps <= 10_000:
             raise ValueError(f"--substeps must be in 1..10000, got {args.substeps}")
-        inits = tuple(int(i) for i in args.inits.split(",")) if args.replay else ()
+        inits = libero_data.parse_inits(args.inits) if args.replay else ()
         for t in tasks:
             for i in inits:
                 reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], i)

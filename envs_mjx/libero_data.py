@@ -72,6 +72,7 @@ __all__ = [
     "data_dir",
     "ensure",
     "init_states",
+    "parse_inits",
     "main",
     "task_language",
     "task_order",
@@ -466,6 +467,29 @@ def _unknown_task(stem: str, suite: str, folder: pathlib.Path) -> str:
     close = difflib.get_close_matches(stem, tasks, n=_MAX_CLOSE_MATCHES)
     hint = f"close matches: {', '.join(close)}" if close else f"it has {len(tasks)} tasks"
     return f"no initial states for task {stem!r} in suite {suite!r}; {hint}"
+
+
+def parse_inits(text: str, count: int = 50) -> tuple[int, ...]:
+    """``"0:3"`` (A:B, B excluded), ``"4"``, ``"0,7,9"`` or a mix (``"0:2,7"``) -> initial-state
+    indices, each in [0, count). ValueError saying what to pass."""
+    out: list[int] = []
+    for part in text.split(","):
+        try:
+            if ":" in part:
+                a, b = (int(x) for x in part.split(":"))
+                if b <= a:
+                    raise ValueError
+                out.extend(range(a, b))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ValueError(
+                f"initial states {text!r}: expected A:B (B excluded), indices such as 0,7,9, or a mix"
+            ) from None
+    bad = [i for i in out if not 0 <= i < count]
+    if bad:
+        raise ValueError(f"initial states {text!r}: LIBERO has {count} per task (0..{count - 1}); got {bad[:3]}")
+    return tuple(out)
 
 
 def task_order(suite: str) -> tuple[str, ...]:

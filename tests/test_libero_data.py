@@ -325,3 +325,12 @@ def test_real_assets_hold_liberos_models():
     assert (folder / "articulated_objects" / "wooden_cabinet.xml").is_file()
     assert (folder / "scenes" / "libero_floor_blue_style.xml").is_file()
     assert (folder / "textures").is_dir()
+
+
+def test_parse_inits_ranges_lists_and_errors():
+    assert libero_data.parse_inits("0:3") == (0, 1, 2)
+    assert libero_data.parse_inits("0:2,7") == (0, 1, 7)
+    assert libero_data.parse_inits("49") == (49,)
+    for bad, match in (("3:3", "expected A:B"), ("x", "expected A:B"), ("48:51", "50 per task")):
+        with pytest.raises(ValueError, match=match):
+            libero_data.parse_inits(bad)
