@@ -13,7 +13,7 @@ from envs_mjx import crosscheck, reference
 @pytest.mark.parametrize(
     "argv, says",
     [
-        (["--suite", "libero_object"], "say which check: --model"),
+        (["--suite", "libero_object"], "say which check: --scene, --model"),
         (["--model", "--suite", "libero_object", "--tasks", "12"], "tasks 0..9"),
         (["--model", "--suite", "libero_object", "--init", "50"], "init"),
         (["--model", "--suite", "libero_object", "--substeps", "0"], "--substeps"),
