@@ -1,5 +1,8 @@
 """Task suites in LIBERO's order (LIBERO's `libero_suite_task_map`), with openpi's step caps.
 
+`SUITES` are the suites the stand-in scenes (`envs_mjx.scene`) build; `OPENPI_MAX_STEPS` holds
+openpi's caps of all five of LIBERO's suites (`openpi_step_cap`, for `envs_mjx.libero_env`).
+
 python -m envs_mjx.suites            # lists suites and tasks, then one JSON line
 """
 
@@ -9,6 +12,16 @@ import dataclasses
 import sys
 
 from envs_mjx import bddl, cli
+
+#: openpi's per-suite episode caps (examples/libero/main.py `max_steps`) [control steps], after
+#: its 10 wait steps.
+OPENPI_MAX_STEPS = {
+    "libero_spatial": 220,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+    "libero_90": 400,
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +46,7 @@ SUITES = {
             "pick_up_the_black_bowl_next_to_the_plate_and_place_it_on_the_plate",
             "pick_up_the_black_bowl_on_the_wooden_cabinet_and_place_it_on_the_plate",
         ),
-        max_steps=220,
+        max_steps=OPENPI_MAX_STEPS["libero_spatial"],
     ),
     "libero_object": Suite(
         "libero_object",
@@ -49,7 +62,7 @@ SUITES = {
             "pick_up_the_chocolate_pudding_and_place_it_in_the_basket",
             "pick_up_the_orange_juice_and_place_it_in_the_basket",
         ),
-        max_steps=280,
+        max_steps=OPENPI_MAX_STEPS["libero_object"],
     ),
 }
 
@@ -69,6 +82,14 @@ def step_cap(suite: str, max_steps: int | None = None) -> int:
     if cap < 1:
         raise ValueError(f"max_steps must be >= 1 (None: the suite's cap), got {max_steps}")
     return cap
+
+
+def openpi_step_cap(suite: str) -> int:
+    """openpi's episode cap of any of LIBERO's five suites [control steps]; ValueError for another name."""
+    try:
+        return OPENPI_MAX_STEPS[suite]
+    except KeyError:
+        raise ValueError(f"unknown suite {suite!r}; openpi caps {', '.join(OPENPI_MAX_STEPS)}") from None
 
 
 def load(suite: str, task: int | str) -> bddl.TaskSpec:

@@ -12,3 +12,17 @@ def test_step_cap_is_the_suites_own_unless_given():
         suites.step_cap("libero_object", 0)
     with pytest.raises(ValueError, match="unknown suite 'libero_goal'"):
         suites.step_cap("libero_goal")
+
+
+def test_openpi_caps_cover_liberos_five_suites():
+    assert suites.OPENPI_MAX_STEPS == {
+        "libero_spatial": 220,
+        "libero_object": 280,
+        "libero_goal": 300,
+        "libero_10": 520,
+        "libero_90": 400,
+    }  # openpi's examples/libero/main.py
+    assert all(suites.openpi_step_cap(s.name) == s.max_steps for s in suites.SUITES.values())
+    assert suites.openpi_step_cap("libero_goal") == 300
+    with pytest.raises(ValueError, match="unknown suite 'libero_100'"):
+        suites.openpi_step_cap("libero_100")

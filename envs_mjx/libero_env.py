@@ -1,0 +1,366 @@
+"""Batched env over LIBERO's own scenes, stepped as LIBERO's ``env.step`` and reset as openpi's eval.
+
+    env = LiberoEnv("libero_spatial", 0, nworld=64)
+    state = env.reset(episodes)               # (N,) int: LIBERO's initial state e mod 50 + 10 waits
+    state = env.step(state, actions)          # (N, 7) OSC_POSE actions in [-1, 1], one 20 Hz step
+    obs = env.observe(state)                  # {"state": (N, 8)}: openpi's observation/state
+    obs = env.observe(state, images="policy")     # + {"agentview", "wrist"}: (N, 224, 224, 3) uint8
+    obs = env.observe(state, images="verifier")   # + {"agentview", "wrist"}: (N, 112, 112, 3) upright
+    env.success(state)                        # (N,) bool: LIBERO's goal test (libero_predicates)
+    env.libero_observations(state)            # {robot0_eef_pos: (N, 3), ...}: LIBERO's obs dict
+    env.prompt, env.max_steps                 # LIBERO's task.language; openpi's step cap
+
+The scene is LIBERO's (``libero_scene.build``), the controller robosuite's OSC_POSE
+(``envs_mjx.osc``) on MJX-Warp, the observations LIBERO's (``envs_mjx.libero_obs``). Every method
+is a pure jitted function of the pytree :class:`LiberoState`; ``step`` and ``reset`` check their
+arguments' shapes on the host first (ValueError saying what to pass), which works under an outer
+``jit`` too (shapes are static).
+
+One ``step`` is LIBERO's ``env.step``, with the substeps of ``envs_mjx.replay.Replay``: the goal
+and 24 substeps (``osc.step``), then the 25th (``osc.control`` + ``mjx.step``). LIBERO samples its
+observations right after the 24th ``mj_step`` (poses: the kinematics of qpos after 23
+integrations, qpos after 24), so :class:`LiberoState` keeps what was seen there (LIBERO's
+observation dict and the camera / geom / light frames the renderer reads, not a second full
+``mjx.Data``), and ``observe`` returns those; ``success`` reads the data at the end of the step, as
+LIBERO's ``check_success`` does.
+
+``reset(episodes)`` does what openpi's ``examples/libero/main.py`` does for episode e: LIBERO's
+initial state ``e mod 50`` (``libero_data.init_states``) set as ``env.set_init_state`` leaves it
+(``mjx.forward``, ``osc.libero_reset``: robosuite's controller still holding its view of the arm
+from ``env.reset``), then ``num_steps_wait = 10`` steps of ``[0, 0, 0, 0, 0, 0, -1]``. The policy's
+first observation is the one the 10th wait step returns; ``t`` counts from 0 after the waits.
+
+Fixture poses per world. LIBERO's fixtures (cabinet, stove, rack ...) are static bodies whose pose
+each ``env.reset()`` redraws, and ``set_init_state`` does not overwrite, so episode e of openpi's
+eval (``env.seed(7)``, then e + 1 resets) has its own poses (``libero_place.reset_draws``; what
+``libero_scene.build(suite, task, episode=e)`` bakes into a model). MJX-Warp indexes a model
+field that has a leading batch axis by ``worldid % batch`` (``mujoco_warp``: "*" fields such as
+``body_pos``, ``body_quat``), so one compiled model serves all episodes: every function that calls
+MJX-Warp replaces the model's ``body_pos`` / ``body_quat`` with the rows of each world's episode
+(``(N, nbody, 3)``, ``(N, nbody, 4)``, gathered from a (50, nbody, .) table of the 50 episodes,
+float32) before it steps. Worlds of different episodes thus step with exactly the fixture poses of
+``libero_scene.build(..., episode=e)``. Episode e >= 50 is episode e mod 50 in every respect
+(initial state and fixtures), so ``state.episode`` may run past 50 but the world repeats an
+earlier one. The host-side model (``env.scene.model``: the renderer's static data, the goal
+tables) is episode 0's; the renderer and the goal test read poses only from the data.
+
+Several devices (``devices=[...]``): as ``envs_mjx.env.Env``, the worlds split evenly over a one-axis
+mesh ("worlds"); reset, step and success run under ``jax.shard_map``, each device with its own
+contact buffers (NACONMAX per world) and its own worlds' fixture rows. Rendering on several devices
+is not implemented (``libero_obs.Renderer`` holds one device's render context): ``observe`` with
+images raises ValueError there.
+
+``init_states="sampled"`` (seeded placement as LIBERO's samplers draw it) is not implemented:
+ValueError; only ``"libero"`` (the benchmark's 50 fixed initial states) is available for now.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from mujoco import mjx
+
+from envs_mjx import images as images_mod
+from envs_mjx import libero_data, libero_obs, libero_place, libero_predicates, libero_scene, osc, reference, suites
+from envs_mjx.replay import NACONMAX, NJMAX, OBSERVE_SUBSTEP, check_assets
+
+__all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables"]
+
+#: openpi's LIBERO_DUMMY_ACTION: no motion, gripper open.
+WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+#: LIBERO's initial states per task (``.pruned_init``); episodes wrap modulo this.
+EPISODES = 50
+#: What ``init_states`` takes.
+INIT_MODES = ("libero", "sampled")
+
+
+@dataclasses.dataclass(frozen=True)
+class LiberoConfig:
+    """openpi's LIBERO evaluation (``examples/libero/main.py``) and the port's buffer sizes."""
+
+    wait_steps: int = 10  # num_steps_wait: no-op steps after set_init_state, before the policy
+    wait_action: tuple[float, ...] = WAIT_ACTION
+    seed: int = libero_place.OPENPI_SEED  # env.seed(7): which fixture poses each episode gets
+    naconmax: int = NACONMAX  # contacts per world (MJX-Warp's buffer is NACONMAX x worlds)
+    njmax: int = NJMAX  # constraint rows per world
+    osc: osc.OSCConfig = osc.OSCConfig()
+    obs: libero_obs.ObsConfig = libero_obs.ObsConfig()
+
+
+@struct.dataclass
+class View:
+    """The poses LIBERO's renderer reads, as sampled at substep 24 (shapes for N worlds)."""
+
+    geom_xpos: jax.Array  # (N, ngeom, 3) [m]
+    geom_xmat: jax.Array  # (N, ngeom, 3, 3)
+    cam_xpos: jax.Array  # (N, ncam, 3) [m]
+    cam_xmat: jax.Array  # (N, ncam, 3, 3)
+    light_xpos: jax.Array  # (N, nlight, 3) [m]
+    light_xdir: jax.Array  # (N, nlight, 3)
+
+    @staticmethod
+    def of(d: mjx.Data) -> View:
+        impl = d._impl
+        return View(d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat, impl.light_xpos, impl.light_xdir)
+
+    def onto(self, d: mjx.Data) -> mjx.Data:
+        """``d`` with these poses: what the renderer reads of it."""
+        return d.tree_replace({
+            "geom_xpos": self.geom_xpos,
+            "geom_xmat": self.geom_xmat,
+            "cam_xpos": self.cam_xpos,
+            "cam_xmat": self.cam_xmat,
+            "_impl.light_xpos": self.light_xpos,
+            "_impl.light_xdir": self.light_xdir,
+        })  # fmt: skip
+
+
+@struct.dataclass
+class LiberoState:
+    """A batch of N worlds between two LIBERO steps."""
+
+    data: mjx.Data  # MJX-Warp data at the end of the last step (what success reads)
+    ctl: osc.OSCState  # robosuite's controller state, (N, ...) leaves
+    obs: dict  # LIBERO's observations as the last env.step returned them (libero_obs.observe names)
+    view: View  # the render poses of the same moment
+    t: jax.Array  # (N,) int32 control steps since the end of reset's waits
+    episode: jax.Array  # (N,) int32 openpi episode index (initial state and fixtures: episode mod 50)
+
+
+def fixture_tables(scene: libero_scene.LiberoScene, episodes: int = EPISODES, seed: int = libero_place.OPENPI_SEED):
+    """(body_pos (E, nbody, 3), body_quat (E, nbody, 4)) float64 of openpi's episodes 0..E-1: row
+    e is ``libero_scene.build(suite, task, episode=e).model``'s. ``scene`` is built with
+    ``episode=None`` (fixtures at their compiled poses)."""
+    m = scene.model
+    draws = libero_place.reset_draws(scene, seed=seed, resets=episodes, model=m)
+    body_pos = np.repeat(m.body_pos[None], episodes, axis=0)
+    body_quat = np.repeat(m.body_quat[None], episodes, axis=0)
+    # What libero_place.place writes, row by row (not 50 model copies: a scene's textures make
+    # each copy ~200 MB).
+    for e, draw in enumerate(draws):
+        for name, (pos, quat) in draw.fixtures.items():
+            bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")
+            if bid < 0:
+                raise ValueError(f"fixture {name!r}: the model has no body {name}_main")
+            body_pos[e, bid], body_quat[e, bid] = pos, quat
+    return body_pos, body_quat
+
+
+class LiberoEnv:
+    """One LIBERO task over ``nworld`` worlds (see the module docstring). Compiles on first use
+    (CPU: about a minute for reset + step; each view's renderer ~10 s more).
+
+    Args:
+        suite: one of LIBERO's suites (``libero_data.SUITES``; the port builds floor and tabletop
+            scenes: LIBERO-Object, -Spatial, -Goal).
+        task: index in LIBERO's order, or the BDDL stem.
+        nworld: worlds per batch (a multiple of the device count).
+        devices: None (the default device) or the devices to split the worlds over.
+        init_states: ``"libero"`` (LIBERO's 50 initial states); ``"sampled"`` is not available yet.
+        cfg: :class:`LiberoConfig`.
+
+    Raises:
+        ValueError: unknown suite or task, a scene the port does not build, a bad nworld /
+            devices split, an init mode other than ``"libero"``.
+        FileNotFoundError: LIBERO's assets or robosuite's models are not cached (what to fetch).
+    """
+
+    def __init__(
+        self, suite: str, task: int | str, nworld: int, devices=None, init_states: str = "libero", cfg=LiberoConfig()
+    ):
+        if init_states not in INIT_MODES:
+            raise ValueError(f"init_states={init_states!r}; expected one of {', '.join(INIT_MODES)}")
+        if init_states == "sampled":
+            raise ValueError(
+                "init_states='sampled' (seeded placement) is not implemented; only 'libero' (LIBERO's 50 "
+                "initial states) is available for now"
+            )
+        if suite not in libero_data.SUITES:
+            raise ValueError(f"unknown suite {suite!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
+        index, stem = reference.resolve_task(suite, task)
+        if int(nworld) < 1:
+            raise ValueError(f"nworld must be >= 1, got {nworld}")
+        devices = list(devices) if devices is not None else None
+        if devices is not None and (not devices or nworld % len(devices)):
+            raise ValueError(
+                f"nworld {nworld} does not split evenly over {len(devices or [])} devices; pass a multiple "
+                "of the device count"
+            )
+        check_assets(suite, index)
+        self.suite, self.task, self.stem, self.nworld, self.cfg = suite, index, stem, int(nworld), cfg
+        self.devices = devices if devices is not None and len(devices) > 1 else None
+        self.local_nworld = self.nworld // len(self.devices) if self.devices else self.nworld
+        self.mesh = Mesh(np.array(self.devices), ("worlds",)) if self.devices else None
+
+        compiled = libero_scene.build(suite, index, episode=None)
+        body_pos, body_quat = fixture_tables(compiled, seed=cfg.seed)
+        m = compiled.model  # a fresh model of this build: placed in place as episode 0's (libero_place.place)
+        m.body_pos[:], m.body_quat[:] = body_pos[0], body_quat[0]
+        self.scene = compiled
+        self.prompt = self.scene.language
+        self.max_steps = suites.openpi_step_cap(suite)
+        self._init_states = libero_data.init_states(suite, stem)  # (50, 1 + nq + nv) float64
+        if self._init_states.shape[0] != EPISODES:
+            raise ValueError(f"{suite} task {stem}: {self._init_states.shape[0]} initial states; expected {EPISODES}")
+        self._body_pos = body_pos.astype(np.float32)
+        self._body_quat = body_quat.astype(np.float32)
+        self.consts = osc.model_consts(m, cfg.osc)
+        self.tables = libero_obs.tables(m, self.scene.objects, cfg.obs)
+        self.goal = libero_predicates.build(m, self.scene.spec)
+        # Overflow warnings are per-step host callbacks that stall the GPU (envs_mjx.env.Env).
+        self.mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
+        self._renderers: dict[int, libero_obs.Renderer] = {}
+        self._reset = self._per_device(self._reset_fn)
+        self._step = self._per_device(self._step_fn)
+        self.success = self._per_device(self._success_fn)
+        self._state_obs = jax.jit(lambda s: {"state": libero_obs.openpi_state(s.obs)})
+        self._to_policy = jax.jit(lambda raw: images_mod.openpi_image(libero_obs.upright(raw)))
+        self._render_data = jax.jit(lambda s: s.view.onto(s.data))
+
+    def _per_device(self, fn):
+        """jit(fn) on one device; with several, jit(shard_map(fn)), every argument and output split
+        along axis 0 (``envs_mjx.env.Env._per_device``)."""
+        if self.mesh is None:
+            return jax.jit(fn)
+        spec = PartitionSpec("worlds")
+
+        def call(*args):
+            return jax.shard_map(fn, mesh=self.mesh, in_specs=(spec,) * len(args), out_specs=spec, check_vma=False)(
+                *args
+            )
+
+        return jax.jit(call)
+
+    @property
+    def sharding(self):
+        """The world-axis sharding of batch arrays (None on one device)."""
+        return NamedSharding(self.mesh, PartitionSpec("worlds")) if self.mesh is not None else None
+
+    # --- pure functions over one device's worlds ----------------------------------------------
+    def _model(self, episode: jax.Array):
+        """The model with each world's fixture poses (episode mod 50): batched body_pos / body_quat."""
+        e = episode % EPISODES
+        return self.mx.tree_replace({
+            "body_pos": jnp.asarray(self._body_pos)[e],
+            "body_quat": jnp.asarray(self._body_quat)[e],
+        })  # fmt: skip
+
+    def _reset_fn(self, episodes: jax.Array) -> LiberoState:
+        m, n, cfg = self.scene.model, episodes.shape[0], self.cfg
+        mx = self._model(episodes)
+        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=cfg.naconmax * n, njmax=cfg.njmax))(jnp.arange(n))
+        s = jnp.asarray(self._init_states)[episodes % EPISODES].astype(d.qpos.dtype)
+        d = d.replace(time=s[:, 0], qpos=s[:, 1 : 1 + m.nq], qvel=s[:, 1 + m.nq : 1 + m.nq + m.nv])
+        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)  # set_init_state's sim.forward()
+        ctl = jax.vmap(lambda d: osc.libero_reset(cfg.osc, self.consts, mx, d))(d)
+        state = LiberoState(
+            data=d,
+            ctl=ctl,
+            obs=libero_obs.observe(self.tables, d),
+            view=View.of(d),
+            t=jnp.zeros(n, jnp.int32),
+            episode=episodes.astype(jnp.int32),
+        )
+        wait = jnp.tile(jnp.asarray(cfg.wait_action, d.qpos.dtype), (n, 1))
+        state = jax.lax.fori_loop(0, cfg.wait_steps, lambda _, s: self._step_fn(s, wait), state)
+        return state.replace(t=jnp.zeros(n, jnp.int32))
+
+    def _step_fn(self, state: LiberoState, actions: jax.Array) -> LiberoState:
+        cfg, consts = self.cfg.osc, self.consts
+        mx = self._model(state.episode)
+        before = dataclasses.replace(cfg, substeps=OBSERVE_SUBSTEP)
+
+        def one(d, ctl, action):
+            d_obs, ctl = osc.step(mx, d, ctl, action, before, consts)  # goal + 24 substeps
+            d = d_obs
+            for _ in range(cfg.substeps - OBSERVE_SUBSTEP):  # the 25th, as osc.step's later substeps
+                ctrl, ctl = osc.control(cfg, consts, mx, d, ctl)
+                d = mjx.step(mx, d.replace(ctrl=ctrl))
+            return d, ctl, d_obs
+
+        d, ctl, d_obs = jax.vmap(one)(state.data, state.ctl, actions.astype(state.data.qpos.dtype))
+        return state.replace(
+            data=d, ctl=ctl, obs=libero_obs.observe(self.tables, d_obs), view=View.of(d_obs), t=state.t + 1
+        )
+
+    def _success_fn(self, state: LiberoState) -> jax.Array:
+        return self.goal.success(state.data)
+
+    # --- host API -------------------------------------------------------------------------------
+    def reset(self, episodes) -> LiberoState:
+        """episodes (N,) int >= 0 -> the state after openpi's wait steps (module docstring)."""
+        shape = tuple(np.shape(episodes))
+        if shape != (self.nworld,):
+            raise ValueError(f"episodes have shape {shape}; expected ({self.nworld},): one episode index per world")
+        if not _is_traced(episodes):
+            e = np.asarray(episodes)
+            if not np.issubdtype(e.dtype, np.integer):
+                raise ValueError(f"episodes have dtype {e.dtype}; expected integers (openpi's episode index)")
+            if (e < 0).any():
+                raise ValueError(f"episodes must be >= 0; got {e[e < 0][:5].tolist()}")
+        return self._reset(jnp.asarray(episodes, jnp.int32))
+
+    def step(self, state: LiberoState, actions) -> LiberoState:
+        """One LIBERO env.step of every world; actions (N, 7): dx dy dz [x 0.05 m], droll dpitch dyaw
+        [x 0.5 rad], gripper (-1 open, +1 close), clipped to [-1, 1] by the controller."""
+        shape = tuple(np.shape(actions))
+        if shape != (self.nworld, 7):
+            raise ValueError(
+                f"actions have shape {shape}; expected ({self.nworld}, 7): one LIBERO OSC_POSE action per world "
+                "(dx dy dz, droll dpitch dyaw, gripper)"
+            )
+        if not _is_traced(actions) and not np.isfinite(np.asarray(actions)).all():
+            bad = np.flatnonzero(~np.isfinite(np.asarray(actions)).all(axis=1))
+            raise ValueError(f"actions for worlds {bad[:10].tolist()} contain NaN or inf; refusing to step")
+        return self._step(state, jnp.asarray(actions, jnp.float32))
+
+    def observe(self, state: LiberoState, images: str | None = None) -> dict:
+        """{"state": (N, 8)}: openpi's observation/state (robot0_eef_pos, axis-angle of
+        robot0_eef_quat without sign flip, robot0_gripper_qpos) of what the last step observed;
+        with images="policy" also {"agentview", "wrist"} (N, 224, 224, 3) uint8 as openpi sends them
+        (LIBERO's 256 px frame, ``img[::-1, ::-1]``, resize_with_pad to 224); images="verifier":
+        (N, 112, 112, 3) uint8 upright views (rendered at 112 px)."""
+        obs = self._state_obs(state)
+        if images is None:
+            return obs
+        if images not in ("policy", "verifier"):
+            raise ValueError(f"images={images!r}; expected None, 'policy' or 'verifier'")
+        if self.mesh is not None:
+            raise ValueError(
+                "rendering LIBERO's views on several devices is not implemented (libero_obs.Renderer holds one "
+                "device's render context); make the env with devices=None to render"
+            )
+        res = images_mod.POLICY_RENDER if images == "policy" else images_mod.VERIFIER_RES
+        raw = self.render(state, res)
+        if images == "policy":
+            views = {k: self._to_policy(v) for k, v in raw.items()}
+        else:
+            views = {k: libero_obs.upright(v) for k, v in raw.items()}
+        obs["agentview"], obs["wrist"] = views["agentview"], views["robot0_eye_in_hand"]
+        return obs
+
+    def render(self, state: LiberoState, res: int = images_mod.POLICY_RENDER) -> dict:
+        """{camera: (N, res, res, 3) uint8} of what the last step observed, in LIBERO's raw
+        orientation (bottom row first, as robosuite returns them; ``libero_obs.upright`` flips)."""
+        if res not in self._renderers:
+            obs_cfg = dataclasses.replace(self.cfg.obs, resolution=int(res))
+            self._renderers[res] = libero_obs.Renderer(self.scene.model, self.local_nworld, obs_cfg)
+        return self._renderers[res](self.mx, self._render_data(state))
+
+    def libero_observations(self, state: LiberoState) -> dict:
+        """LIBERO's observation dict of the last step (``libero_obs.observe`` names, (N, k) each)."""
+        return state.obs
+
+    def truncated(self, state: LiberoState) -> jax.Array:
+        """(N,) bool: the world has run openpi's step cap for the suite (``max_steps``)."""
+        return state.t >= self.max_steps
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)

@@ -1,0 +1,159 @@
+"""envs_mjx.libero_env: the batched env over LIBERO's own scenes. Its reset is LIBERO's
+set_init_state + openpi's 10 no-op waits, step for step what envs_mjx.replay.Replay (LIBERO's
+env.step) gives; observe's state is openpi's; episodes wrap modulo 50; each world steps with its
+own episode's fixture poses; bad input is refused with a message. Two worlds, one compile of
+LIBERO-Object task 0 (no fixtures, so one Replay serves both episodes) and a kinematics-only compile
+of LIBERO-Spatial task 0 (fixtures) for the per-world poses."""
+
+from __future__ import annotations
+
+import functools
+
+import mujoco
+import numpy as np
+import pytest
+
+from envs_mjx import libero_data, libero_env, libero_scene
+
+SUITE, TASK = "libero_object", 0
+WAIT = np.tile(libero_env.WAIT_ACTION, (2, 1))
+ATOL = 1e-6  # float32 on both sides; the env scans the waits where the replay calls its step
+
+
+@functools.cache
+def _env_and_replay():
+    from envs_mjx import replay
+
+    env = libero_env.LiberoEnv(SUITE, TASK, nworld=2)
+    scene = libero_scene.build(SUITE, TASK, episode=0)
+    rp = replay.Replay(scene.model, scene.objects, nworld=2, spec=scene.spec, render=False)
+    return env, rp
+
+
+def _replayed(rp, episodes, actions):
+    """The replay's (data, obs) after the 10 waits and then ``actions`` (K, 2, 7), per step."""
+    init = libero_data.init_states(SUITE, libero_data.task_order(SUITE)[TASK])[np.asarray(episodes) % 50]
+    d, ctl, obs = rp.reset(init)
+    for _ in range(10):
+        d, ctl, obs, _ = rp.step(d, ctl, WAIT)
+    rows = [(d, obs)]
+    for a in actions:
+        d, ctl, obs, _ = rp.step(d, ctl, a)
+        rows.append((d, obs))
+    return rows
+
+
+def _close(ours, theirs, what):
+    ours, theirs = np.asarray(ours), np.asarray(theirs)
+    assert ours.shape == theirs.shape, what
+    err = float(np.abs(ours - theirs).max())
+    assert err <= ATOL, f"{what}: max |difference| {err:.3g} > {ATOL}"
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_reset_and_step_are_libero_steps_as_the_replay_takes_them():
+    env, rp = _env_and_replay()
+    move = np.array([[0.5, -0.3, 0.2, 0.1, 0.0, -0.2, 1.0], [-0.4, 0.4, -0.1, 0.0, 0.2, 0.0, -1.0]])
+    rows = _replayed(rp, [0, 1], [move])
+    state = env.reset(np.array([0, 1]))
+    assert np.asarray(state.t).tolist() == [0, 0] and np.asarray(state.episode).tolist() == [0, 1]
+    init = libero_data.init_states(SUITE, env.stem)[[0, 1]]
+    np.testing.assert_allclose(np.asarray(state.data.time), init[:, 0] + 10 * 0.05, atol=1e-5)  # 10 x 20 Hz
+    assert not np.allclose(np.asarray(state.data.qpos), init[:, 1 : 1 + env.scene.model.nq], atol=1e-4)  # it moved
+
+    for k, (state_k, (d, obs)) in enumerate(zip([state, env.step(state, move)], rows)):
+        _close(state_k.data.qpos, d.qpos, f"qpos after {10 + k} steps")
+        _close(state_k.data.qvel, d.qvel, f"qvel after {10 + k} steps")
+        for name, value in env.libero_observations(state_k).items():
+            _close(value, obs[name], f"{name} after {10 + k} steps")
+        _close(env.observe(state_k)["state"], obs["openpi_state"], f"openpi state after {10 + k} steps")
+        assert env.observe(state_k)["state"].shape == (2, 8)
+        np.testing.assert_array_equal(np.asarray(env.success(state_k)), np.asarray(obs["success"]))
+    assert not np.asarray(env.success(state)).any()  # LIBERO's goal is not met at an initial state
+    assert env.prompt == "pick up the alphabet soup and place it in the basket" and env.max_steps == 280
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_episodes_wrap_modulo_50_and_bad_input_is_refused():
+    env, _ = _env_and_replay()
+    a, b = env.reset(np.array([0, 1])), env.reset(np.array([50, 101]))
+    np.testing.assert_array_equal(np.asarray(a.data.qpos), np.asarray(b.data.qpos))
+    assert np.asarray(b.episode).tolist() == [50, 101]
+    with pytest.raises(ValueError, match=r"actions have shape \(2, 6\); expected \(2, 7\)"):
+        env.step(a, np.zeros((2, 6)))
+    with pytest.raises(ValueError, match=r"worlds \[1\] contain NaN"):
+        env.step(a, np.array([[0.0] * 7, [np.nan] * 7]))
+    with pytest.raises(ValueError, match=r"episodes have shape \(3,\); expected \(2,\)"):
+        env.reset(np.arange(3))
+    with pytest.raises(ValueError, match="episodes must be >= 0"):
+        env.reset(np.array([0, -1]))
+    with pytest.raises(ValueError, match="images='depth'"):
+        env.observe(a, images="depth")
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_each_world_has_its_episodes_fixture_poses():
+    """MJX-Warp reads the batched body_pos / body_quat per world: forwarded kinematics of episodes
+    0 and 1 (different cabinet and stove poses) equal MuJoCo's on libero_scene.build(episode=e)."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    suite = "libero_spatial"
+    env = libero_env.LiberoEnv(suite, 0, nworld=2)
+    m = env.scene.model
+    init = libero_data.init_states(suite, env.stem)[[0, 1]]
+
+    @jax.jit
+    def forward(qpos):
+        mx = env._model(jnp.array([0, 1]))
+        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=512, njmax=1024))(jnp.arange(2))
+        return jax.vmap(lambda d: mjx.forward(mx, d))(d.replace(qpos=qpos))
+
+    d = forward(jnp.asarray(init[:, 1 : 1 + m.nq], jnp.float32))
+    cabinet = m.body("wooden_cabinet_1_main").id
+    assert np.abs(np.asarray(d.xpos[0, cabinet] - d.xpos[1, cabinet])).max() > 1e-3  # the episodes differ
+    for e in (0, 1):
+        theirs = libero_scene.build(suite, 0, episode=e).model
+        ref = mujoco.MjData(theirs)
+        ref.qpos[:] = init[e, 1 : 1 + m.nq]
+        mujoco.mj_kinematics(theirs, ref)
+        assert np.abs(np.asarray(d.xpos[e]) - ref.xpos).max() < 1e-5
+        assert np.abs(np.asarray(d.site_xpos[e]) - ref.site_xpos).max() < 1e-5  # the goal regions
+
+
+@pytest.mark.needs_assets
+def test_fixture_tables_are_libero_scenes_episode_models():
+    compiled = libero_scene.build("libero_goal", 0, episode=None)
+    pos, quat = libero_env.fixture_tables(compiled, episodes=3)
+    assert pos.shape == (3, compiled.model.nbody, 3) and quat.shape == (3, compiled.model.nbody, 4)
+    for e in range(3):
+        theirs = libero_scene.build("libero_goal", 0, episode=e).model
+        np.testing.assert_array_equal(pos[e], theirs.body_pos)
+        np.testing.assert_array_equal(quat[e], theirs.body_quat)
+    assert np.abs(pos[0] - pos[1]).max() > 1e-3  # fixtures move between episodes
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (("libero_nowhere", 0), "unknown suite 'libero_nowhere'"),
+        (("libero_object", 10), "tasks 0..9"),
+        (("libero_object", "no_such_task"), "has no task 'no_such_task'"),
+    ],
+)
+def test_unknown_suite_or_task_is_refused_before_anything_compiles(args, says):
+    with pytest.raises(ValueError, match=says):
+        libero_env.LiberoEnv(*args, nworld=2)
+
+
+def test_sampled_init_states_are_refused_saying_what_is_available():
+    with pytest.raises(ValueError, match="only 'libero'"):
+        libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="sampled")
+    with pytest.raises(ValueError, match="expected one of libero, sampled"):
+        libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="random")
+    with pytest.raises(ValueError, match="does not split evenly over 3 devices"):
+        libero_env.LiberoEnv(SUITE, TASK, nworld=2, devices=[None] * 3)
