@@ -488,7 +488,7 @@ def parse_inits(text: str, count: int = 50) -> tuple[int, ...]:
             ) from None
     bad = [i for i in out if not 0 <= i < count]
     if bad:
-        raise ValueError(f"initial states {text!r}: LIBERO has {count} per task (0..{count - 1}); got {bad[:3]}")
+        raise ValueError(f"--init-states {text!r}: LIBERO has initial states 0..{count - 1} per task; got {bad[:3]}")
     return tuple(out)
 
 

@@ -24,6 +24,15 @@ def corrupt_store(folder, content: bytes) -> str:
     return str(folder)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _libero_data():
+    """LIBERO's task files fetched before any case counts stderr lines: on a fresh cache the first
+    command to read them prints the fetch's progress lines too (pytest-xdist decides which)."""
+    from envs_mjx import libero_data
+
+    libero_data.data_dir()
+
+
 def run(module: str, argv: list[str], capsys) -> tuple[int, str]:
     code = importlib.import_module(module).main(argv)
     return code, capsys.readouterr().err

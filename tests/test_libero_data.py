@@ -331,6 +331,6 @@ def test_parse_inits_ranges_lists_and_errors():
     assert libero_data.parse_inits("0:3") == (0, 1, 2)
     assert libero_data.parse_inits("0:2,7") == (0, 1, 7)
     assert libero_data.parse_inits("49") == (49,)
-    for bad, match in (("3:3", "expected A:B"), ("x", "expected A:B"), ("48:51", "50 per task")):
+    for bad, match in (("3:3", "expected A:B"), ("x", "expected A:B"), ("48:51", "initial states 0..49")):
         with pytest.raises(ValueError, match=match):
             libero_data.parse_inits(bad)
