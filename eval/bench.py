@@ -423,25 +423,27 @@ def _counts(text: str, flag: str) -> list[int]:
     return counts
 
 
+def _env_args(parser, steps: int):
+    """The flags both env benchmarks take."""
+    parser.add_argument("--suite", default="libero_object")
+    parser.add_argument("--task", type=int, default=0)
+    parser.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
+    parser.add_argument("--steps", type=int, default=steps)
+    parser.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    return parser
+
+
 @cli.command
 def main(argv=None):
     ap = cli.parser(__doc__)
     sub = ap.add_subparsers(dest="what", required=True)
-    e = sub.add_parser("env", help="env steps per second")
-    e.add_argument("--suite", default="libero_object")
-    e.add_argument("--task", type=int, default=0)
-    e.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
-    e.add_argument("--steps", type=int, default=200)
-    e.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    e = _env_args(sub.add_parser("env", help="env steps per second"), steps=200)
     e.add_argument(
         "--devices", default=None, help="comma-separated local device counts (weak scaling: --worlds per device)"
     )
-    lb = sub.add_parser("libero", help="env steps per second on LIBERO's own scenes (envs_mjx.libero_scene)")
-    lb.add_argument("--suite", default="libero_object")
-    lb.add_argument("--task", type=int, default=0)
-    lb.add_argument("--worlds", default="4096", help="comma-separated batch sizes")
-    lb.add_argument("--steps", type=int, default=50)
-    lb.add_argument("--render", default="none", choices=["none", "policy", "schedule"])
+    lb = _env_args(
+        sub.add_parser("libero", help="env steps per second on LIBERO's own scenes (envs_mjx.libero_scene)"), steps=50
+    )
     lb.add_argument("--iterations", type=int, default=None, help="solver iterations (LIBERO: 100)")
     lb.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (LIBERO: 50)")
     lb.add_argument("--cone", default=None, choices=["elliptic", "pyramidal"], help="friction cone (LIBERO: elliptic)")
