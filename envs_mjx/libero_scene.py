@@ -434,9 +434,10 @@ def _geoms_depth_first(root: ET.Element, parent: ET.Element | None = None) -> li
 
 def _grouped(names: dict[str, str]) -> list[tuple[str, str]]:
     """(instance, category) in LIBERO's order: categories in first-seen order, each category's
-    instances as its *last* declaration lists them (LIBERO's parser overwrites a repeat)."""
+    instances in declaration order. (LIBERO's parser would keep only the last list of a category
+    declared on two lines; none of the five suites' 130 files does that, and ``TaskSpec`` keeps
+    instances, not declaration lines.)"""
     by_category: dict[str, list[str]] = {}
-    # TaskSpec keeps the declaration order per instance; rebuild LIBERO's dict of lists.
     for instance, category in names.items():
         by_category.setdefault(category, []).append(instance)
     return [(i, c) for c, instances in by_category.items() for i in instances]
