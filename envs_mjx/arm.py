@@ -186,9 +186,14 @@ def _potential(t: ArmTables, q):
 
 def bias(t: ArmTables, q, qd) -> jax.Array:
     """MuJoCo's ``qfrc_bias`` of the tree (n,) at q, qd (n,): Coriolis, centrifugal and gravity."""
-    dm = jax.jvp(lambda x: mass_matrix(t, x), (q,), (qd,))[1]
+    return _mass_and_bias(t, q, qd)[1]
+
+
+def _mass_and_bias(t: ArmTables, q, qd):
+    """(M, qfrc_bias) at q, qd: M comes with the derivative dM/dt that the bias needs (one jvp)."""
+    m, dm = jax.jvp(lambda x: mass_matrix(t, x), (q,), (qd,))
     kinetic = jax.grad(lambda x: 0.5 * qd @ mass_matrix(t, x) @ qd)(q)
-    return dm @ qd - kinetic + jax.grad(lambda x: _potential(t, x))(q)
+    return m, dm @ qd - kinetic + jax.grad(lambda x: _potential(t, x))(q)
 
 
 def site_pose(t: ArmTables, q):
@@ -205,4 +210,5 @@ def dynamics(t: ArmTables, qpos, qvel):
     Jacobian, M (n, n) and qfrc_bias (n,)."""
     q, qd = qpos[t.qpos], qvel[t.dof]
     pos, mat, jac = site_pose(t, q)
-    return q, qd, pos, mat, jac, mass_matrix(t, q), bias(t, q, qd)
+    mass, frc = _mass_and_bias(t, q, qd)
+    return q, qd, pos, mat, jac, mass, frc

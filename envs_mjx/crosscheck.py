@@ -55,9 +55,8 @@ import numpy as np
 
 from envs_mjx import cli, libero_data, reference
 
-# MJX-Warp's contact and constraint buffers, sized for LIBERO's scenes: ~210 contacts per world at
-# an initial state (compound-box objects), and smaller buffers drop contacts silently.
-NACONMAX, NJMAX = 256, 1024
+# MJX-Warp's contact and constraint buffers sized for LIBERO's scenes: the replay's.
+from envs_mjx.replay import NACONMAX, NJMAX  # noqa: E402
 
 
 def model_check(suite: str, task: int, init: int, substeps: int, workdir: pathlib.Path) -> dict:

@@ -68,7 +68,7 @@ from mujoco import mjx
 
 from envs_mjx import images as images_mod
 from envs_mjx import libero_data, libero_obs, libero_place, libero_predicates, libero_scene, osc, reference, suites
-from envs_mjx.replay import NACONMAX, NJMAX, OBSERVE_SUBSTEP, check_assets
+from envs_mjx.replay import NACONMAX, NJMAX, check_assets
 
 __all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables"]
 
@@ -274,16 +274,7 @@ class LiberoEnv:
     def _step_fn(self, state: LiberoState, actions: jax.Array) -> LiberoState:
         cfg, consts = self.cfg.osc, self.consts
         mx = self._model(state.episode)
-        before = dataclasses.replace(cfg, substeps=OBSERVE_SUBSTEP)
-
-        def one(d, ctl, action):
-            d_obs, ctl = osc.step(mx, d, ctl, action, before, consts)  # goal + 24 substeps
-            d = d_obs
-            for _ in range(cfg.substeps - OBSERVE_SUBSTEP):  # the 25th, as osc.step's later substeps
-                ctrl, ctl = osc.control(cfg, consts, mx, d, ctl)
-                d = mjx.step(mx, d.replace(ctrl=ctrl))
-            return d, ctl, d_obs
-
+        one = lambda d, ctl, action: osc.libero_step(mx, d, ctl, action, cfg, consts)
         d, ctl, d_obs = jax.vmap(one)(state.data, state.ctl, actions.astype(state.data.qpos.dtype))
         return state.replace(
             data=d, ctl=ctl, obs=libero_obs.observe(self.tables, d_obs), view=View.of(d_obs), t=state.t + 1

@@ -64,6 +64,7 @@ __all__ = [
     "model_consts",
     "orientation_error",
     "libero_reset",
+    "libero_step",
     "reset",
     "scale_action",
     "set_goal",
@@ -374,3 +375,19 @@ def step(mx, d, state: OSCState, action: jax.Array, cfg: OSCConfig, consts: OSCC
     firsts = jnp.arange(cfg.substeps) == 0
     (d, state), _ = jax.lax.scan(substep, (d, state), firsts)
     return d, state
+
+
+#: robosuite samples LIBERO's 20 Hz observables right after this many of a step's 25 substeps.
+OBSERVE_SUBSTEP = 24
+
+
+def libero_step(mx, d, state: OSCState, action: jax.Array, cfg: OSCConfig, consts: OSCConsts):
+    """:func:`step` as LIBERO's ``env.step`` is seen from outside: (data at the end of the step,
+    controller state, data after substep :data:`OBSERVE_SUBSTEP`, which holds what robosuite's
+    observables read). One world; vmap it."""
+    d_obs, state = step(mx, d, state, action, dataclasses.replace(cfg, substeps=OBSERVE_SUBSTEP), consts)
+    d = d_obs
+    for _ in range(cfg.substeps - OBSERVE_SUBSTEP):  # the rest, as step's later substeps
+        ctrl, state = control(cfg, consts, mx, d, state)
+        d = mjx.step(mx, d.replace(ctrl=ctrl))
+    return d, state, d_obs

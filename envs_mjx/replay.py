@@ -42,7 +42,6 @@ not ending in .npz, LIBERO's assets or robosuite's models not cached.
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 import sys
 import time
@@ -54,8 +53,6 @@ from envs_mjx import cli, libero_data, reference
 #: MJX-Warp's contact buffer per world and constraint rows per world, sized for LIBERO's scenes
 #: (~210 contacts at an initial state of a compound-box object scene; smaller buffers drop contacts).
 NACONMAX, NJMAX = 256, 1024
-#: robosuite samples LIBERO's 20 Hz observables after this many of a step's 25 substeps.
-OBSERVE_SUBSTEP = 24
 #: What to run when LIBERO's assets or robosuite's models are not in the cache.
 FETCH_ASSETS = "python -m envs_mjx.libero_data --assets and python -m envs_mjx.libero_data --robot"
 
@@ -166,21 +163,11 @@ class Replay:
 
     def _step_fn(self, d, ctl, actions):
         import jax
-        from mujoco import mjx
 
         from envs_mjx import osc
 
         cfg, consts, mx = self.osc_cfg, self.consts, self.mx
-        before = dataclasses.replace(cfg, substeps=OBSERVE_SUBSTEP)
-
-        def one(d, ctl, action):
-            d_obs, ctl = osc.step(mx, d, ctl, action, before, consts)  # goal + 24 substeps
-            d = d_obs
-            for _ in range(cfg.substeps - OBSERVE_SUBSTEP):  # the rest, as osc.step's later substeps
-                ctrl, ctl = osc.control(cfg, consts, mx, d, ctl)
-                d = mjx.step(mx, d.replace(ctrl=ctrl))
-            return d, ctl, d_obs
-
+        one = lambda d, ctl, action: osc.libero_step(mx, d, ctl, action, cfg, consts)
         d_end, ctl, d_obs = jax.vmap(one)(d, ctl, actions.astype(d.qpos.dtype))
         return d_end, ctl, self._observe(d_obs, d_end), d_obs
 

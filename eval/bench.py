@@ -166,11 +166,13 @@ def bench_libero(
     cfg = osc.OSCConfig(arm_dynamics=arm_dynamics)
     consts = osc.model_consts(m, cfg)
     mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
-    nacon, njmax = 256, 1024  # per world: ~210 contacts at LIBERO's initial states (compound boxes)
+    from envs_mjx.replay import NACONMAX, NJMAX  # LIBERO's scenes' contact buffers, per world
 
     @jax.jit
     def reset(states):
-        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=nacon * worlds, njmax=njmax))(jnp.arange(worlds))
+        d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=NACONMAX * worlds, njmax=NJMAX))(
+            jnp.arange(worlds)
+        )
         s = states.astype(d.qpos.dtype)
         d = d.replace(time=s[:, 0], qpos=s[:, 1 : 1 + m.nq], qvel=s[:, 1 + m.nq :])
         d = jax.vmap(lambda d: mjx.forward(mx, d))(d)
