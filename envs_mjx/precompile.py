@@ -2,6 +2,7 @@
 
     python -m envs_mjx.precompile                          # both suites, every task, for sm_90 (H100, H200)
     python -m envs_mjx.precompile --suites libero_object --tasks 0,3 --arch 80 --cache-dir /image/warp-cache
+    python -m envs_mjx.precompile --scenes libero --suites libero_object,libero_goal   # LIBERO's own scenes
 
 MJX's Warp backend builds its kernels for each model on first use and keeps them in Warp's kernel
 cache (`~/.cache/warp/<version>`, or `WARP_CACHE_PATH`); on a fresh GPU machine that takes about
@@ -11,6 +12,14 @@ both cameras at `--res`), and compiles each module with Warp's NVRTC for the tar
 cache (`warp.compile_aot_module`). Copy the cache folder to the GPU machine (or bake it into an
 image) and its first run loads those kernels instead of compiling them; Warp's log then says
 `(cached)` for each module found, `(compiled)` for the others.
+
+`--scenes` picks the env: `primitive` (the default) the stand-in scenes of `envs_mjx.env.Env`,
+LIBERO-Object and -Spatial; `libero` LIBERO's own scenes through `envs_mjx.libero_env.LiberoEnv`
+(LIBERO-Object by default; -Spatial and -Goal too; LIBERO's assets must be cached), each reset on
+episodes 0 and 1, stepped once, tested for success (`env.success`) and rendered at `--res`. One
+module of those scenes is not covered: with elliptic cones MJX-Warp builds its Newton solver's
+`_JTDACJ_sparse` kernel for the device (32 threads per group on a GPU, 1 on a CPU), so the GPU
+still compiles that one (a few seconds).
 
 Both output formats Warp may choose on the GPU are written (`--format both`): CUBIN for `--arch`
 and PTX for min(arch, Warp's default PTX arch) (Warp picks PTX when the driver is at least as
@@ -51,6 +60,58 @@ def touch_task(suite: str, task: int, res=RENDER_RES) -> None:
     state = env.step(state, jnp.zeros((2, 7), jnp.float32))
     for r in res:
         jax.block_until_ready(env.render(state, r))
+
+
+def touch_libero_task(suite: str, task: int, res=RENDER_RES) -> None:
+    """Build LIBERO's own scene of `suite` task `task` (`LiberoEnv`) on the CPU with 2 worlds, reset
+    (episodes 0 and 1), step, test success and render at each `res`, so that Warp creates (and
+    loads for the CPU) every module the env uses."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs_mjx.libero_env import LiberoEnv
+
+    env = LiberoEnv(suite, task, nworld=2)
+    state = env.reset(jnp.arange(2))
+    state = env.step(state, jnp.zeros((2, 7), jnp.float32))
+    jax.block_until_ready(env.success(state))
+    for r in res:
+        jax.block_until_ready(env.render(state, r))
+
+
+#: What `--scenes` picks: the function that touches one task's env.
+TOUCH = {"primitive": touch_task, "libero": touch_libero_task}
+#: `--suites` when not given: the stand-in's two suites; LIBERO-Object of LIBERO's scenes.
+DEFAULT_SUITES = {"primitive": "libero_object,libero_spatial", "libero": "libero_object"}
+#: The suites `LiberoEnv` builds (LIBERO's floor and tabletop scenes).
+LIBERO_SUITES = ("libero_object", "libero_spatial", "libero_goal")
+
+
+def task_list(scenes: str, suite: str, spec: str | None) -> list[int]:
+    """`--tasks` of `suite` ('0,3'; None: every task) -> task indices in LIBERO's order. LIBERO's
+    scenes also take BDDL stems. ValueError for an unknown suite or task, FileNotFoundError
+    (saying what to fetch) where LIBERO's assets are not cached."""
+    from envs_mjx import suites
+
+    if scenes == "primitive":
+        if suite not in suites.SUITES:
+            raise ValueError(
+                f"unknown suite {suite!r}; the stand-in scenes build {', '.join(suites.SUITES)} (LIBERO's own "
+                f"scenes, {', '.join(LIBERO_SUITES)}: --scenes libero)"
+            )
+        return suites.parse_task_list(suite, spec)
+    from envs_mjx import libero_data, reference, replay
+
+    if suite not in LIBERO_SUITES:
+        raise ValueError(f"--scenes libero: unknown suite {suite!r}; LiberoEnv builds {', '.join(LIBERO_SUITES)}")
+    if not replay.assets_available():
+        raise FileNotFoundError(
+            f"--scenes libero: LIBERO's assets or robosuite's robot models are not cached; fetch them with "
+            f"{replay.FETCH_ASSETS} (~550 MB)"
+        )
+    if not spec:
+        return list(range(len(libero_data.task_order(suite))))
+    return [reference.resolve_task(suite, t)[0] for t in spec.split(",") if t.strip()]
 
 
 def loaded_modules() -> list:
@@ -120,19 +181,21 @@ def compile_for_gpu(modules, arch: int, block_dims: dict[str, set[int]] | None =
     return files
 
 
-def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
-    """In this process: touch one task and compile its modules. -> a summary dict."""
+def _one(suite: str, task: int, arch: int, res, formats=FORMATS, scenes: str = "primitive") -> dict:
+    """In this process: touch one task's env (`TOUCH[scenes]`) and compile its modules. -> a summary
+    dict."""
     import warp as wp
 
     wp.config.quiet = True
     t0 = time.time()
     with LaunchBlockDims() as launched:
-        touch_task(suite, task, res)
+        TOUCH[scenes](suite, task, res)
     t1 = time.time()
     mods = loaded_modules()
     files = compile_for_gpu(mods, arch, launched.by_module, formats)
     variants = sum(len(launched.by_module.get(m.name, set()) - {m.options["block_dim"]}) for m in mods)
     return {
+        "scenes": scenes,
         "suite": suite,
         "task": task,
         "modules": len(mods),
@@ -145,11 +208,21 @@ def _one(suite: str, task: int, arch: int, res, formats=FORMATS) -> dict:
 
 @cli.command
 def main(argv=None) -> int:
-    from envs_mjx import suites
-
     ap = cli.parser(__doc__.split("\n\n")[0], prog="python -m envs_mjx.precompile")
-    ap.add_argument("--suites", default="libero_object,libero_spatial")
-    ap.add_argument("--tasks", default="all", help="comma-separated task indices, or all")
+    ap.add_argument(
+        "--scenes",
+        default="primitive",
+        choices=list(TOUCH),
+        help="primitive: the stand-in scenes (envs_mjx.env.Env); libero: LIBERO's own (envs_mjx.libero_env.LiberoEnv)",
+    )
+    ap.add_argument(
+        "--suites",
+        default=None,
+        help="comma-separated (default: libero_object,libero_spatial; with --scenes libero, libero_object)",
+    )
+    ap.add_argument(
+        "--tasks", default="all", help="comma-separated task indices, or all (with --scenes libero: or BDDL stems)"
+    )
     ap.add_argument("--arch", type=int, default=DEFAULT_ARCH, help="CUDA compute capability x 10 (90: H100/H200)")
     ap.add_argument("--res", default=",".join(map(str, RENDER_RES)), help="render resolutions to build")
     ap.add_argument(
@@ -173,14 +246,13 @@ def main(argv=None) -> int:
         os.environ["WARP_CACHE_PATH"] = os.path.abspath(args.cache_dir)
     if args.one:
         suite, task = args.one.rsplit(":", 1)
-        cli.emit(_one(suite, int(task), args.arch, res, formats))
+        cli.emit(_one(suite, int(task), args.arch, res, formats, args.scenes))
         return 0
 
     jobs = []
-    for suite in args.suites.split(","):
+    for suite in (args.suites or DEFAULT_SUITES[args.scenes]).split(","):
         with cli.bad_input():
-            suites.get_suite(suite)
-            tasks = suites.parse_task_list(suite, None if args.tasks == "all" else args.tasks)
+            tasks = task_list(args.scenes, suite, None if args.tasks == "all" else args.tasks)
         jobs += [(suite, t) for t in tasks]
 
     from tqdm import tqdm
@@ -194,6 +266,8 @@ def main(argv=None) -> int:
             "envs_mjx.precompile",
             "--one",
             f"{suite}:{task}",
+            "--scenes",
+            args.scenes,
             "--arch",
             str(args.arch),
             "--res",
@@ -216,6 +290,7 @@ def main(argv=None) -> int:
     cache = wp.config.kernel_cache_dir
     cli.emit(
         {
+            "scenes": args.scenes,
             "arch": args.arch,
             "tasks": len(done),
             "modules_compiled": sum(d["modules"] for d in done),

@@ -1,5 +1,6 @@
 """envs_mjx.precompile: a module loaded on the CPU is compiled for a GPU arch (CUBIN and PTX) into
-Warp's kernel cache, next to where a GPU run of the same module looks; bad input exits 2."""
+Warp's kernel cache, next to where a GPU run of the same module looks; `--scenes libero` takes
+LIBERO's suites and tasks; bad input exits 2."""
 
 import os
 
@@ -56,8 +57,29 @@ def test_a_launch_block_size_gets_its_own_variant():
         (["--arch", "9"], "compute capability"),
         (["--res", "big"], "comma-separated integers"),
         (["--format", "fatbin"], "invalid choice"),
+        (["--scenes", "sideways"], "invalid choice"),
+        (["--suites", "libero_goal"], "--scenes libero"),  # the stand-in has no LIBERO-Goal
+        (["--scenes", "libero", "--suites", "libero_10"], "LiberoEnv builds libero_object, libero_spatial"),
+        pytest.param(["--scenes", "libero", "--tasks", "12"], "tasks 0..9", marks=pytest.mark.needs_assets),
+        pytest.param(["--scenes", "libero", "--tasks", "pick_up_it"], "no task", marks=pytest.mark.needs_assets),
     ],
 )
 def test_bad_input_exits_2_and_says_what_to_change(argv, says, capsys):
     assert precompile.main(argv) == 2
     assert says in capsys.readouterr().err
+
+
+def test_libero_scenes_without_assets_exit_2_saying_what_to_fetch(monkeypatch, capsys):
+    from envs_mjx import replay
+
+    monkeypatch.setattr(replay, "assets_available", lambda: False)
+    assert precompile.main(["--scenes", "libero"]) == 2
+    assert "python -m envs_mjx.libero_data --assets" in capsys.readouterr().err
+
+
+@pytest.mark.needs_assets
+def test_libero_tasks_are_indices_or_stems_in_liberos_order():
+    assert precompile.task_list("libero", "libero_goal", None) == list(range(10))
+    stem = "pick_up_the_ketchup_and_place_it_in_the_basket"  # LIBERO-Object task 4
+    assert precompile.task_list("libero", "libero_object", f"0,{stem}") == [0, 4]
+    assert precompile.task_list("primitive", "libero_object", "0,3") == [0, 3]
