@@ -52,6 +52,7 @@ import numpy as np
 from envs_mjx import cli, libero_data
 
 __all__ = [
+    "Drive",
     "ReferenceEnvError",
     "WorkerError",
     "check_actions",
@@ -434,6 +435,114 @@ def serve(
             result["rollout"]["out"] = str(out)
     result.pop("ok")
     return {key: request[key] for key in ("suite", "task_index", "task", "init", "seed")} | result
+
+
+class Drive:
+    """The original LIBERO stepped one action at a time: a closed-loop policy in the reference.
+
+        with reference.Drive("libero_object", 0) as ref:
+            success, state = ref.reset(episode)      # env.reset() + set_init_state(init e mod 50)
+            success, state = ref.step(action)        # one env.step of a (7,) OSC_POSE action
+
+    ``state`` is robosuite's flattened ``[time, qpos, qvel]`` at the end of the step (float64),
+    ``success`` LIBERO's ``check_success``. The worker (``reference_worker.run_drive``) keeps one env
+    for the whole session, as openpi's eval does: the k-th ``reset`` (from 0) has the fixture poses
+    of openpi's episode k (``fixture_episode`` says which the last reset got). No camera renders.
+
+    Raises:
+        ValueError: bad suite or task, an action that is not 7 finite floats.
+        ReferenceEnvError: the venv could not be created.
+        WorkerError: the worker failed or died (its error and log tail).
+    """
+
+    def __init__(self, suite: str, task: str | int, *, seed: int = DEFAULT_SEED):
+        from envs_mjx import reference_worker as protocol
+
+        self._protocol = protocol
+        self.request = {**_request(suite, task, 0, seed), "drive": {}}
+        python = ensure_venv()
+        self._tmp = tempfile.TemporaryDirectory(prefix="vla-reference-drive-")
+        workdir = pathlib.Path(self._tmp.name)
+        self.request["result"] = str(workdir / "result.json")
+        request_file = workdir / "request.json"
+        request_file.write_text(json.dumps(self.request), encoding="utf-8")
+        self._log_path = workdir / "worker.log"
+        self._log = open(self._log_path, "w", encoding="utf-8")
+        self._proc = subprocess.Popen(
+            [str(python), "-I", str(WORKER), str(request_file)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, cwd=workdir, env=worker_env(),
+        )  # fmt: skip
+        self.nq, self.nv = (int(x) for x in self._receive(2))
+        self.resets = 0
+        self.fixture_episode: int | None = None
+
+    def _receive(self, count: int) -> np.ndarray:
+        data = self._proc.stdout.read(8 * count)
+        if len(data) != 8 * count:
+            self._fail()
+        return np.frombuffer(data, "<f8").copy()
+
+    def _send(self, message) -> None:
+        frame = np.zeros(8, "<f8")
+        frame[: len(message)] = message
+        try:
+            self._proc.stdin.write(frame.tobytes())
+            self._proc.stdin.flush()
+        except BrokenPipeError:
+            self._fail()
+
+    def _fail(self):
+        code = self._proc.wait()
+        self._log.close()
+        result_file = pathlib.Path(self.request["result"])
+        result = json.loads(result_file.read_text(encoding="utf-8")) if result_file.is_file() else None
+        raise WorkerError(_worker_failure(self.request, code, result, self._log_path))
+
+    def _reply(self) -> tuple[bool, np.ndarray]:
+        reply = self._receive(2 + self.nq + self.nv)
+        return bool(reply[0]), reply[1:]
+
+    def reset(self, episode: int) -> tuple[bool, np.ndarray]:
+        """openpi's start of episode ``episode``: ``env.reset()``, LIBERO's initial state e mod 50."""
+        if int(episode) < 0:
+            raise ValueError(f"episode must be >= 0; got {episode}")
+        self._send([self._protocol.DRIVE_RESET, int(episode)])
+        self.fixture_episode, self.resets = self.resets, self.resets + 1
+        return self._reply()
+
+    def step(self, action) -> tuple[bool, np.ndarray]:
+        """One ``env.step``; action (7,): dx dy dz, droll dpitch dyaw, gripper."""
+        action = check_actions(np.asarray(action, np.float64).reshape(1, -1), "action")[0]
+        self._send([self._protocol.DRIVE_STEP, *action])
+        return self._reply()
+
+    def close(self) -> dict:
+        """Ends the worker; returns its result (resets and steps served)."""
+        if self._proc.poll() is None:
+            self._send([self._protocol.DRIVE_QUIT])
+            self._proc.stdin.close()
+            code = self._proc.wait()
+        else:
+            code = self._proc.returncode
+        self._log.close()
+        result_file = pathlib.Path(self.request["result"])
+        result = json.loads(result_file.read_text(encoding="utf-8")) if result_file.is_file() else None
+        self._tmp.cleanup()
+        if result is None or not result.get("ok"):
+            raise WorkerError(f"the original LIBERO's drive worker exited {code}: {result and result.get('error')}")
+        return result["drive"]
+
+    def __enter__(self) -> Drive:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.close()
+        else:
+            self._proc.kill()
+            self._proc.wait()
+            self._log.close()
+            self._tmp.cleanup()
 
 
 def rollout(

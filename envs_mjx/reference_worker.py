@@ -24,6 +24,8 @@ Request (JSON object):
     fixture_poses (optional, runs alone): {"resets": N, "out": .npz path}: fixture poses, object
         placements, joint values and NumPy's RNG state after each of the first N resets
         (:func:`run_fixture_poses`).
+    drive (optional, runs alone): {}: the parent steps the env one action at a time through this
+        process's stdin / stdout (:func:`run_drive`: a closed-loop policy in the original LIBERO).
 
 Result (JSON object): {"ok": true, "language", "versions", "rollout": {...}, "model": {...},
 "predicates": {...}} or {"ok": false, "error": one line, "traceback": text}.
@@ -79,6 +81,7 @@ Model files (in out_dir, stem ``<suite>_<task_index>``):
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import sys
 import time
@@ -533,7 +536,19 @@ def run_fixture_poses(env, request: dict) -> dict:
     libero = env.env
     fixtures, objects = list(libero.fixtures_dict), list(libero.objects_dict)
     joints = [j for f in fixtures for j in libero.fixtures_dict[f].joints]
-    rows = {k: [] for k in ("body_pos", "body_quat", "object_qpos", "joint_qpos", "rng_key", "rng_pos", "rng_has_gauss", "rng_gauss")}
+    rows = {
+        k: []
+        for k in (
+            "body_pos",
+            "body_quat",
+            "object_qpos",
+            "joint_qpos",
+            "rng_key",
+            "rng_pos",
+            "rng_has_gauss",
+            "rng_gauss",
+        )
+    }
     for r in range(int(spec["resets"])):
         if r:
             env.reset()
@@ -542,7 +557,9 @@ def run_fixture_poses(env, request: dict) -> dict:
         rows["body_pos"].append(np.array([sim.model.body_pos[i] for i in ids], dtype=np.float64).reshape(-1, 3))
         rows["body_quat"].append(np.array([sim.model.body_quat[i] for i in ids], dtype=np.float64).reshape(-1, 4))
         rows["object_qpos"].append(
-            np.array([sim.data.get_joint_qpos(libero.objects_dict[o].joints[-1]) for o in objects], dtype=np.float64).reshape(-1, 7)
+            np.array(
+                [sim.data.get_joint_qpos(libero.objects_dict[o].joints[-1]) for o in objects], dtype=np.float64
+            ).reshape(-1, 7)
         )
         rows["joint_qpos"].append(np.array([sim.data.get_joint_qpos(j) for j in joints], dtype=np.float64).reshape(-1))
         _, key, pos, has_gauss, gauss = np.random.get_state()
@@ -551,10 +568,73 @@ def run_fixture_poses(env, request: dict) -> dict:
         rows["rng_has_gauss"].append(has_gauss)
         rows["rng_gauss"].append(gauss)
     np.savez(spec["out"], **{k: np.asarray(v) for k, v in rows.items()})
-    return {"out": spec["out"], "resets": int(spec["resets"]), "fixtures": fixtures, "objects": objects, "joints": joints}
+    return {
+        "out": spec["out"],
+        "resets": int(spec["resets"]),
+        "fixtures": fixtures,
+        "objects": objects,
+        "joints": joints,
+    }
 
 
-def serve(request: dict) -> dict:
+# --------------------------------------------------------------------------
+# Closed loop: one action at a time from the parent
+# --------------------------------------------------------------------------
+
+#: Commands of the drive protocol (the first float64 of each message from the parent).
+DRIVE_RESET, DRIVE_STEP, DRIVE_QUIT = 0.0, 1.0, 2.0
+
+
+def _read_exact(stream, n: int) -> bytes:
+    chunks, left = [], n
+    while left:
+        chunk = stream.read(left)
+        if not chunk:
+            raise EOFError("the parent closed the drive pipe")
+        chunks.append(chunk)
+        left -= len(chunk)
+    return b"".join(chunks)
+
+
+def run_drive(env, init_states: np.ndarray, inbox, outbox) -> dict:
+    """Serves the drive protocol until QUIT: raw little-endian float64 frames, no pickle.
+
+    On start this sends ``[nq, nv]``. Each message from the parent is 8 float64:
+    ``[RESET, episode, 0...]`` does what openpi's eval does for one episode: ``env.reset()`` (except
+    for the first RESET, which uses the reset :func:`make_env` did), then
+    ``env.set_init_state(init_states[episode % len])``; so the k-th RESET (from 0) has the
+    fixture poses of openpi's episode k, whatever the episode asked for. ``[STEP, a0..a6]`` is one
+    ``env.step``;
+    ``[QUIT, ...]`` ends. Each RESET or STEP is answered with ``[success, time, qpos (nq), qvel (nv)]``:
+    ``env.check_success()`` and robosuite's flattened state at the end of the step.
+    """
+    model = env.sim.model._model
+    outbox.write(np.array([model.nq, model.nv], "<f8").tobytes())
+    outbox.flush()
+    steps = resets = 0
+    while True:
+        message = np.frombuffer(_read_exact(inbox, 64), "<f8")
+        command = message[0]
+        if command == DRIVE_QUIT:
+            return {"resets": resets, "steps": steps}
+        if command == DRIVE_RESET:
+            if resets:
+                env.reset()
+            env.set_init_state(init_states[int(message[1]) % len(init_states)])
+            set_cameras(env, False)
+            resets += 1
+            success = env.check_success()
+        elif command == DRIVE_STEP:
+            _, _, done, _ = env.step(message[1:8].copy())
+            steps += 1
+            success = done or env.check_success()
+        else:
+            raise RuntimeError(f"drive: unknown command {command}")
+        outbox.write(np.concatenate([[float(success)], env.get_sim_state()]).astype("<f8").tobytes())
+        outbox.flush()
+
+
+def serve(request: dict, inbox=None, outbox=None) -> dict:
     """Runs the request's parts on one env (model dump first: it needs the model ``reset`` built)."""
     env, task, init_states = make_env(request)
     if not 0 <= request["init"] < len(init_states):
@@ -563,6 +643,9 @@ def serve(request: dict) -> dict:
         result = {"ok": True, "language": task.language, "versions": versions()}
         if request.get("fixture_poses"):  # alone: its further resets change what the other parts see
             result["fixture_poses"] = run_fixture_poses(env, request)
+            return result
+        if request.get("drive") is not None:
+            result["drive"] = run_drive(env, init_states, inbox, outbox)
             return result
         if request.get("model"):
             result["model"] = run_model(env, task, init_states, request)
@@ -580,8 +663,14 @@ def main(argv: list[str]) -> int:
         print("usage: reference_worker.py REQUEST.json (started by python -m envs_mjx.reference)", file=sys.stderr)
         return 2
     request = json.loads(pathlib.Path(argv[0]).read_text(encoding="utf-8"))
+    inbox = outbox = None
+    if request.get("drive") is not None:
+        # The protocol owns stdin / stdout; everything printed (Python or C) goes to stderr instead.
+        inbox, outbox = sys.stdin.buffer, os.fdopen(os.dup(1), "wb")
+        os.dup2(2, 1)
+        sys.stdout = sys.stderr
     try:
-        result = serve(request)
+        result = serve(request, inbox, outbox)
     except Exception as err:  # reported to the parent through the result file, with its traceback
         result = {"ok": False, "error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc()}
     pathlib.Path(request["result"]).write_text(json.dumps(result), encoding="utf-8")

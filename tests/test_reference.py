@@ -236,6 +236,7 @@ def test_worker_imports_no_project_code():
         "__future__",
         "importlib",
         "json",
+        "os",
         "pathlib",
         "sys",
         "time",
@@ -311,6 +312,31 @@ def test_rollout_in_the_original(original):
         assert first.shape == last.shape == end.shape == (256, 256, 3) and first.dtype == np.uint8
         assert 20 < first.mean() < 235 and np.abs(first.astype(int) - last).mean() > 1  # lit, and the hand moved
         assert 0 < np.abs(last.astype(int) - end).mean() < np.abs(first.astype(int) - last).mean()
+
+
+@pytest.mark.slow
+@needs_venv
+def test_drive_steps_as_the_rollout_does(original):
+    """The closed-loop protocol: the same actions give the same states, bit for bit, as the
+    one-shot rollout; bad actions are refused on this side and the session goes on."""
+    _, folder = original
+    with np.load(folder / "r.npz", allow_pickle=False) as npz:
+        states = npz["state"]
+    with reference.Drive("libero_object", 0) as ref:
+        assert (ref.nq, ref.nv) == (58, 51)
+        ok, state = ref.reset(0)
+        assert not ok and ref.fixture_episode == 0
+        np.testing.assert_array_equal(state, states[0])
+        with pytest.raises(ValueError, match="non-finite"):
+            ref.step([np.nan] * 7)
+        for t in range(RISE_STEPS):
+            ok, state = ref.step(RISE)
+            np.testing.assert_array_equal(state, states[t + 1])
+        ok, state = ref.reset(0)
+        assert ref.fixture_episode == 1
+        np.testing.assert_array_equal(state, states[0])
+    with pytest.raises(ValueError, match="tasks 0..9"):
+        reference.Drive("libero_object", 12)
 
 
 @pytest.mark.slow
