@@ -82,6 +82,8 @@ class Privileged:
     fingers: jax.Array  # (N, 2) finger joint positions [m] (left >= 0, right <= 0)
     touching: jax.Array  # (N, K + F + 2, K + F + 2) bool: contact between tracked bodies
     # tracked body order: movable objects, fixtures, left finger, right finger
+    rim_dir: jax.Array | None = None  # (N, 2) unit: where a rim grasp pinches the target's wall
+    # (from its centre), where the scene chooses it per world; None: the expert's own choice
 
 
 class Env:

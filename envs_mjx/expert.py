@@ -91,9 +91,10 @@ class TaskConsts:
     rim_dir: tuple[float, float] | None  # fixed rim direction (bowl in a drawer), else toward robot
     robot_xy: tuple[float, float]
     surface_z: float  # m, the support surface
-
-
-_R_DOWN = np.diag([1.0, -1.0, -1.0])  # hand z down, hand x = world x (rotation pi about x)
+    # The hand pointing down at yaw 0 (rotation of the eef frame, rows world), and the axis the
+    # fingers close along in the eef frame: the port's robot and robosuite's Panda differ here.
+    down: tuple = tuple(map(tuple, np.diag([1.0, -1.0, -1.0])))
+    finger_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
 
 
 def task_consts(env: Env) -> TaskConsts:
@@ -149,9 +150,11 @@ def make_policy(env: Env, cfg: ExpertConfig = ExpertConfig()):
     return act
 
 
-def _yaw_for_axis(u, current_yaw):
-    """Hand yaw whose finger axis is parallel to u (2,), the one of +-pi closest to the current."""
-    psi = jnp.arctan2(u[0], -u[1])
+def _yaw_for_axis(u, current_yaw, k: TaskConsts):
+    """Hand yaw (about world z, from `k.down`) whose finger axis is parallel to u (2,), the one of
+    the two (pi apart) closest to the current."""
+    f = (np.asarray(k.down) @ np.asarray(k.finger_axis))[:2]  # the finger axis in the world at yaw 0
+    psi = jnp.angle(jnp.exp(1j * (jnp.arctan2(u[1], u[0]) - np.arctan2(f[1], f[0]))))
     alt = psi - jnp.pi * jnp.sign(psi)
     d0 = jnp.abs(jnp.angle(jnp.exp(1j * (psi - current_yaw))))
     d1 = jnp.abs(jnp.angle(jnp.exp(1j * (alt - current_yaw))))
@@ -166,12 +169,16 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     obj = p.obj_pos[k.target]
     obj_yaw = rotations.quat_yaw(p.obj_quat[k.target])
     eef, rot = p.eef_pos, p.eef_mat
-    hand_yaw = jnp.arctan2(rot[1, 0], rot[0, 0])
+    down = jnp.asarray(k.down, rot.dtype)
+    rel = rot @ down.T  # the hand's rotation from pointing down at yaw 0
+    hand_yaw = jnp.arctan2(rel[1, 0], rel[0, 0])
     hx, hy, hz = k.half
 
     # Grasp point and finger axis.
     if k.grasp == "rim":
-        if k.rim_dir is not None:
+        if p.rim_dir is not None:
+            u = p.rim_dir
+        elif k.rim_dir is not None:
             u = jnp.asarray(k.rim_dir)
         else:
             d = jnp.asarray(k.robot_xy) - obj[:2]
@@ -185,9 +192,9 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
         axis = jnp.array([[c, -sn], [sn, c]]) @ narrow_local
         grasp_z = jnp.maximum(obj[2], obj[2] + hz - 0.035)  # the hand must clear the object's top
         grasp = jnp.array([obj[0], obj[1], grasp_z])
-    yaw_goal = _yaw_for_axis(axis, hand_yaw)
+    yaw_goal = _yaw_for_axis(axis, hand_yaw, k)
     cy, sy = jnp.cos(yaw_goal), jnp.sin(yaw_goal)
-    rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ _R_DOWN
+    rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ down
 
     # Goal geometry.
     goal = p.goal_pos

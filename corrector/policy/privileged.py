@@ -15,7 +15,9 @@ from envs_mjx.env import Privileged
 
 # Per-observation privileged keys: the target's pose, the goal, the hand; the task's geometry.
 PRIVILEGED_KEYS = ("target_pos", "target_quat", "goal_pos", "eef_pos", "eef_mat", "eef_vel", "fingers")
-TASK_KEYS = ("half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "robot_xy", "surface_z")
+TASK_KEYS = (
+    "half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "robot_xy", "surface_z", "down", "finger_axis",
+)  # fmt: skip
 
 
 def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
@@ -41,6 +43,8 @@ def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
         "rim_dir": np.asarray(k.rim_dir if k.rim_dir is not None else (np.nan, np.nan), np.float32),
         "robot_xy": np.asarray(k.robot_xy, np.float32),
         "surface_z": float(k.surface_z),
+        "down": np.asarray(k.down, np.float32),
+        "finger_axis": np.asarray(k.finger_axis, np.float32),
     }
     task = {f"privileged/task/{n}": v for n, v in task.items()}
     return [{**{f"privileged/{n}": v[j] for n, v in a.items()}, **task} for j in range(len(idx))]
@@ -58,4 +62,6 @@ def task_consts(obs: dict) -> expert.TaskConsts:
         rim_dir=None if np.isnan(rim).any() else tuple(rim),
         robot_xy=tuple(float(v) for v in g("robot_xy")),
         surface_z=float(g("surface_z")),
+        down=tuple(map(tuple, np.asarray(g("down"), np.float64).tolist())),
+        finger_axis=tuple(float(v) for v in g("finger_axis")),
     )

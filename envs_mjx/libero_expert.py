@@ -1,0 +1,528 @@
+"""The privileged scripted expert on LIBERO's own scenes: in the port (batched, jitted) and, one
+episode at a time, in the original LIBERO.
+
+    ok, when, actions, state = libero_expert.rollout(env, episodes)     # env: LiberoEnv
+    result = libero_expert.run_reference("libero_object", 0, episodes=range(5))
+
+The expert is ``envs_mjx.expert``'s phase machine (approach, descend, close, lift, move, lower,
+release, retreat; retries after an empty grasp or a dropped object), reading ground truth every
+step. This module gives it LIBERO's ground truth and geometry:
+
+- :class:`Tables` (NumPy, once per scene): each object's root body ``<o>_main``, the box of its
+  collision geoms (group 0) in the body frame, which body axis points up at the initial state
+  (LIBERO lays many objects on their side: a can's axis is its body y), the fixtures, robosuite's
+  grip site and finger joints, the arm's tree (for the hand's velocity) and, per geom, which
+  tracked body it belongs to (for ``touching``).
+- :func:`privileged` (pure, batched; NumPy or JAX arrays): ``envs_mjx.env.Privileged`` from MuJoCo
+  data of LIBERO's model. Object positions are the centres of their collision boxes, object
+  orientations the yaw of their first horizontal box axis (what the grasp needs), the hand's pose
+  and velocity the grip site's, ``touching`` from the contact list.
+- :func:`task_consts`: the expert's constants from the BDDL goal. Pick-and-place goals are solved:
+  ``In(object, region)`` (LIBERO-Object: into the basket, down into the region's box) and
+  ``On(object, object | region)`` (onto the top face of the object's box or the region's site:
+  LIBERO-Spatial's bowl on the plate, LIBERO-Goal's put-on tasks and its plate, carried
+  to the front of the stove). Goals that need a drawer opened (also one to put something in) or
+  a knob turned raise :class:`UnsupportedGoal`.
+
+The hand's frame is robosuite's grip site: pointing down at yaw 0 its x axis is the world's y,
+and the fingers close along its x axis (``expert.TaskConsts.down`` / ``finger_axis``).
+
+In the original LIBERO (:func:`run_reference`) the expert runs closed loop through
+``envs_mjx.reference.Drive``: after each ``env.step`` the worker returns robosuite's flattened
+state, which is set into a C MuJoCo ``MjData`` of the port's model (the same model as the
+original's, field for field: ``python -m envs_mjx.crosscheck --scene``) with that episode's
+fixture poses, and :func:`privileged` reads it as it reads the port's data.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+from envs_mjx import arm, expert, libero_data, libero_scene, osc, reference
+from envs_mjx.env import Privileged
+from envs_mjx.replay import NACONMAX
+
+__all__ = [
+    "RIM_CATEGORIES",
+    "Tables",
+    "UnsupportedGoal",
+    "make_policy",
+    "privileged",
+    "rollout",
+    "run_reference",
+    "tables",
+    "task_consts",
+]
+
+#: Object categories grasped by the rim (pinching one wall), not across the body.
+RIM_CATEGORIES = ("akita_black_bowl", "white_bowl", "glazed_rim_porcelain_ramekin", "plate")
+#: Collision geoms (robosuite: group 0; visual meshes are group 1).
+COLLISION_GROUP = 0
+GRIP_SITE = "gripper0_grip_site"
+FINGER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
+FINGER_BODIES = ("gripper0_leftfinger", "gripper0_rightfinger")
+ROBOT_BASE = "robot0_base"
+
+
+#: The expert's settings on LIBERO's scenes: rim grasps pinch the wall 10 mm inside the collision
+#: box's edge (LIBERO's bowls are compound boxes whose outer ring is thinner than 4 mm from the edge;
+#: at the port's 4 mm one finger missed the wall of a bowl on the stove and the grasp slipped).
+CONFIG = expert.ExpertConfig(rim_inset=0.010)
+
+
+class UnsupportedGoal(ValueError):
+    """The task's goal is not one the scripted expert solves (open a drawer, turn a knob, push)."""
+
+
+class Tables(NamedTuple):
+    """What :func:`privileged` reads of one LIBERO scene (NumPy; static: close over it in jit).
+    K objects (LIBERO's order), F fixtures."""
+
+    objects: tuple[str, ...]
+    object_bodies: np.ndarray  # (K,) root body ids
+    object_dof: np.ndarray  # (K,) dof address of each object's free joint
+    box_centre: np.ndarray  # (K, 3) collision box centre in the body frame [m]
+    box_axes: np.ndarray  # (K, 3) body axes (indices) along the grasp frame's x, y, z (z: up)
+    box_half: np.ndarray  # (K, 3) half extents along those axes [m]
+    fixtures: tuple[str, ...]
+    fixture_bodies: np.ndarray  # (F,)
+    grip_site: int
+    finger_qpos: np.ndarray  # (2,)
+    geom_track: np.ndarray  # (ngeom,) tracked body index (objects, fixtures, left, right finger) or -1
+    tree: arm.ArmTables  # the robot, for the grip site's velocity
+    obstacles: np.ndarray  # (G,) collision geoms that are not the robot's (what a finger may hit)
+    obstacle_box: np.ndarray  # (G, 2, 3) each one's box in its geom frame: centre, half extents [m]
+
+
+def _subtree(m: mujoco.MjModel, root: int) -> np.ndarray:
+    """(nbody,) bool: bodies in the subtree of ``root``."""
+    inside = np.zeros(m.nbody, bool)
+    inside[root] = True
+    for b in range(root + 1, m.nbody):  # parents come first in MuJoCo's body order
+        inside[b] = inside[m.body_parentid[b]]
+    return inside
+
+
+def _collision_box(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, half) of the box around the body subtree's collision geoms, in the body frame."""
+    geoms = np.flatnonzero(_subtree(m, body)[m.geom_bodyid] & (m.geom_group == COLLISION_GROUP))
+    if not geoms.size:
+        raise ValueError(f"body {m.body(body).name!r} has no collision geoms (group {COLLISION_GROUP})")
+    corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T  # (8, 3)
+    rot, origin = d.xmat[body].reshape(3, 3), d.xpos[body]
+    points = []
+    for g in geoms:
+        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        world = d.geom_xpos[g] + (centre + corners * half) @ d.geom_xmat[g].reshape(3, 3).T
+        points.append((world - origin) @ rot)  # into the body frame
+    points = np.concatenate(points)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return (lo + hi) / 2, (hi - lo) / 2
+
+
+def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
+    """:class:`Tables` of a compiled scene; ``init_state`` (1 + nq + nv) is a LIBERO initial state
+    of the task, which says which body axis of each object points up."""
+    m = scene.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = init_state[1 : 1 + m.nq]
+    mujoco.mj_forward(m, d)
+    body = lambda name: m.body(name).id  # noqa: E731
+    objects, fixtures = tuple(scene.objects), tuple(scene.fixtures)
+    obj_bodies = np.array([body(f"{o}_main") for o in objects], np.int32)
+    centres, halves, axes, dofs = [], [], [], []
+    for b in obj_bodies:
+        if m.body_jntnum[b] < 1 or m.jnt_type[m.body_jntadr[b]] != mujoco.mjtJoint.mjJNT_FREE:
+            raise ValueError(f"object body {m.body(b).name!r} has no free joint")
+        centre, half = _collision_box(m, d, b)
+        up = int(np.argmax(np.abs(d.xmat[b].reshape(3, 3)[2])))  # the body axis nearest world z
+        rest = [a for a in range(3) if a != up]
+        centres.append(centre)
+        axes.append([*rest, up])
+        halves.append(half[[*rest, up]])
+        dofs.append(m.jnt_dofadr[m.body_jntadr[b]])
+    fix_bodies = np.array([body(f"{f}_main") for f in fixtures], np.int32)
+    tracked = [*obj_bodies, *fix_bodies, body(FINGER_BODIES[0]), body(FINGER_BODIES[1])]
+    geom_track = np.full(m.ngeom, -1, np.int32)
+    for i, b in enumerate(tracked):
+        geom_track[_subtree(m, b)[m.geom_bodyid] & (geom_track < 0)] = i
+    robot = _subtree(m, body(ROBOT_BASE))
+    collide = (m.geom_group == COLLISION_GROUP) & ((m.geom_contype | m.geom_conaffinity) > 0)
+    obstacles = np.flatnonzero(collide & ~robot[m.geom_bodyid] & (m.geom_bodyid > 0))
+    cfg = osc.OSCConfig()
+    return Tables(
+        objects=objects,
+        object_bodies=obj_bodies,
+        object_dof=np.array(dofs, np.int32),
+        box_centre=np.array(centres),
+        box_axes=np.array(axes, np.int32),
+        box_half=np.array(halves),
+        fixtures=fixtures,
+        fixture_bodies=fix_bodies,
+        grip_site=m.site(GRIP_SITE).id,
+        finger_qpos=np.array([m.jnt_qposadr[m.joint(j).id] for j in FINGER_JOINTS], np.int32),
+        geom_track=geom_track,
+        tree=arm.tables(m, cfg.robot_root, GRIP_SITE),
+        obstacles=obstacles.astype(np.int32),
+        obstacle_box=m.geom_aabb[obstacles].reshape(-1, 2, 3).copy(),
+    )
+
+
+def touching(t: Tables, geoms, world, valid, n: int):
+    """(n, T, T) bool, T = K + F + 2: tracked bodies in contact, from contact rows ``geoms`` (C, 2)
+    geom ids, ``world`` (C,) their world, ``valid`` (C,) bool."""
+    size = len(t.objects) + len(t.fixtures) + 2
+    track = jnp.asarray(t.geom_track)
+    a, b = track[geoms[:, 0]], track[geoms[:, 1]]
+    keep = valid & (a >= 0) & (b >= 0)
+    w = jnp.where(keep, world, n)  # dropped rows go past the end
+    table = jnp.zeros((n, size, size), bool)
+    table = table.at[w, a, b].set(True, mode="drop")
+    return table | jnp.swapaxes(table, 1, 2)
+
+
+def _yaw_quat(yaw):
+    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], axis=-1)
+
+
+def privileged(t: Tables, d, contacts) -> Privileged:
+    """``Privileged`` of N worlds from MuJoCo data ``d`` of LIBERO's model (fields xpos (N, nbody,
+    3), xmat (N, nbody, 3, 3) or (N, nbody, 9), site_xpos, site_xmat, qpos, qvel; MJX or NumPy) and
+    ``contacts`` = (geoms (C, 2), world (C,), valid (C,)): see the module docstring."""
+    n = d.qpos.shape[0]
+    xmat = jnp.reshape(d.xmat, (n, -1, 3, 3))
+    rot = xmat[:, t.object_bodies]  # (N, K, 3, 3)
+    centre = d.xpos[:, t.object_bodies] + jnp.einsum("nkij,kj->nki", rot, jnp.asarray(t.box_centre))
+    first = jnp.take_along_axis(rot, jnp.asarray(t.box_axes[:, 0])[None, :, None, None], axis=3)[..., 0]
+    yaw = jnp.arctan2(first[..., 1], first[..., 0])
+    dof = jnp.asarray(t.object_dof)[:, None] + jnp.arange(3)
+    site_mat = jnp.reshape(d.site_xmat, (n, -1, 3, 3))[:, t.grip_site]
+    q, qd = d.qpos[:, t.tree.qpos], d.qvel[:, t.tree.dof]
+    jac = jax.vmap(lambda q: arm.site_pose(t.tree, q)[2])(q)
+    fix = d.xpos[:, t.fixture_bodies]
+    fix_mat = xmat[:, t.fixture_bodies]
+    return Privileged(
+        obj_pos=centre,
+        obj_quat=_yaw_quat(yaw),
+        obj_vel=d.qvel[:, dof],
+        fixture_pos=fix,
+        fixture_yaw=jnp.arctan2(fix_mat[..., 1, 0], fix_mat[..., 0, 0]),
+        goal_pos=jnp.zeros((n, 3)),  # set by the task: goal_position
+        eef_pos=d.site_xpos[:, t.grip_site],
+        eef_mat=site_mat,
+        eef_vel=jnp.einsum("nij,nj->ni", jac[:, :3], qd),
+        fingers=d.qpos[:, t.finger_qpos],
+        touching=touching(t, *contacts, n),
+    )
+
+
+def mjx_contacts(d):
+    """(geoms, world, valid) of MJX-Warp data's global contact buffer."""
+    impl = d._impl
+    geoms = impl.contact__geom
+    return geoms, impl.contact__worldid, jnp.arange(geoms.shape[0]) < impl.nacon[0]
+
+
+def mujoco_contacts(d: mujoco.MjData, rows: int = NACONMAX):
+    """(geoms, world, valid) of one C MuJoCo data's contacts (world 0), padded to ``rows`` rows
+    (a fixed shape: jit compiles once); contacts beyond it are dropped."""
+    geoms = np.zeros((rows, 2), np.int32)
+    n = min(d.ncon, rows)
+    geoms[:n] = np.asarray(d.contact.geom[:n], np.int32).reshape(-1, 2)
+    return geoms, np.zeros(rows, np.int32), np.arange(rows) < n
+
+
+# --------------------------------------------------------------------------
+# The task
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """A LIBERO task as the expert sees it: its constants and where its goal is."""
+
+    consts: expert.TaskConsts
+    goal_kind: str  # "site" | "object"
+    goal_index: int  # site id, or index into Tables.objects
+
+
+def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarray) -> Task:
+    """The expert's constants for a pick-and-place goal (module docstring); UnsupportedGoal else."""
+    spec, m = scene.spec, scene.model
+    goal = spec.goal
+    if len(goal) != 1 or goal[0].name not in ("in", "on") or len(goal[0].args) != 2:
+        raise UnsupportedGoal(
+            f"{scene.stem}: goal {[(p.name, *p.args) for p in goal]} is not a single pick-and-place (In / On) "
+            "of one object; the scripted expert does not solve it yet"
+        )
+    what, where = goal[0].args
+    if what not in t.objects:
+        raise UnsupportedGoal(f"{scene.stem}: {what!r} is not a movable object of the scene")
+    d = mujoco.MjData(m)
+    d.qpos[:] = init_state[1 : 1 + m.nq]
+    mujoco.mj_forward(m, d)
+    target = t.objects.index(what)
+    category = spec.objects[what]
+    if where in t.objects:
+        goal_kind, goal_index = "object", t.objects.index(where)
+        goal_half_z = float(t.box_half[goal_index, 2])
+    else:
+        goal_kind, goal_index = "site", m.site(where).id
+        goal_half_z = float(m.site_size[goal_index, 2])
+        holder = m.site_bodyid[goal_index]
+        joints = range(m.body_jntadr[holder], m.body_jntadr[holder] + m.body_jntnum[holder])
+        if any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE for j in joints):
+            raise UnsupportedGoal(
+                f"{scene.stem}: {where!r} is inside an articulated part (a drawer) that must be opened first; "
+                "the scripted expert does not open drawers yet"
+            )
+    # The support surface: the lowest object bottom at the initial state.
+    centres = np.asarray(privileged(t, _batched(d), mujoco_contacts(d)).obj_pos[0])
+    surface_z = float(np.min(centres[:, 2] - t.box_half[:, 2]))
+    grip = d.site_xmat[t.grip_site].reshape(3, 3)
+    down = np.round(grip)  # robosuite's Panda at LIBERO's home pose: x -> world y, z down
+    if abs(abs(np.linalg.det(down)) - 1) > 1e-6 or down[2, 2] != -1:
+        raise ValueError(f"{scene.stem}: the hand does not point down at the initial state ({grip.round(2)})")
+    finger = np.round(grip.T @ d.xaxis[m.joint(FINGER_JOINTS[0]).id])
+    consts = expert.TaskConsts(
+        target=target,
+        half=tuple(float(h) for h in t.box_half[target]),
+        grasp="rim" if category in RIM_CATEGORIES else "body",
+        # In: down into the region's box (its floor is the site's bottom face); On: onto the top
+        # face of the object's box or of the region (LIBERO's SiteObject.under).
+        goal_is_site=goal[0].name == "in",
+        goal_half_z=goal_half_z,
+        rim_dir=None,
+        robot_xy=tuple(float(v) for v in d.xpos[m.body(ROBOT_BASE).id, :2]),
+        surface_z=surface_z,
+        down=tuple(map(tuple, down.tolist())),
+        finger_axis=tuple(float(v) for v in np.abs(finger)),
+    )
+    return Task(consts, goal_kind, goal_index)
+
+
+#: Rim grasps: the directions tried around the rim, and how much room the outer finger wants.
+RIM_DIRECTIONS = 16
+RIM_CLEARANCE = 0.03  # m: more room than this does not make a direction better
+RIM_FINGER_OUT = 0.012  # m beyond the grasp point: the outer finger's pad
+RIM_FINGER_HEIGHTS = (0.0, 0.03, 0.06)  # m above the grasp point: the finger and the hand above it
+RIM_TURN_COST = 0.002  # m of clearance per radian away from the robot: prefer the near wall
+
+
+def _box_distance(points, centre, mat, box):
+    """Distance from points (..., P, 3) to G oriented boxes (geom pos (G, 3), mat (G, 3, 3), box
+    (G, 2, 3)) -> (..., P, G), negative inside."""
+    local = jnp.einsum("gji,...pgj->...pgi", mat, points[..., :, None, :] - centre) - box[:, 0]
+    q = jnp.abs(local) - box[:, 1]
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+
+
+def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG):
+    """(N, 2): of :data:`RIM_DIRECTIONS` directions around the target's rim (centre (N, 3)), the one
+    whose outer finger and hand have the most room from every other collision geom (up to
+    :data:`RIM_CLEARANCE`), nearest the robot among equals. A bowl against the stove, in a drawer
+    or on a ramekin is pinched where the fingers fit."""
+    n = centre.shape[0]
+    angle = jnp.arange(RIM_DIRECTIONS) * (2 * jnp.pi / RIM_DIRECTIONS)
+    u = jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)  # (A, 2)
+    r = k.half[0] - cfg.rim_inset + RIM_FINGER_OUT
+    z = centre[:, 2] + k.half[2] - cfg.rim_below_top
+    xy = centre[:, None, :2] + r * u  # (N, A, 2)
+    heights = jnp.asarray(RIM_FINGER_HEIGHTS)
+    points = jnp.concatenate(
+        [
+            jnp.broadcast_to(xy[:, :, None], (n, RIM_DIRECTIONS, len(RIM_FINGER_HEIGHTS), 2)),
+            (z[:, None, None] + heights)[..., None].repeat(RIM_DIRECTIONS, axis=1),
+        ],
+        axis=-1,
+    ).reshape(n, -1, 3)
+    g = jnp.asarray(t.obstacles)
+    geom_mat = jnp.reshape(d.geom_xmat, (n, -1, 3, 3))[:, g]
+    dist = jax.vmap(_box_distance, in_axes=(0, 0, 0, None))(
+        points, d.geom_xpos[:, g], geom_mat, jnp.asarray(t.obstacle_box)
+    )
+    own = jnp.asarray(t.geom_track[t.obstacles] == k.target)  # the target's own geoms never block
+    dist = jnp.where(own, jnp.inf, dist).reshape(n, RIM_DIRECTIONS, -1).min(axis=-1)  # (N, A)
+    to_robot = jnp.asarray(k.robot_xy) - centre[:, :2]
+    turn = jnp.abs(jnp.angle(jnp.exp(1j * (angle - jnp.arctan2(to_robot[:, 1], to_robot[:, 0])[:, None]))))
+    score = jnp.minimum(dist, RIM_CLEARANCE) - RIM_TURN_COST * turn
+    return u[jnp.argmax(score, axis=-1)]
+
+
+def goal_position(
+    task: Task, d, priv: Privileged, t: Tables | None = None, cfg: expert.ExpertConfig = CONFIG
+) -> Privileged:
+    """``priv`` with ``goal_pos`` (N, 3) (the goal site's position or the goal object's centre)
+    and, for a rim grasp when ``t`` is given, ``rim_dir`` (:func:`rim_direction`)."""
+    if task.goal_kind == "site":
+        priv = priv.replace(goal_pos=d.site_xpos[:, task.goal_index])
+    else:
+        priv = priv.replace(goal_pos=priv.obj_pos[:, task.goal_index])
+    if t is not None and task.consts.grasp == "rim":
+        priv = priv.replace(rim_dir=rim_direction(t, task.consts, d, priv.obj_pos[:, task.consts.target], cfg))
+    return priv
+
+
+def _batched(d: mujoco.MjData):
+    """One C MuJoCo data as a batch of one (the fields :func:`privileged` reads)."""
+    fields = ("xpos", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "qpos", "qvel")
+    return _Data(**{f: np.asarray(getattr(d, f))[None] for f in fields})
+
+
+class _Data(NamedTuple):
+    xpos: np.ndarray
+    xmat: np.ndarray
+    geom_xpos: np.ndarray
+    geom_xmat: np.ndarray
+    site_xpos: np.ndarray
+    site_xmat: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+
+
+def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
+    """``act(d, contacts, expert_state) -> (actions (N, 7), expert_state)``, jitted."""
+    fn = jax.vmap(lambda p, s: expert.act_one(p, s, task.consts, cfg))
+
+    @jax.jit
+    def act(d, contacts, state: expert.ExpertState):
+        priv = goal_position(task, d, privileged(t, d, contacts), t, cfg)
+        return fn(priv, state)
+
+    return act
+
+
+# --------------------------------------------------------------------------
+# Rollouts: the port and the original
+# --------------------------------------------------------------------------
+
+
+def setup(suite: str, task: int | str) -> tuple[libero_scene.LiberoScene, Tables, Task]:
+    """The scene (fixtures at episode 0's poses), its tables and the expert's task."""
+    index, stem = reference.resolve_task(suite, task)
+    scene = libero_scene.build(suite, index, episode=0)
+    init = libero_data.init_states(suite, stem)[0]
+    t = tables(scene, init)
+    return scene, t, task_consts(scene, t, init)
+
+
+def rollout(
+    env,
+    episodes,
+    max_steps: int | None = None,
+    cfg: expert.ExpertConfig = CONFIG,
+    check_every: int = 10,
+    progress: bool = False,
+):
+    """The expert on ``env`` (a ``LiberoEnv``) from ``env.reset(episodes)`` for up to ``max_steps``
+    (default: openpi's cap for the suite). Each step is one jitted call (expert, env step, goal
+    test); the loop stops early once every world has succeeded (checked every ``check_every``
+    steps), as openpi's eval ends an episode at success.
+
+    Returns (success (N,) bool: the goal held at some step, steps (N,) int32: the step after which
+    it first held (max_steps where it never did), actions (N, T, 7) float32 as executed, T <=
+    max_steps (a world's rows after its success step are what it did next), the final LiberoState).
+    """
+    steps = env.max_steps if max_steps is None else int(max_steps)
+    init = env._init_states[0]
+    t = tables(env.scene, init)
+    task = task_consts(env.scene, t, init)
+    act = make_policy(t, task, cfg)
+    n = env.nworld
+
+    @jax.jit
+    def tick(state, es, done, when):
+        a, es = act(state.data, mjx_contacts(state.data), es)
+        state = env._step_fn(state, a)
+        ok = env._success_fn(state)
+        when = jnp.where(ok & ~done, state.t, when)
+        return state, es, done | ok, when, a.astype(jnp.float32)
+
+    state = env.reset(jnp.asarray(episodes, jnp.int32))
+    es, done, when = expert.init_state(n), jnp.zeros(n, bool), jnp.full(n, steps, jnp.int32)
+    actions = []
+    bar = tqdm(total=steps, desc=f"expert {env.suite} task {env.task}", unit="step", disable=not progress, leave=False)
+    for k in range(steps):
+        state, es, done, when, a = tick(state, es, done, when)
+        actions.append(a)
+        bar.update()
+        if (k + 1) % check_every == 0 and bool(jnp.all(done)):
+            break
+    bar.close()
+    return done, when, jnp.stack(actions, axis=1), state
+
+
+def executed_actions(actions: np.ndarray, steps: int, wait_steps: int, wait_action: Sequence[float]) -> np.ndarray:
+    """(wait_steps + k, 7): the wait steps, then the expert's actions up to and including the step
+    that first succeeded (``steps``; all of them when it never did): what the episode executed
+    from its initial state, as openpi's eval stops at success."""
+    waits = np.tile(np.asarray(wait_action, np.float64), (wait_steps, 1))
+    return np.concatenate([waits, np.asarray(actions[: min(steps, len(actions))], np.float64)])
+
+
+def run_reference(
+    suite: str,
+    task: int | str,
+    episodes: Iterable[int],
+    max_steps: int | None = None,
+    cfg: expert.ExpertConfig = CONFIG,
+    wait_steps: int = 10,
+    wait_action: Sequence[float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+    progress=None,
+) -> dict:
+    """The expert closed loop in the original LIBERO (module docstring), episodes in order (the
+    k-th gets openpi's episode k's fixture poses; pass ``range(n)`` to match openpi's eval).
+
+    Returns {"episodes": [...], "success": [...], "steps": [...], "actions": [(T_e, 7) arrays as
+    executed, wait steps included], "phases": [(T_e - wait_steps,) the expert's phase before each
+    of its steps], "seconds"}.
+    """
+    from envs_mjx import libero_env, suites
+
+    scene, t, tk = setup(suite, task)
+    steps_cap = suites.openpi_step_cap(suite) if max_steps is None else int(max_steps)
+    m = scene.model
+    body_pos, body_quat = libero_env.fixture_tables(libero_scene.build(suite, scene.task_index, episode=None))
+    act = make_policy(t, tk, cfg)
+    d = mujoco.MjData(m)
+    out = {"episodes": [], "success": [], "steps": [], "actions": [], "phases": []}
+    start = time.time()
+    with reference.Drive(suite, scene.task_index) as ref:
+        for e in episodes:
+            ok, state = ref.reset(e)
+            m.body_pos[:], m.body_quat[:] = body_pos[ref.fixture_episode], body_quat[ref.fixture_episode]
+            executed = []
+            for _ in range(wait_steps):
+                ok, state = ref.step(wait_action)
+                executed.append(np.asarray(wait_action, np.float64))
+            es = expert.init_state(1)
+            first, phases = None, []
+            for step in range(steps_cap):
+                d.time, d.qpos[:], d.qvel[:] = state[0], state[1 : 1 + m.nq], state[1 + m.nq :]
+                mujoco.mj_forward(m, d)
+                phases.append(int(es.phase[0]))
+                a, es = act(_batched(d), mujoco_contacts(d), es)
+                a = np.asarray(a[0], np.float64)
+                ok, state = ref.step(a)
+                executed.append(a)
+                if ok:
+                    first = step + 1
+                    break
+            out["episodes"].append(int(e))
+            out["success"].append(first is not None)
+            out["steps"].append(first if first is not None else steps_cap)
+            out["actions"].append(np.stack(executed))
+            out["phases"].append(np.array(phases, np.int8))
+            if progress is not None:
+                progress(out)
+    out["seconds"] = time.time() - start
+    return out
