@@ -41,6 +41,15 @@ agreement, frame RMSE per view at the start and the end [of 255, target 20], and
 first frames against the original's of every init (nearest its own?).
 
     python -m envs_mjx.crosscheck --replay --suite libero_goal --tasks 0,4 --init-states 0:3 --steps 16
+
+`--expert-actions DIR`: the actions a policy executed on the port (``python -m eval.expert --scenes
+libero --save-actions DIR`` writes ``DIR/<suite>_<task>_<init>.npy``, wait steps included), replayed
+open loop in the original LIBERO from the same initial states with the same fixture poses
+(``reference.Drive``: one env per task, reset once per openpi episode, as openpi's eval does).
+Per task: how many episodes succeed there (LIBERO's ``check_success`` at any step) and the inits
+that did not; target: >= 80% of the expert's episodes.
+
+    python -m envs_mjx.crosscheck --expert-actions runs/expert_actions --suite libero_object [--tasks 0,3]
 """
 
 from __future__ import annotations
@@ -397,6 +406,52 @@ def _replay_line(r: dict) -> str:
     return " ".join(parts)
 
 
+#: Open-loop replays of the port expert's actions that must succeed in the original.
+EXPERT_REPLAY_MIN = 0.8
+
+
+def expert_action_files(suite: str, task: int, folder: pathlib.Path) -> dict[int, pathlib.Path]:
+    """{init: path} of ``folder/<suite>_<task>_<init>.npy``."""
+    out = {}
+    for path in sorted(folder.glob(f"{suite}_{task}_*.npy")):
+        init = path.stem.rsplit("_", 1)[1]
+        if init.isdigit():
+            out[int(init)] = path
+    return dict(sorted(out.items()))
+
+
+def expert_actions_check(suite: str, task: int, folder: pathlib.Path, inits: tuple[int, ...] | None = None) -> dict:
+    """Replays ``folder/<suite>_<task>_<init>.npy`` open loop in the original (module docstring)."""
+    files = {i: reference.load_actions(p) for i, p in expert_action_files(suite, task, folder).items()}
+    if inits is not None:
+        files = {i: a for i, a in files.items() if i in inits}
+    if not files:
+        raise ValueError(f"{folder}: no {suite}_{task}_<init>.npy files for inits {inits}")
+    success, steps = {}, {}
+    t0 = time.time()
+    with reference.Drive(suite, task) as ref:
+        for episode in range(max(files) + 1):  # every reset, to draw each episode's fixture poses
+            ok, _ = ref.reset(episode)
+            if episode not in files:
+                continue
+            first = None
+            for t, action in enumerate(files[episode]):
+                ok, _ = ref.step(action)
+                if ok and first is None:
+                    first = t + 1
+            success[episode], steps[episode] = first is not None, first
+    rate = float(np.mean(list(success.values())))
+    return {
+        "task": task,
+        "episodes": len(files),
+        "success_in_original": rate,
+        "failed_inits": [i for i, ok in success.items() if not ok],
+        "first_success_step": steps,
+        "target": EXPERT_REPLAY_MIN,
+        "seconds": round(time.time() - t0, 1),
+    }
+
+
 def scene_check(suite: str, task: int, workdir: pathlib.Path) -> dict:
     """The compiled scene (``libero_scene.build``, openpi's episode 0) against the model the
     original builds (``reference.serve(save_xml=...)``'s source MJCF, seed 7, one reset): every
@@ -437,6 +492,9 @@ def _parser():
     ap.add_argument("--controller", action="store_true", help="the OSC_POSE controller cross-check (envs_mjx.osc)")
     ap.add_argument("--replay", action="store_true", help="the replay cross-check (envs_mjx.replay, libero_obs)")
     ap.add_argument(
+        "--expert-actions", default=None, metavar="DIR", help="replay the port's saved actions in the original"
+    )
+    ap.add_argument(
         "--init-states",
         "--inits",
         dest="inits",
@@ -455,8 +513,8 @@ def _parser():
 @cli.command
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.scene + args.model + args.controller + args.replay != 1:
-        cli.fail("say which check: --scene, --model, --controller or --replay")
+    if args.scene + args.model + args.controller + args.replay + (args.expert_actions is not None) != 1:
+        cli.fail("say which check: --scene, --model, --controller, --replay or --expert-actions DIR")
     with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
         tasks = [reference.resolve_task(args.suite, t)[0] for t in args.tasks.split(",")]
         for t in tasks:
@@ -466,6 +524,16 @@ def main(argv=None) -> int:
         if not 1 <= args.substeps <= 10_000:
             raise ValueError(f"--substeps must be in 1..10000, got {args.substeps}")
         inits = libero_data.parse_inits(args.inits) if args.replay else ()
+        if args.expert_actions is not None:
+            folder = pathlib.Path(args.expert_actions)
+            if not folder.is_dir():
+                raise ValueError(f"--expert-actions {folder}: not a folder")
+            for t in tasks:
+                if not expert_action_files(args.suite, t, folder):
+                    raise ValueError(
+                        f"--expert-actions {folder}: no {args.suite}_{t}_<init>.npy files; write them with python -m "
+                        f"eval.expert --scenes libero --suite {args.suite} --tasks {t} --save-actions {folder}"
+                    )
         for t in tasks:
             for i in inits:
                 reference.resolve_init(args.suite, libero_data.task_order(args.suite)[t], i)
@@ -479,6 +547,16 @@ def main(argv=None) -> int:
         for t in tasks:
             workdir = pathlib.Path(args.out or tmp) / f"{args.suite}_{t}"
             workdir.mkdir(parents=True, exist_ok=True)
+            if args.expert_actions is not None:
+                with cli.bad_input(ValueError):
+                    r = expert_actions_check(args.suite, t, pathlib.Path(args.expert_actions))
+                rows.append(r)
+                print(
+                    f"{args.suite} task {t}: {r['success_in_original']:.0%} of {r['episodes']} episodes succeed in the "
+                    f"original (target {EXPERT_REPLAY_MIN:.0%}); failed inits {r['failed_inits']}",
+                    flush=True,
+                )
+                continue
             if args.scene:
                 r = scene_check(args.suite, t, workdir)
                 rows.append(r)
@@ -511,7 +589,10 @@ def main(argv=None) -> int:
                 f"MuJoCo 4 {r['warp_vs_mujoco4_max_dqpos']:.1e} (passive motion {r['passive_max_dqpos']:.2f})",
                 flush=True,
             )
-    check = "scene" if args.scene else "replay" if args.replay else "controller" if args.controller else "model"
+    check = (
+        "scene" if args.scene else "replay" if args.replay else "controller" if args.controller
+        else "expert_actions" if args.expert_actions is not None else "model"
+    )  # fmt: skip
     cli.emit({"check": check, "suite": args.suite, "tasks": rows})
     return 0
 

@@ -2,6 +2,17 @@
 
     python -m eval.expert --suite libero_object --seeds 50 [--tasks 0,3] [--condition clean]
     python -m eval.expert --suite libero_spatial --seeds 50 --condition all
+    python -m eval.expert --scenes libero --suite libero_object --init-states 0:50 [--save-actions DIR]
+    python -m eval.expert --scenes libero --suite libero_spatial --init-states 0:5 --backend reference
+
+`--scenes libero` runs the expert on LIBERO's own scenes (`envs_mjx.libero_env`,
+`envs_mjx.libero_expert`): episode e of a task starts from LIBERO's initial state e (openpi's
+eval: its fixture poses, 10 wait steps), clean only, openpi's step cap. `--backend reference` runs
+it closed loop in the original LIBERO instead (the reference venv, one episode at a time on the
+CPU, ~15 s each). `--save-actions DIR` writes every action each episode executed from its
+initial state, wait steps included, up to the step that first succeeded (where openpi's eval
+stops), to `DIR/<suite>_<task>_<init>.npy` (written atomically as each task finishes); replay
+them in the original with `python -m envs_mjx.crosscheck --expert-actions DIR`.
 
 `--condition` takes one condition, a comma-separated list or `all`; all conditions of a task run
 in one batch (seeds x conditions worlds) on the same seeds, so they share initial states and shift
@@ -11,6 +22,8 @@ per-condition and overall success and what the shifts did.
 
 from __future__ import annotations
 
+import os
+import pathlib
 import sys
 import time
 
@@ -27,7 +40,15 @@ def main(argv=None):
     ap = cli.parser(__doc__)
     grid.add_arguments(ap)
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
+    ap.add_argument("--scenes", choices=("primitive", "libero"), default="primitive", help="which scenes")
+    ap.add_argument(
+        "--init-states", default="0:50", help="--scenes libero: LIBERO initial states (episodes), A:B or 0,3,7"
+    )
+    ap.add_argument("--backend", choices=("port", "reference"), default="port", help="--scenes libero: where to run")
+    ap.add_argument("--save-actions", default=None, metavar="DIR", help="--scenes libero: write executed actions")
     args = ap.parse_args(argv)
+    if args.scenes == "libero":
+        return libero_main(args)
 
     from envs_mjx import expert, perturb, scene, suites
     from envs_mjx.env import Env
@@ -73,6 +94,87 @@ def main(argv=None):
     result["overall"] = {c: totals[c] / (n_seed * len(tasks)) for c in conditions}
     cli.emit(result)
     return 0
+
+
+def libero_main(args) -> int:
+    """`--scenes libero` (module docstring)."""
+    from envs_mjx import libero_data, libero_env, libero_expert, reference, replay, suites
+
+    with cli.bad_input(ValueError, FileNotFoundError):
+        if args.suite not in libero_data.SUITES:
+            raise ValueError(f"unknown suite {args.suite!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
+        if args.condition != "clean":
+            raise ValueError("--scenes libero runs the clean condition only (perturbations are not wired there yet)")
+        names = libero_data.task_order(args.suite)
+        tasks = (
+            list(range(len(names)))
+            if args.tasks is None
+            else [reference.resolve_task(args.suite, t.strip())[0] for t in args.tasks.split(",")]
+        )
+        inits = libero_data.parse_inits(args.init_states)
+        steps = suites.openpi_step_cap(args.suite) if args.max_steps is None else int(args.max_steps)
+        if not 1 <= steps <= reference.MAX_ACTIONS - libero_env.LiberoConfig().wait_steps:
+            raise ValueError(f"--max-steps must be in 1..{reference.MAX_ACTIONS - 10}, got {steps}")
+        replay.check_assets(args.suite, tasks[0])
+        out_dir = None
+        if args.save_actions:
+            out_dir = pathlib.Path(args.save_actions)
+            out_dir.mkdir(parents=True, exist_ok=True)
+    cfg = libero_env.LiberoConfig()
+    result = {
+        "scenes": "libero",
+        "suite": args.suite,
+        "backend": args.backend,
+        "init_states": list(inits),
+        "max_steps": steps,
+        "device": str(jax.devices()[0]) if args.backend == "port" else "cpu (original LIBERO)",
+        "tasks": {},
+    }
+    total = solved = 0
+    for i in tasks:
+        t0 = time.time()
+        try:
+            if args.backend == "port":
+                env = libero_env.LiberoEnv(args.suite, i, nworld=len(inits), cfg=cfg)
+                ok, when, actions, _ = libero_expert.rollout(env, np.asarray(inits), steps, progress=True)
+                ok, when, actions = np.asarray(ok), np.asarray(when), np.asarray(actions)
+                executed = [
+                    libero_expert.executed_actions(actions[w], when[w], cfg.wait_steps, cfg.wait_action)
+                    for w in range(len(inits))
+                ]
+            else:
+                if list(inits) != list(range(len(inits))):
+                    raise ValueError(
+                        "--backend reference runs episodes in order from 0 (each reset redraws the fixtures as "
+                        "openpi's eval does): pass --init-states 0:N"
+                    )
+                r = libero_expert.run_reference(args.suite, i, inits, steps, wait_steps=cfg.wait_steps)
+                ok, when, executed = np.asarray(r["success"]), np.asarray(r["steps"]), r["actions"]
+        except libero_expert.UnsupportedGoal as err:
+            print(f"task {i}: skipped: {err}", flush=True)
+            result["tasks"][str(i)] = {"name": names[i], "unsupported": str(err)}
+            continue
+        if out_dir is not None:
+            for w, init in enumerate(inits):
+                _save_atomic(out_dir / f"{args.suite}_{i}_{init}.npy", executed[w])
+        total, solved = total + len(inits), solved + int(ok.sum())
+        result["tasks"][str(i)] = {
+            "name": names[i],
+            "success": float(ok.mean()),
+            "mean_steps": float(when[ok].mean()) if ok.any() else None,
+            "failed_inits": [int(inits[w]) for w in np.flatnonzero(~ok)],
+            "seconds": round(time.time() - t0, 1),
+        }
+        print(f"task {i}: success {ok.mean():6.1%} ({ok.sum()}/{len(inits)})  {names[i]}", flush=True)
+    result["overall"] = solved / total if total else None
+    cli.emit(result)
+    return 0
+
+
+def _save_atomic(path: pathlib.Path, array: np.ndarray) -> None:
+    partial = path.with_name(f".{path.stem}.partial.npy")
+    np.save(partial, array)
+    os.replace(partial, path)
 
 
 if __name__ == "__main__":
