@@ -21,8 +21,10 @@ step. This module gives it LIBERO's ground truth and geometry:
   ``In(object, region)`` (LIBERO-Object: into the basket, down into the region's box) and
   ``On(object, object | region)`` (onto the top face of the object's box or the region's site:
   LIBERO-Spatial's bowl on the plate, LIBERO-Goal's put-on tasks and its plate, carried
-  to the front of the stove). Goals that need a drawer opened (also one to put something in) or
-  a knob turned raise :class:`UnsupportedGoal`.
+  to the front of the stove), and TurnOn of a knob that turns about the vertical (the stove: grasp
+  its lever from above, turn the wrist; :func:`act_skill`). Goals that need a drawer opened (also
+  one to put something in) raise :class:`UnsupportedGoal` (the pull skill is experimental:
+  :data:`PULL_ENABLED`).
 
 The hand's frame is robosuite's grip site: pointing down at yaw 0 its x axis is the world's y,
 and the fingers close along its x axis (``expert.TaskConsts.down`` / ``finger_axis``).
@@ -37,6 +39,7 @@ fixture poses, and :func:`privileged` reads it as it reads the port's data.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import time
 from collections.abc import Iterable, Sequence
 from typing import NamedTuple
@@ -47,7 +50,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from envs_mjx import arm, expert, libero_data, libero_scene, osc, reference
+from envs_mjx import arm, expert, libero_data, libero_scene, osc, reference, rotations
 from envs_mjx.env import Privileged
 from envs_mjx.replay import NACONMAX
 
@@ -68,15 +71,17 @@ RIM_CATEGORIES = ("akita_black_bowl", "white_bowl", "glazed_rim_porcelain_rameki
 #: Collision geoms (robosuite: group 0; visual meshes are group 1).
 COLLISION_GROUP = 0
 GRIP_SITE = "gripper0_grip_site"
+OSC_POS_SCALE, OSC_ROT_SCALE = osc.OSCConfig.pos_output_max, osc.OSCConfig.ori_output_max  # per full action
 FINGER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
 FINGER_BODIES = ("gripper0_leftfinger", "gripper0_rightfinger")
 ROBOT_BASE = "robot0_base"
 
 
 #: The expert's settings on LIBERO's scenes: rim grasps pinch the wall 10 mm inside the collision
-#: box's edge (LIBERO's bowls are compound boxes whose outer ring is thinner than 4 mm from the edge;
-#: at the port's 4 mm one finger missed the wall of a bowl on the stove and the grasp slipped).
-CONFIG = expert.ExpertConfig(rim_inset=0.010)
+#: box's edge and 18 mm below its top (LIBERO's bowls are compound boxes; at the primitive scenes'
+#: 4 mm and 12 mm one finger missed the wall of a bowl on the stove, and a bowl lifted off a
+#: ramekin slipped out).
+CONFIG = expert.ExpertConfig(rim_inset=0.010, rim_below_top=0.018)
 
 
 class UnsupportedGoal(ValueError):
@@ -251,25 +256,63 @@ class Task:
     """A LIBERO task as the expert sees it: its constants and where its goal is."""
 
     consts: expert.TaskConsts
-    goal_kind: str  # "site" | "object"
+    goal_kind: str  # "site" | "object" ("none" for a skill)
     goal_index: int  # site id, or index into Tables.objects
+    skill: Skill | None = None  # an articulation goal (open a drawer, turn a knob), else pick-and-place
+
+
+class Skill(NamedTuple):
+    """Open a drawer (``pull``) or turn a knob (``twist``): grasp a handle geom and drive a joint."""
+
+    kind: str  # "pull" | "twist"
+    geom: int  # the handle bar / knob lever
+    qpos: int  # the joint's qpos address
+    goal_q: float  # drive the joint to this value
+    sign: float  # +1: goal_q above the joint's start, -1: below
+    direction: tuple[float, float, float]  # pull: where the handle goes (world); twist: the hinge axis
+    pinch: tuple[float, float]  # finger axis (world xy unit)
+    offset: tuple[float, float, float]  # grip site - handle geom centre at the grasp (world) [m]
+    approach_z: float  # m: the grip site's height while it comes over the handle (above the fixture)
+
+
+def _hand(scene: libero_scene.LiberoScene, t: Tables, d: mujoco.MjData) -> dict:
+    """The expert constants that do not depend on the goal: hand frame, robot base, surface."""
+    m = scene.model
+    centres = np.asarray(privileged(t, _batched(d), mujoco_contacts(d)).obj_pos[0])
+    grip = d.site_xmat[t.grip_site].reshape(3, 3)
+    down = np.round(grip)  # robosuite's Panda at LIBERO's home pose: x -> world y, z down
+    if abs(abs(np.linalg.det(down)) - 1) > 1e-6 or down[2, 2] != -1:
+        raise ValueError(f"{scene.stem}: the hand does not point down at the initial state ({grip.round(2)})")
+    finger = np.round(grip.T @ d.xaxis[m.joint(FINGER_JOINTS[0]).id])
+    return {
+        "robot_xy": tuple(float(v) for v in d.xpos[m.body(ROBOT_BASE).id, :2]),
+        # The support surface: the lowest object bottom at the initial state.
+        "surface_z": float(np.min(centres[:, 2] - t.box_half[:, 2])),
+        "down": tuple(map(tuple, down.tolist())),
+        "finger_axis": tuple(float(v) for v in np.abs(finger)),
+    }
 
 
 def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarray) -> Task:
-    """The expert's constants for a pick-and-place goal (module docstring); UnsupportedGoal else."""
+    """The expert's task (module docstring): a pick-and-place, or an articulation skill for an
+    Open / TurnOn goal; UnsupportedGoal else."""
     spec, m = scene.spec, scene.model
     goal = spec.goal
+    d = mujoco.MjData(m)
+    d.qpos[:] = init_state[1 : 1 + m.nq]
+    mujoco.mj_forward(m, d)
+    hand = _hand(scene, t, d)
+    if len(goal) == 1 and goal[0].name in ("open", "turnon"):
+        consts = expert.TaskConsts(0, (0.0, 0.0, 0.0), "body", False, 0.0, None, **hand)
+        return Task(consts, "none", -1, _skill(scene, d))
     if len(goal) != 1 or goal[0].name not in ("in", "on") or len(goal[0].args) != 2:
         raise UnsupportedGoal(
             f"{scene.stem}: goal {[(p.name, *p.args) for p in goal]} is not a single pick-and-place (In / On) "
-            "of one object; the scripted expert does not solve it yet"
+            "of one object or a single Open / TurnOn; the scripted expert does not solve it yet"
         )
     what, where = goal[0].args
     if what not in t.objects:
         raise UnsupportedGoal(f"{scene.stem}: {what!r} is not a movable object of the scene")
-    d = mujoco.MjData(m)
-    d.qpos[:] = init_state[1 : 1 + m.nq]
-    mujoco.mj_forward(m, d)
     target = t.objects.index(what)
     category = spec.objects[what]
     if where in t.objects:
@@ -283,16 +326,8 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
         if any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE for j in joints):
             raise UnsupportedGoal(
                 f"{scene.stem}: {where!r} is inside an articulated part (a drawer) that must be opened first; "
-                "the scripted expert does not open drawers yet"
+                "the scripted expert does not chain opening and placing yet"
             )
-    # The support surface: the lowest object bottom at the initial state.
-    centres = np.asarray(privileged(t, _batched(d), mujoco_contacts(d)).obj_pos[0])
-    surface_z = float(np.min(centres[:, 2] - t.box_half[:, 2]))
-    grip = d.site_xmat[t.grip_site].reshape(3, 3)
-    down = np.round(grip)  # robosuite's Panda at LIBERO's home pose: x -> world y, z down
-    if abs(abs(np.linalg.det(down)) - 1) > 1e-6 or down[2, 2] != -1:
-        raise ValueError(f"{scene.stem}: the hand does not point down at the initial state ({grip.round(2)})")
-    finger = np.round(grip.T @ d.xaxis[m.joint(FINGER_JOINTS[0]).id])
     consts = expert.TaskConsts(
         target=target,
         half=tuple(float(h) for h in t.box_half[target]),
@@ -302,18 +337,181 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
         goal_is_site=goal[0].name == "in",
         goal_half_z=goal_half_z,
         rim_dir=None,
-        robot_xy=tuple(float(v) for v in d.xpos[m.body(ROBOT_BASE).id, :2]),
-        surface_z=surface_z,
-        down=tuple(map(tuple, down.tolist())),
-        finger_axis=tuple(float(v) for v in np.abs(finger)),
+        **hand,
     )
     return Task(consts, goal_kind, goal_index)
+
+
+#: The drawer skill is experimental: its grasp does not clear the cabinet's frame yet (LIBERO-Goal
+#: task 0 fails in the original), so drawer goals raise UnsupportedGoal unless this is set.
+PULL_ENABLED = False
+#: Articulation skills: how far past LIBERO's threshold to drive the joint, where the fingers go.
+SKILL_MARGIN = {"pull": 0.015, "twist": 0.25}  # m, rad
+PULL_FINGER_REACH = 0.05  # m from the drawer front to the grip site: the open inner finger clears it
+HANDLE_PAD_Z = 0.01  # m the grip site sits above the handle's centre (the pads are below the site)
+SMALL_GEOM = 0.015  # m: geoms this small in two dimensions (handle bars, their posts) are not panels
+APPROACH_RADIUS = 0.12  # m: fixture geoms this near the grasp (xy) the hand comes over
+APPROACH_ABOVE = 0.06  # m above their top
+
+
+def _world_half(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
+    return np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_aabb[g, 3:]
+
+
+def _skill(scene: libero_scene.LiberoScene, d: mujoco.MjData) -> Skill:
+    """The Open / TurnOn goal's joint, handle and grasp (a slide joint: pull its handle bar; a
+    hinge about z: twist its lever)."""
+    from envs_mjx import libero_predicates
+
+    m = scene.model
+    (term,) = libero_predicates.build(m, scene.spec).terms
+    if term.kind != "joints" or len(term.qpos) != 1:
+        raise UnsupportedGoal(f"{scene.stem}: the goal drives {len(term.qpos)} joints; the expert drives one")
+    qadr = int(term.qpos[0])
+    j = int(np.flatnonzero(m.jnt_qposadr == qadr)[0])
+    sign = -1.0 if term.op.startswith("<") else 1.0
+    body = m.jnt_bodyid[j]
+    geoms = np.flatnonzero((m.geom_bodyid == body) & (m.geom_group == COLLISION_GROUP))
+    axis = d.xaxis[j].copy()
+    lo, hi = m.jnt_range[j]
+    root = body
+    while m.body_parentid[root] != 0:
+        root = m.body_parentid[root]  # the fixture's root body
+    fixture = np.flatnonzero(_subtree(m, root)[m.geom_bodyid] & (m.geom_group == COLLISION_GROUP))
+    if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE and not PULL_ENABLED:
+        raise UnsupportedGoal(
+            f"{scene.stem}: opening a drawer ({m.joint(j).name!r}) is not solved yet: the open inner finger lands "
+            "on the cabinet's frame above the handle (set libero_expert.PULL_ENABLED = True to try the pull skill)"
+        )
+    if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+        kind = "pull"
+        pull = sign * axis
+        along = d.geom_xpos[geoms] @ pull
+        handle = int(geoms[np.argmax(along)])
+        hpos, hhalf = d.geom_xpos[handle], _world_half(m, d, handle)
+        side = np.abs(np.cross(pull, [0.0, 0.0, 1.0]))  # across the drawer, horizontal
+        # The drawer's front: the farthest face along the pull of the fixture's panels and plates (not
+        # handle bars and their posts: small in two dimensions) that the inner finger passes on its
+        # way down to the handle (reaching above the handle's bottom, within its width).
+        front = -np.inf
+        for g in fixture:
+            half = _world_half(m, d, g)
+            if g == handle or np.sum(half <= SMALL_GEOM) >= 2:
+                continue
+            if d.geom_xpos[g, 2] + half[2] < hpos[2] - hhalf[2]:
+                continue
+            if side @ np.abs(d.geom_xpos[g] - hpos) > side @ (half + hhalf):
+                continue
+            front = max(front, float(d.geom_xpos[g] @ pull + half @ np.abs(pull)))
+        offset = pull * (front + PULL_FINGER_REACH - hpos @ pull) + np.array([0.0, 0.0, HANDLE_PAD_Z])
+        pinch, direction = pull[:2] / np.linalg.norm(pull[:2]), pull
+    elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and abs(axis[2]) > 0.9:
+        kind = "twist"
+        tops = d.geom_xpos[geoms, 2] + np.array([_world_half(m, d, g)[2] for g in geoms])
+        handle = int(geoms[np.argmax(tops)])
+        half = _world_half(m, d, handle)
+        pinch = np.array([1.0, 0.0]) if half[0] <= half[1] else np.array([0.0, 1.0])
+        offset, direction = np.array([0.0, 0.0, HANDLE_PAD_Z]), axis
+        sign = sign * float(np.sign(axis[2]))  # the hand turns about world z
+    else:
+        raise UnsupportedGoal(f"{scene.stem}: joint {m.joint(j).name!r} is neither a drawer slide nor a knob about z")
+    goal_q = term.threshold + (-1 if term.op.startswith("<") else 1) * SKILL_MARGIN[kind]
+    goal_q = float(np.clip(goal_q, lo + 1e-3, hi - 1e-3))
+    return Skill(
+        kind, handle, qadr, goal_q, sign, tuple(direction.tolist()), tuple(pinch.tolist()), tuple(offset.tolist()),
+        _approach_z(m, d, fixture, d.geom_xpos[handle] + offset),
+    )  # fmt: skip
+
+
+def _approach_z(m: mujoco.MjModel, d: mujoco.MjData, geoms: np.ndarray, grasp: np.ndarray) -> float:
+    """The height the hand comes over a grasp point at: above the fixture's geoms near it."""
+    near = np.linalg.norm(d.geom_xpos[geoms, :2] - grasp[:2], axis=1) < APPROACH_RADIUS
+    tops = d.geom_xpos[geoms, 2] + np.array([_world_half(m, d, g)[2] for g in geoms])
+    return float(max(tops[near].max(initial=-np.inf) + APPROACH_ABOVE, grasp[2]))
+
+
+class SkillPhase(enum.IntEnum):
+    APPROACH = 0
+    DESCEND = 1
+    CLOSE = 2
+    WORK = 3  # pull the drawer out / turn the knob
+    RELEASE = 4
+    RETREAT = 5
+    DONE = 6
+
+
+def act_skill(
+    p: Privileged, q, handle, s: expert.ExpertState, k: expert.TaskConsts, sk: Skill, cfg: expert.ExpertConfig
+):
+    """One world's step of an articulation skill: privileged state ``p`` (unbatched), the joint's
+    value ``q`` and the handle geom's centre ``handle`` (3,) -> (action (7,), new state)."""
+    eef, rot = p.eef_pos, p.eef_mat
+    down = jnp.asarray(k.down, rot.dtype)
+    rel = rot @ down.T
+    hand_yaw = jnp.arctan2(rel[1, 0], rel[0, 0])
+    grasp = handle + jnp.asarray(sk.offset)
+    yaw_grasp = expert._yaw_for_axis(jnp.asarray(sk.pinch), hand_yaw, k)
+    phase, timer = s.phase, s.timer
+    # While turning, the hand's yaw goal runs ahead of where it is (s.offset[0]: the yaw at the close).
+    turned = s.offset[0] + sk.sign * (jnp.abs(sk.goal_q - q) + 0.3)
+    yaw_goal = jnp.where((phase == SkillPhase.WORK) & (sk.kind == "twist"), turned, yaw_grasp)
+    cy, sy = jnp.cos(yaw_goal), jnp.sin(yaw_goal)
+    rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ down
+    pull = jnp.asarray(sk.direction) * (0.05 if sk.kind == "pull" else 0.0)
+    targets = jnp.stack(
+        [
+            grasp.at[2].set(jnp.maximum(grasp[2] + cfg.hover, sk.approach_z)),  # APPROACH
+            grasp,  # DESCEND
+            grasp,  # CLOSE
+            eef + pull if sk.kind == "pull" else grasp,  # WORK
+            eef,  # RELEASE
+            eef + jnp.array([0.0, 0.0, 0.1]),  # RETREAT
+            eef,  # DONE
+        ]
+    )
+    err = targets[phase] - eef
+    rot_err = jnp.linalg.norm(rotations.rot_error(rot_goal, rot))
+    timeout = timer >= cfg.phase_timeout
+    grow = 1.0 + timer / cfg.tol_growth
+    reached = sk.sign * (q - sk.goal_q) >= 0
+    nxt = phase
+    nxt = jnp.where(
+        (phase == SkillPhase.APPROACH)
+        & (((jnp.linalg.norm(err[:2]) < grow * cfg.reach_tol) & (rot_err < grow * cfg.rot_tol)) | timeout),
+        SkillPhase.DESCEND,
+        nxt,
+    )
+    nxt = jnp.where(
+        (phase == SkillPhase.DESCEND) & ((jnp.linalg.norm(err) < grow * cfg.descend_tol) | timeout),
+        SkillPhase.CLOSE,
+        nxt,
+    )
+    nxt = jnp.where((phase == SkillPhase.CLOSE) & (timer >= cfg.close_steps), SkillPhase.WORK, nxt)
+    nxt = jnp.where((phase == SkillPhase.WORK) & reached, SkillPhase.RELEASE, nxt)
+    nxt = jnp.where((phase == SkillPhase.WORK) & ~reached & timeout, SkillPhase.APPROACH, nxt)  # slipped: again
+    nxt = jnp.where((phase == SkillPhase.RELEASE) & (timer >= cfg.release_steps), SkillPhase.RETREAT, nxt)
+    nxt = jnp.where((phase == SkillPhase.RETREAT) & ((jnp.linalg.norm(err) < 0.02) | timeout), SkillPhase.DONE, nxt)
+    closing = (phase == SkillPhase.CLOSE) & (nxt == SkillPhase.WORK)
+    offset = jnp.where(closing, jnp.array([hand_yaw, 0.0, 0.0]), s.offset)
+    limit = jnp.where(phase == SkillPhase.WORK, 0.5, jnp.where(phase == SkillPhase.DESCEND, cfg.descend_speed, 1.0))
+    dpos = jnp.clip(cfg.pos_gain * err / OSC_POS_SCALE, -limit, limit)
+    drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / OSC_ROT_SCALE, -1.0, 1.0)
+    grip = jnp.where((phase == SkillPhase.CLOSE) | (phase == SkillPhase.WORK), 1.0, -1.0)
+    action = jnp.concatenate([dpos, drot, grip[None]])
+    new = expert.ExpertState(
+        phase=nxt.astype(jnp.int32),
+        timer=jnp.where(nxt == phase, timer + 1, 0).astype(jnp.int32),
+        offset=offset,
+        grasp_z=s.grasp_z,
+    )
+    return action, new
 
 
 #: Rim grasps: the directions tried around the rim, and how much room the outer finger wants.
 RIM_DIRECTIONS = 16
 RIM_CLEARANCE = 0.03  # m: more room than this does not make a direction better
-RIM_FINGER_OUT = 0.012  # m beyond the grasp point: the outer finger's pad
+RIM_FINGER_OUT = 0.045  # m beyond the grasp point: the open outer finger (4 cm out, 1 cm thick)
+RIM_FINGER_SIDE = (-0.01, 0.0, 0.01)  # m across the finger (it is ~2 cm wide)
 RIM_FINGER_HEIGHTS = (0.0, 0.03, 0.06)  # m above the grasp point: the finger and the hand above it
 RIM_TURN_COST = 0.002  # m of clearance per radian away from the robot: prefer the near wall
 
@@ -336,12 +534,15 @@ def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.Expert
     u = jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)  # (A, 2)
     r = k.half[0] - cfg.rim_inset + RIM_FINGER_OUT
     z = centre[:, 2] + k.half[2] - cfg.rim_below_top
-    xy = centre[:, None, :2] + r * u  # (N, A, 2)
+    side = jnp.stack([-u[:, 1], u[:, 0]], axis=-1)  # (A, 2) across the finger
+    across = jnp.asarray(RIM_FINGER_SIDE)
+    xy = centre[:, None, None, :2] + r * u[:, None] + across[:, None] * side[:, None]  # (N, A, S, 2)
     heights = jnp.asarray(RIM_FINGER_HEIGHTS)
+    shape = (n, RIM_DIRECTIONS, len(RIM_FINGER_SIDE), len(RIM_FINGER_HEIGHTS))
     points = jnp.concatenate(
         [
-            jnp.broadcast_to(xy[:, :, None], (n, RIM_DIRECTIONS, len(RIM_FINGER_HEIGHTS), 2)),
-            (z[:, None, None] + heights)[..., None].repeat(RIM_DIRECTIONS, axis=1),
+            jnp.broadcast_to(xy[:, :, :, None], (*shape, 2)),
+            jnp.broadcast_to((z[:, None, None, None] + heights)[..., None], (*shape, 1)),
         ],
         axis=-1,
     ).reshape(n, -1, 3)
@@ -391,6 +592,15 @@ class _Data(NamedTuple):
 
 def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     """``act(d, contacts, expert_state) -> (actions (N, 7), expert_state)``, jitted."""
+    if task.skill is not None:
+        sk = task.skill
+        fn = jax.vmap(lambda p, q, h, s: act_skill(p, q, h, s, task.consts, sk, cfg))
+
+        @jax.jit
+        def act(d, contacts, state: expert.ExpertState):
+            return fn(privileged(t, d, contacts), d.qpos[:, sk.qpos], d.geom_xpos[:, sk.geom], state)
+
+        return act
     fn = jax.vmap(lambda p, s: expert.act_one(p, s, task.consts, cfg))
 
     @jax.jit

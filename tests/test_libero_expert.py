@@ -91,4 +91,15 @@ def test_expert_aims_at_the_target_first():
 
 def test_unsupported_goals_are_refused_by_name():
     with pytest.raises(libero_expert.UnsupportedGoal, match="open"):
-        libero_expert.setup("libero_goal", 0)  # open the middle drawer
+        libero_expert.setup("libero_goal", 0)  # open the middle drawer: not solved yet
+
+
+def test_turn_on_the_stove_is_a_twist_of_its_lever():
+    scene, _, task = libero_expert.setup("libero_goal", 7)  # turn on the stove
+    sk = task.skill
+    m = scene.model
+    assert sk.kind == "twist" and m.body(m.geom_bodyid[sk.geom]).name == "flat_stove_1_button"
+    assert sk.goal_q > 0.5 and sk.sign == 1.0  # LIBERO's TurnOn: the knob's joint >= 0.5 rad
+    # The lever is long along world x: the fingers pinch across it, along y.
+    assert abs(sk.pinch[1]) == 1.0
+    assert sk.approach_z > scene.model.geom_aabb[sk.geom, 5]
