@@ -618,11 +618,21 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
 
 def setup(suite: str, task: int | str) -> tuple[libero_scene.LiberoScene, Tables, Task]:
     """The scene (fixtures at episode 0's poses), its tables and the expert's task."""
+    return _setup(suite, task)[:3]
+
+
+def _setup(suite: str, task: int | str):
+    """:func:`setup`, plus the fixture poses of openpi's 50 episodes (``libero_env.fixture_tables``)
+    from the same build, as ``LiberoEnv`` places them."""
+    from envs_mjx import libero_env
+
     index, stem = reference.resolve_task(suite, task)
-    scene = libero_scene.build(suite, index, episode=0)
+    scene = libero_scene.build(suite, index, episode=None)
+    body_pos, body_quat = libero_env.fixture_tables(scene)
+    scene.model.body_pos[:], scene.model.body_quat[:] = body_pos[0], body_quat[0]
     init = libero_data.init_states(suite, stem)[0]
     t = tables(scene, init)
-    return scene, t, task_consts(scene, t, init)
+    return scene, t, task_consts(scene, t, init), (body_pos, body_quat)
 
 
 def rollout(
@@ -696,12 +706,11 @@ def run_reference(
     executed, wait steps included], "phases": [(T_e - wait_steps,) the expert's phase before each
     of its steps], "seconds"}.
     """
-    from envs_mjx import libero_env, suites
+    from envs_mjx import suites
 
-    scene, t, tk = setup(suite, task)
+    scene, t, tk, (body_pos, body_quat) = _setup(suite, task)
     steps_cap = suites.openpi_step_cap(suite) if max_steps is None else int(max_steps)
     m = scene.model
-    body_pos, body_quat = libero_env.fixture_tables(libero_scene.build(suite, scene.task_index, episode=None))
     act = make_policy(t, tk, cfg)
     d = mujoco.MjData(m)
     out = {"episodes": [], "success": [], "steps": [], "actions": [], "phases": []}
