@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import time
 from collections.abc import Iterable, Sequence
 from typing import NamedTuple
@@ -50,7 +51,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from envs_mjx import arm, expert, libero_data, libero_scene, osc, reference, rotations
+from envs_mjx import arm, expert, libero_data, libero_scene, osc, reference, rotations, warp_graphs
 from envs_mjx.env import Privileged
 from envs_mjx.replay import NACONMAX
 
@@ -659,7 +660,8 @@ def rollout(
     act = make_policy(t, task, cfg)
     n = env.nworld
 
-    @jax.jit
+    # donated: outputs reuse the inputs' buffers, so on a GPU Warp replays its graphs (warp_graphs)
+    @functools.partial(jax.jit, donate_argnums=(0, 1, 2, 3))
     def tick(state, es, done, when):
         a, es = act(state.data, mjx_contacts(state.data), es)
         state = env._step_fn(state, a)
@@ -673,6 +675,8 @@ def rollout(
     bar = tqdm(total=steps, desc=f"expert {env.suite} task {env.task}", unit="step", disable=not progress, leave=False)
     for k in range(steps):
         state, es, done, when, a = tick(state, es, done, when)
+        if k == 0:
+            warp_graphs.cap()
         actions.append(a)
         bar.update()
         if (k + 1) % check_every == 0 and bool(jnp.all(done)):

@@ -37,6 +37,7 @@ from corrector.gate import SAMPLE_EVERY
 from envs_mjx import cli
 
 POLICY_RES, POLICY_EVERY = 256, 5  # openpi renders 256 and replans every 5 actions
+PROFILE_REPEATS = 5  # timed calls of each profiled part
 VERIFIER_RES, VERIFIER_EVERY = 112, SAMPLE_EVERY  # verifier windows are sampled every 2 env steps
 
 
@@ -158,7 +159,7 @@ def bench_libero(
     import numpy as np
     from mujoco import mjx
 
-    from envs_mjx import libero_data, libero_obs, osc
+    from envs_mjx import libero_data, libero_obs, osc, warp_graphs
 
     scene, m = _libero_model(suite, task, settings)
     states = libero_data.init_states(suite, scene.stem)
@@ -178,7 +179,8 @@ def bench_libero(
         d = jax.vmap(lambda d: mjx.forward(mx, d))(d)
         return d, jax.vmap(lambda d: osc.libero_reset(cfg, consts, mx, d))(d)
 
-    step = jax.jit(jax.vmap(lambda d, c, a: osc.step(mx, d, c, a, cfg, consts)))
+    # donated: the step's outputs reuse its inputs' buffers, so Warp replays one CUDA graph
+    step = jax.jit(jax.vmap(lambda d, c, a: osc.step(mx, d, c, a, cfg, consts)), donate_argnums=(0, 1))
     act_key = jax.random.PRNGKey(1)
 
     @jax.jit
@@ -213,6 +215,7 @@ def bench_libero(
     t0 = time.time()
     d, c = run(max(POLICY_EVERY * VERIFIER_EVERY, 2), d, c)
     compile_s = time.time() - t0
+    warp_graphs.cap()
     t0 = time.time()
     d, c = run(steps, d, c)
     wall = time.time() - t0
@@ -237,18 +240,26 @@ def bench_libero(
         "device_kind": jax.devices()[0].device_kind,
     }
     if profile:
-        fwd = jax.jit(jax.vmap(lambda d: mjx.forward(mx, d)))
-        stp = jax.jit(jax.vmap(lambda d: mjx.step(mx, d)))
-        ctl = jax.jit(jax.vmap(lambda d, c: osc.control(cfg, consts, mx, d, c)))
-        parts = {"forward": lambda: fwd(d), "step": lambda: stp(d), "controller": lambda: ctl(d, c)}
+        # each part 25 times (one env step's worth) inside one jit, so its buffers stay put and
+        # Warp replays one graph: from the host, every call would capture a new one
+        def repeat(part):
+            def body(_, dc):
+                return part(*dc)
+
+            return jax.jit(jax.vmap(lambda d, c: jax.lax.fori_loop(0, cfg.substeps, body, (d, c))))
+
+        parts = {
+            "forward": repeat(lambda d, c: (mjx.forward(mx, d), c)),
+            "step": repeat(lambda d, c: (mjx.step(mx, d), c)),
+            "controller": repeat(lambda d, c: (d.replace(ctrl=osc.control(cfg, consts, mx, d, c)[0]), c)),
+        }
         for name, fn in parts.items():
-            jax.block_until_ready(fn())
+            jax.block_until_ready(fn(d, c))
             t0 = time.time()
-            for _ in range(10):
-                r = fn()
+            for _ in range(PROFILE_REPEATS):
+                r = fn(d, c)
             jax.block_until_ready(r)
-            # x25: one env step holds 25 of each
-            out[f"profile_{name}_ms_per_env_step"] = (time.time() - t0) / 10 * 1000 * cfg.substeps
+            out[f"profile_{name}_ms_per_env_step"] = (time.time() - t0) / PROFILE_REPEATS * 1000
         out["profile_env_step_ms"] = wall / steps * 1000
     return out
 
