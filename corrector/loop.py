@@ -341,7 +341,7 @@ class _Loop:
         self.pert = perturb.Perturber(env, perturb_cfg)
         self.pert.check(set(episodes.conditions))
         self.step_fn = _step_fn(env, perturb_cfg)
-        self.instruction = env.scene.task.language
+        self.instruction = env.prompt
         meta = getattr(policy, "metadata", {}) or {}
         self.wants_priv = bool(meta.get("needs_privileged", False))
         self.wants_images = bool(meta.get("needs_images", True))
@@ -370,7 +370,8 @@ class _Loop:
         keys = jax.vmap(jax.random.PRNGKey)(jnp.asarray(w.seed, jnp.uint32))
         cond = jnp.asarray(self.episodes.cond[np.maximum(w.slot, 0)])
         sched = self.pert.schedule(perturb.schedule_keys(keys), cond)
-        return self.env.reset(keys), sched, self.pert.init_events(sched)
+        # LIBERO's scenes start episode e from its initial state e mod 50: the seed is that index.
+        return self.env.start(keys, jnp.asarray(w.seed, jnp.int32)), sched, self.pert.init_events(sched)
 
     # --- phases of a control step -------------------------------------------------------------
     def refill(self) -> bool:

@@ -124,6 +124,34 @@ class Env:
         self.privileged = self._per_device(self._privileged)
         self.forward = self._per_device(self._forward)
 
+    # --- what the closed loop reads of any env (``LiberoEnv`` has the same) ---------------------
+    @property
+    def prompt(self) -> str:
+        """The instruction the policy gets: the BDDL `:language` text."""
+        return self.scene.task.language
+
+    def start(self, keys: jax.Array, episodes) -> EnvState:
+        """The worlds' first states for episodes with reset keys (N, 2); the primitive scenes place
+        their objects from the key alone, so ``episodes`` (N,) is not read."""
+        return self.reset(keys)
+
+    def set_data(self, state: EnvState, d: mjx.Data) -> EnvState:
+        """``state`` with data ``d`` edited in place (objects moved): positions, contacts and
+        sensors recomputed."""
+        return state.replace(data=self.forward(d))
+
+    def task_consts(self):
+        """The scripted expert's constants of this task (``envs_mjx.expert.TaskConsts``)."""
+        from envs_mjx import expert
+
+        return expert.task_consts(self)
+
+    def shift_geometry(self, cfg):
+        """What ``envs_mjx.perturb`` needs to move this task's target and goal."""
+        from envs_mjx import perturb
+
+        return perturb.primitive_geometry(self, cfg)
+
     def _per_device(self, fn, replicated: int = 0):
         """jit(fn) on one device; with several, jit(shard_map(fn)): every argument but the last
         `replicated` and every output split along axis 0 over the mesh."""

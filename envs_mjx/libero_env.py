@@ -57,6 +57,7 @@ ValueError; only ``"libero"`` (the benchmark's 50 fixed initial states) is avail
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -219,6 +220,8 @@ class LiberoEnv:
         self._reset = self._per_device(self._reset_fn)
         self._step = self._per_device(self._step_fn)
         self.success = self._per_device(self._success_fn)
+        self._privileged = self._per_device(self._privileged_of)  # traced when first called
+        self._set_data = self._per_device(self._set_data_of)
         self._state_obs = jax.jit(lambda s: {"state": libero_obs.openpi_state(s.obs)})
         self._to_policy = jax.jit(lambda raw: images_mod.openpi_image(libero_obs.upright(raw)))
         self._render_data = jax.jit(lambda s: s.view.onto(s.data))
@@ -351,6 +354,99 @@ class LiberoEnv:
     def truncated(self, state: LiberoState) -> jax.Array:
         """(N,) bool: the world has run openpi's step cap for the suite (``max_steps``)."""
         return state.t >= self.max_steps
+
+    # --- what the closed loop reads (corrector.loop, envs_mjx.perturb, corrector.teacher) -------
+    def start(self, keys: jax.Array, episodes) -> LiberoState:
+        """The worlds' first states for episodes (N,) (``reset``); the reset keys (N, 2) seed only
+        the perturbations, so a world's initial state is a function of its episode index alone."""
+        return self.reset(episodes)
+
+    @functools.cached_property
+    def expert_view(self):
+        """(``libero_expert.Tables``, ``libero_expert.Task``) of this scene, read from initial
+        state 0: the privileged view the rule teacher, the perturbations and the scripted policies
+        share. ValueError for a goal that is not a single pick-and-place (In / On)."""
+        from envs_mjx import libero_expert  # it runs this env; import it when first asked
+
+        t = libero_expert.tables(self.scene, self._init_states[0])
+        task = libero_expert.task_consts(self.scene, t, self._init_states[0])
+        if task.skill is not None:
+            raise libero_expert.UnsupportedGoal(
+                f"{self.stem}: the closed loop (teacher, perturbations, scripted policies) runs pick-and-place "
+                f"tasks; this goal is a {task.skill.kind} skill"
+            )
+        return t, task
+
+    def privileged(self, state: LiberoState):
+        """``envs_mjx.env.Privileged`` of every world (``libero_expert.privileged``): object box
+        centres, fixtures, the grip site, fingers, contacts, the goal's position and, for rim
+        grasps, where the rim is pinched."""
+        return self._privileged(state)
+
+    def _privileged_of(self, state: LiberoState):
+        from envs_mjx import libero_expert
+
+        t, task = self.expert_view
+        d = state.data
+        priv = libero_expert.privileged(t, d, libero_expert.mjx_contacts(d))
+        return libero_expert.goal_position(task, d, priv, t)
+
+    def task_consts(self):
+        """The scripted expert's constants of this task (``envs_mjx.expert.TaskConsts``)."""
+        return self.expert_view[1].consts
+
+    def set_data(self, state: LiberoState, d: mjx.Data) -> LiberoState:
+        """``state`` with data ``d`` edited in place (objects moved): positions, contacts and what
+        the step observed recomputed from it, with each world's fixture poses."""
+        return self._set_data(state, d)
+
+    def _set_data_of(self, state: LiberoState, d: mjx.Data) -> LiberoState:
+        mx = self._model(state.episode)
+        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)
+        return state.replace(data=d, obs=libero_obs.observe(self.tables, d), view=View.of(d))
+
+    def shift_geometry(self, cfg):
+        """What ``envs_mjx.perturb`` needs to move this task's target and goal. LIBERO's fixtures
+        are static bodies, so a goal on a fixture (stove, cabinet) cannot be shifted."""
+        from envs_mjx import perturb
+
+        t, task = self.expert_view
+        sc, m = self.scene, self.scene.model
+        owner = sc.goal_owner
+        d = mujoco.MjData(m)
+        d.qpos[:] = self._init_states[0][1 : 1 + m.nq]
+        mujoco.mj_forward(m, d)
+        radius = [float(np.linalg.norm(h[:2])) for h in t.box_half]
+        radius += [_footprint_radius(m, d, b) for b in t.fixture_bodies]
+        return perturb.ShiftGeometry(
+            task=self.stem,
+            goal=sc.goal,
+            target=sc.objects.index(sc.target),
+            goal_obj=sc.objects.index(owner) if owner in sc.objects else -1,
+            goal_fix=-1,
+            radius=np.asarray(radius),
+            half_z=np.asarray(t.box_half[:, 2]),
+            surface_z=libero_place.surface_z(sc),
+            bounds=libero_place.workspace(sc, cfg.floor_margin, cfg.table_margin),
+            obj_qpos=np.asarray([m.jnt_qposadr[m.body_jntadr[b]] for b in t.object_bodies], np.int64),
+            obj_dof=np.asarray(t.object_dof, np.int64),
+            fix_mocap=np.full(len(sc.fixtures), -1, np.int64),
+        )
+
+
+def _footprint_radius(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> float:
+    """The largest horizontal distance from ``body`` to a corner of its subtree's collision geoms [m]."""
+    inside = np.zeros(m.nbody, bool)
+    inside[body] = True
+    for b in range(body + 1, m.nbody):  # parents come first in MuJoCo's body order
+        inside[b] = inside[m.body_parentid[b]]
+    corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+    far = 0.0
+    for g in np.flatnonzero(inside[m.geom_bodyid] & (m.geom_group == 0)):
+        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        world = d.geom_xpos[g] + (centre + corners * half) @ d.geom_xmat[g].reshape(3, 3).T
+        far = max(far, float(np.linalg.norm(world[:, :2] - d.xpos[body, :2], axis=1).max()))
+    return far
 
 
 def _is_traced(x) -> bool:

@@ -420,6 +420,49 @@ def _place(rng, placed: dict, s: _Sampler, *, base, z_offset, shrink, check, ord
     raise _PlacementFailed(s.name)
 
 
+def workspace(scene, floor_margin: float, table_margin: float) -> tuple:
+    """((x_lo, y_lo), (x_hi, y_hi)) [m, world]: where objects may be moved to on a scene's surface,
+    the union of the placement regions of its :init (objects and fixtures) widened by
+    ``floor_margin``, and on a table kept ``table_margin`` inside the table top's edge."""
+    plan = _plan(scene)
+    base = np.asarray(plan.workspace_offset[:2], np.float64)
+    lo, hi = np.full(2, np.inf), np.full(2, -np.inf)
+    for s in plan.main:
+        for (x0, x1), (y0, y1) in zip(s.x_ranges, s.y_ranges):
+            lo = np.minimum(lo, base + (x0, y0) - s.footprint.radius)
+            hi = np.maximum(hi, base + (x1, y1) + s.footprint.radius)
+    if not np.isfinite(lo).all():
+        raise ValueError(f"{scene.stem}: no placement region in :init to take the workspace from")
+    lo, hi = lo - floor_margin, hi + floor_margin
+    m = scene.model
+    if "table" in scene.spec.fixtures.values():
+        top = _table_top(m)
+        lo, hi = np.maximum(lo, top[0] + table_margin), np.minimum(hi, top[1] - table_margin)
+    return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
+
+
+def surface_z(scene) -> float:
+    """Height [m, world] of the surface a scene's objects rest on: the table top, else the floor."""
+    m = scene.model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    if "table" in scene.spec.fixtures.values():
+        g = m.geom("table_collision").id
+        return float(d.geom_xpos[g, 2] + m.geom_size[g, 2])
+    return float(d.geom_xpos[m.geom("floor").id, 2])
+
+
+def _table_top(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) xy [m, world] of the table's collision box (LIBERO's ``table_collision``)."""
+    g = m.geom("table_collision").id
+    if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX:
+        raise ValueError("the table's collision geom is not a box")
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    half = np.abs(d.geom_xmat[g].reshape(3, 3)[:2, :2]) @ m.geom_size[g, :2]
+    return d.geom_xpos[g, :2] - half, d.geom_xpos[g, :2] + half
+
+
 def _sample_main(rng, plan: _Plan, placed: dict) -> None:
     for s in plan.main:
         if s.kind == "fixture":

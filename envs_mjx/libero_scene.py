@@ -242,6 +242,44 @@ class LiberoScene:
     def root_body(self, name: str) -> str:
         return f"{name}_main"
 
+    # The closed loop's names (as ``envs_mjx.scene.Scene``'s): what to move, where, whose goal.
+    @property
+    def movable(self) -> tuple[str, ...]:
+        return self.objects
+
+    @property
+    def target(self) -> str | None:
+        """The pick-and-place goal's first argument (the object to move); None for other goals."""
+        pair = self._pick_and_place()
+        return pair[0] if pair else None
+
+    @property
+    def goal(self) -> str | None:
+        """Its second argument: an object or a region's full name; None for other goals."""
+        pair = self._pick_and_place()
+        return pair[1] if pair else None
+
+    @property
+    def goal_owner(self) -> str | None:
+        """The object or fixture the goal belongs to (the goal object itself, or the target of the
+        goal region, e.g. ``basket_1`` for ``basket_1_contain_region``); None for a region of the
+        floor or table, which has no body to move."""
+        goal = self.goal
+        if goal is None:
+            return None
+        if goal in self.objects or goal in self.fixtures:
+            return goal
+        region = self.spec.regions.get(goal)
+        if region is not None and (region.target in self.objects or region.target in self.fixtures):
+            return region.target
+        return None
+
+    def _pick_and_place(self) -> tuple[str, str] | None:
+        goal = self.spec.goal
+        if len(goal) == 1 and goal[0].name in ("in", "on") and len(goal[0].args) == 2:
+            return goal[0].args[0], goal[0].args[1]
+        return None
+
 
 # --------------------------------------------------------------------------
 # The parts

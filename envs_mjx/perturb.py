@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs_mjx.env import Env, EnvState
+from envs_mjx.env import EnvState
 
 CONDITIONS = ("clean", "action_noise", "target_shift", "goal_shift", "combined")
 # (noise, target shift, goal shift) per condition
@@ -110,6 +110,25 @@ class Events:
         return out
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ShiftGeometry:
+    """What the shifts need of one task's scene (NumPy, static in jit), from the env
+    (``env.shift_geometry(cfg)``). K movable objects, F fixtures, in the env's `Privileged` order."""
+
+    task: str  # the task's name, for messages
+    goal: str  # the goal as the task names it
+    target: int  # the target's index among the movable objects
+    goal_obj: int  # the goal receptacle's index if it is a movable object (basket, plate), else -1
+    goal_fix: int  # its index among the fixtures if it is one that can move (a mocap body), else -1
+    radius: np.ndarray  # (K + F,) footprint radius [m]
+    half_z: np.ndarray  # (K,) half height of each object [m]
+    surface_z: float  # height of the surface the objects rest on [m]
+    bounds: tuple  # ((x_lo, y_lo), (x_hi, y_hi)) [m] a shifted footprint must stay inside
+    obj_qpos: np.ndarray  # (K,) qpos address of each object's free joint
+    obj_dof: np.ndarray  # (K,) its first dof address
+    fix_mocap: np.ndarray  # (F,) mocap id of each fixture (-1: static)
+
+
 def schedule_keys(reset_keys: jax.Array) -> jax.Array:
     """(N, 2) schedule keys from the episodes' reset keys: the schedule is a function of the seed
     alone, so every configuration and condition of a seed shares shift steps and directions."""
@@ -141,20 +160,12 @@ def condition_index(name: str) -> int:
 class Perturber:
     """The protocol for one task's `Env`. Methods are jitted and batched over the env's worlds."""
 
-    def __init__(self, env: Env, cfg: PerturbConfig = PerturbConfig()):
+    def __init__(self, env, cfg: PerturbConfig = PerturbConfig()):
         self.env, self.cfg = env, cfg
-        sc = env.scene
-        self.target = sc.movable.index(sc.target)
-        owner = sc.goal_owner
-        # The goal receptacle: a movable object (basket, plate) or a fixture (cabinet, stove);
-        # None for an arena region, which has no body to move.
-        self.goal_obj = sc.movable.index(owner) if owner in sc.movable else -1
-        self.goal_fix = sc.fixtures.index(owner) if owner in sc.fixtures else -1
-        self.goal_owner = owner
-        infos = sc.infos
-        self.radius = np.array([infos[n].radius for n in sc.movable] + [infos[n].radius for n in sc.fixtures])
-        self.half_z = np.array([infos[n].half_extents[2] for n in sc.movable])
-        self.bounds = _workspace(sc, cfg)
+        g = env.shift_geometry(cfg)
+        self.geo = g
+        self.target, self.goal_obj, self.goal_fix = g.target, g.goal_obj, g.goal_fix
+        self.radius, self.half_z, self.bounds = g.radius, g.half_z, g.bounds
         self.schedule = jax.jit(self._schedule)
         self.step = jax.jit(self._step)
 
@@ -190,9 +201,9 @@ class Perturber:
         for name in conditions:
             if _FLAGS[condition_index(name)][2] and not self.can_shift_goal:
                 raise ValueError(
-                    f"{self.env.scene.task.name}: goal {self.env.scene.goal!r} is an arena region "
-                    f"with no receptacle to move, so {name!r} cannot shift it; use a condition "
-                    "without goal_shift for this task"
+                    f"{self.geo.task}: goal {self.geo.goal!r} has no receptacle the protocol can move (an "
+                    f"arena region, or a fixture the scene holds static), so {name!r} cannot shift it; use "
+                    "a condition without goal_shift for this task"
                 )
 
     def init_events(self, sched: Schedule) -> Events:
@@ -232,7 +243,7 @@ class Perturber:
             st, e = state_ev
             priv = self.env.privileged(st)
             d = st.data
-            k = len(self.env.scene.movable)
+            k = len(self.half_z)
             # Target.
             held = priv.touching[:, self.target, -2] & priv.touching[:, self.target, -1]
             delta_t, ok_t = self._direction(priv, self.target, -1, sched.angle0[:, 0], carried=None)
@@ -261,7 +272,7 @@ class Perturber:
                     move = do_g & ((j == self.goal_obj) | riders[:, j])
                     qpos, qvel = self._move_object(qpos, qvel, j, delta_g, move)
                 if self.goal_fix >= 0:
-                    mid = self.env.tables.fix_mocap[self.goal_fix]
+                    mid = int(self.geo.fix_mocap[self.goal_fix])
                     step = jnp.where(do_g[:, None], jnp.pad(delta_g, ((0, 0), (0, 1))), 0.0)
                     mocap_pos = mocap_pos.at[:, mid].add(step)
                 outcome_g = jnp.where(ok_g, Shift.APPLIED, Shift.SKIPPED_BLOCKED)
@@ -270,17 +281,14 @@ class Perturber:
                     goal_at=jnp.where(due_g, t, e.goal_at),
                     goal_delta=jnp.where(do_g[:, None], delta_g, e.goal_delta),
                 )
-            d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos)
-            # Recompute positions, contacts and sensors so the next observation sees the shift.
-            d = self.env.forward(d)
-            return st.replace(data=d), e
+            # Positions, contacts, sensors and observations recomputed: the next observation sees the shift.
+            return self.env.set_data(st, d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos)), e
 
         return jax.lax.cond(jnp.any(due_t | due_g), apply, lambda s: s, (state, ev))
 
     def _move_object(self, qpos, qvel, j, delta, mask):
         """Moves movable object j by delta (N, 2) [m] in XY where mask (N,), at rest."""
-        tb = self.env.tables
-        adr, dof = int(tb.obj_qpos[j]), int(tb.obj_dof[j][0])
+        adr, dof = int(self.geo.obj_qpos[j]), int(self.geo.obj_dof[j])
         pos = qpos[:, adr : adr + 2]
         qpos = qpos.at[:, adr : adr + 2].set(jnp.where(mask[:, None], pos + delta, pos))
         vel = qvel[:, dof : dof + 6]
@@ -289,14 +297,14 @@ class Perturber:
 
     def _off_surface_all(self, priv):
         """(N, K) bool: objects not resting on the arena surface (stacked, in a fixture, lifted)."""
-        return priv.obj_pos[:, :, 2] > self.env.scene.layout.surface_z + jnp.asarray(self.half_z) + 0.02
+        return priv.obj_pos[:, :, 2] > self.geo.surface_z + jnp.asarray(self.half_z) + 0.02
 
     def _direction(self, priv, obj, fix, angle0, carried):
         """First clear direction for moving object `obj` (or fixture `fix`) by cfg.shift;
         `carried` (N, K) bool marks objects that move along (they do not block), or None.
 
         Returns (delta (N, 2) [m], found (N,) bool)."""
-        c, k = self.cfg, len(self.env.scene.movable)
+        c, k = self.cfg, len(self.half_z)
         n_dir = c.directions
         angles = angle0[:, None] + 2 * jnp.pi * jnp.arange(n_dir) / n_dir  # (N, D)
         cand = c.shift * jnp.stack([jnp.cos(angles), jnp.sin(angles)], axis=-1)  # (N, D, 2)
@@ -326,6 +334,28 @@ class Perturber:
 
 def _owner_z(priv, obj, fix):
     return priv.obj_pos[:, obj, 2] if obj >= 0 else priv.fixture_pos[:, fix, 2]
+
+
+def primitive_geometry(env, cfg: PerturbConfig) -> ShiftGeometry:
+    """:class:`ShiftGeometry` of an ``envs_mjx.env.Env`` (the primitive scenes)."""
+    sc, tb = env.scene, env.tables
+    owner = sc.goal_owner
+    infos = sc.infos
+    return ShiftGeometry(
+        task=sc.task.name,
+        goal=sc.goal,
+        target=sc.movable.index(sc.target),
+        # A movable receptacle (basket, plate) or a fixture (cabinet, stove); neither for an arena region.
+        goal_obj=sc.movable.index(owner) if owner in sc.movable else -1,
+        goal_fix=sc.fixtures.index(owner) if owner in sc.fixtures else -1,
+        radius=np.array([infos[n].radius for n in sc.movable] + [infos[n].radius for n in sc.fixtures]),
+        half_z=np.array([infos[n].half_extents[2] for n in sc.movable]),
+        surface_z=float(sc.layout.surface_z),
+        bounds=_workspace(sc, cfg),
+        obj_qpos=np.asarray(tb.obj_qpos, np.int64),
+        obj_dof=np.asarray([int(d[0]) for d in tb.obj_dof], np.int64),
+        fix_mocap=np.asarray(tb.fix_mocap, np.int64).reshape(-1),
+    )
 
 
 def _workspace(scene, cfg: PerturbConfig):

@@ -102,9 +102,10 @@ def load(suite: str, task: int | str) -> bddl.TaskSpec:
     return bddl.load_task(suite, task)
 
 
-def parse_task_list(suite: str, spec: str | None) -> list[int]:
-    """'0,3' -> [0, 3]; None -> all tasks of the suite."""
-    n = len(get_suite(suite).tasks)
+def parse_task_list(suite: str, spec: str | None, count: int | None = None) -> list[int]:
+    """'0,3' -> [0, 3]; None -> all tasks of the suite (``count`` of them; None: this module's
+    suite of that name, which validates the name)."""
+    n = len(get_suite(suite).tasks) if count is None else int(count)
     if not spec:
         return list(range(n))
     try:

@@ -27,6 +27,7 @@ the GPU one. Weights do not change the cost, so a fresh --model serves unless --
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
@@ -150,12 +151,15 @@ def bench_libero(
     settings: dict,
     profile: bool,
     arm_dynamics: str = "tree",
+    policy_samples: int | None = None,
 ) -> dict:
     """Env steps/s on LIBERO's own scene (``envs_mjx.libero_scene``): LIBERO's initial states
     (episode e from state e mod 50), random OSC_POSE actions through ``envs_mjx.osc.step`` (25
     substeps of 2 ms, torques recomputed every substep), renders as :func:`bench_env`'s. With
     ``profile``, also the time of the step's parts over the same batch: one ``mjx.forward``, one
-    ``mjx.step`` (its own forward + integration), the controller maths, each x25 per env step."""
+    ``mjx.step`` (its own forward + integration), the controller maths, each x25 per env step.
+    ``policy_samples``: samples per pixel and axis of the policy views (default LIBERO's 2 x 2;
+    the verifier views take 1)."""
     import numpy as np
     from mujoco import mjx
 
@@ -190,7 +194,10 @@ def bench_libero(
 
     renderers = {}
     if render in ("policy", "schedule"):
-        renderers[POLICY_EVERY] = libero_obs.Renderer(m, worlds, libero_obs.ObsConfig(resolution=POLICY_RES))
+        obs_cfg = libero_obs.ObsConfig(resolution=POLICY_RES)
+        if policy_samples is not None:
+            obs_cfg = dataclasses.replace(obs_cfg, samples_per_pixel=policy_samples)
+        renderers[POLICY_EVERY] = libero_obs.Renderer(m, worlds, obs_cfg)
     if render == "schedule":
         renderers[VERIFIER_EVERY] = libero_obs.Renderer(
             m, worlds, libero_obs.ObsConfig(resolution=VERIFIER_RES, samples_per_pixel=1)
@@ -229,6 +236,7 @@ def bench_libero(
         "render": render,
         "settings": {k: v for k, v in settings.items() if v is not None} or "LIBERO's",
         "arm_dynamics": arm_dynamics,
+        "policy_samples_per_pixel": obs_cfg.samples_per_pixel if render != "none" else None,
         "env_steps_per_s": worlds * steps / wall,
         "wall_s": wall,
         "reset_and_compile_s": reset_s,
@@ -464,6 +472,9 @@ def main(argv=None):
     lb.add_argument(
         "--arm-dynamics", default="tree", choices=["tree", "forward"], help="the controller's view of the arm (osc)"
     )
+    lb.add_argument(
+        "--policy-samples", type=int, default=None, help="samples per pixel and axis, policy views (LIBERO's: 2)"
+    )
     c = sub.add_parser("controller", help="commanded vs achieved eef displacement over random actions")
     c.add_argument("--suite", default="libero_object")
     c.add_argument("--task", type=int, default=0)
@@ -509,10 +520,20 @@ def main(argv=None):
     if args.what == "libero":
         with cli.bad_input():
             worlds = _counts(args.worlds, "--worlds")
+            if args.policy_samples is not None and args.policy_samples < 1:
+                raise ValueError(f"--policy-samples must be 1 or more (LIBERO's: 2), got {args.policy_samples}")
         settings = {"iterations": args.iterations, "ls_iterations": args.ls_iterations, "cone": args.cone}
         for n in worlds:
             r = bench_libero(
-                args.suite, args.task, n, args.steps, args.render, settings, args.profile, args.arm_dynamics
+                args.suite,
+                args.task,
+                n,
+                args.steps,
+                args.render,
+                settings,
+                args.profile,
+                args.arm_dynamics,
+                args.policy_samples,
             )
             print(
                 f"{r['scene']} ({r['settings']}, arm {r['arm_dynamics']}), {n} worlds, render {r['render']}: {r['env_steps_per_s']:,.0f} env steps/s "

@@ -106,7 +106,9 @@ DEFAULTS = {
     "policy": "scripted",
     "out": "results/default",
     "max_policy_errors": 10,
+    "scenes": "primitive",
 }
+SCENES = ("primitive", "libero")  # envs_mjx.scene's LIBERO-like scenes; LIBERO's own (envs_mjx.libero_env)
 GPU_MAX_WORLDS = 4096  # a whole task of the full protocol (3 x 5 x 100 = 1500 worlds) fits one batch; env
 # throughput with rendering was measured up to 8192 worlds on one H200 (docs/BENCHMARKS.md)
 CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
@@ -219,17 +221,31 @@ def parse_shard(spec: str) -> tuple[int, int]:
 
 
 def make_plan(
-    suites: str, tasks: str | None, configs: str, conditions: str, episodes: int, shard: tuple[int, int] = (0, 1)
+    suites: str,
+    tasks: str | None,
+    configs: str,
+    conditions: str,
+    episodes: int,
+    shard: tuple[int, int] = (0, 1),
+    scenes: str = "primitive",
 ) -> Plan:
-    """Validated grid; ConfigError says what was wrong."""
-    from envs_mjx import perturb
+    """Validated grid; ConfigError says what was wrong. `scenes` "libero": the suites and task
+    indices are LIBERO's (``libero_data``), LIBERO-Goal included."""
+    from envs_mjx import libero_data, perturb
     from envs_mjx import suites as suites_mod
 
     try:
         names = [s.strip() for s in suites.split(",") if s.strip()]
         if not names:
             raise ValueError("no suite given; pass e.g. --suites libero_object")
-        task_lists = {s: suites_mod.parse_task_list(s, tasks) for s in names}  # validates the suite too
+        if scenes == "libero":
+            for s in names:
+                if s not in libero_data.SUITES:
+                    raise ValueError(f"unknown suite {s!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
+            count = {s: len(libero_data.task_order(s)) for s in names}
+        else:
+            count = {s: None for s in names}
+        task_lists = {s: suites_mod.parse_task_list(s, tasks, count[s]) for s in names}  # validates the suite too
         conds = perturb.parse_conditions(conditions)
         cfgs = monitors.check_configs([c.strip() for c in configs.split(",") if c.strip()])
     except ValueError as e:
@@ -269,6 +285,7 @@ def protocol(
     verifier: dict | None,
     tasks: str = "all",
     policy_identity: dict | None = None,
+    scenes: str = "primitive",
 ) -> dict:
     """The settings a results folder is bound to. `loop.max_steps` None: each suite's own cap; `gate`
     is Rule + Prompt's (Learned + Prompt's comes with its checkpoint, which `verifier.sha256` pins);
@@ -286,6 +303,8 @@ def protocol(
         "episodes_per_condition": episodes,
         "tasks": tasks,
     }
+    if scenes != "primitive":  # folders written before LIBERO's scenes ran are primitive ones
+        out["scenes"] = scenes
     if policy_identity is not None:
         out["policy_identity"] = policy_identity
     if verifier is not None:  # the bytes are the protocol; the path is where they lay (store.INFO_KEYS)
@@ -348,6 +367,36 @@ def check_verifier(configs, path: str | None) -> dict | None:
     return {"path": os.path.abspath(path), "sha256": checkpoint_hash(path)}
 
 
+def check_libero_tasks(plan: Plan) -> None:
+    """ConfigError unless every selected task of LIBERO's scenes is one the closed loop runs (a
+    single pick-and-place: the teacher, the perturbations and the scripted policies need a target
+    and a goal) and its goal shift, where a condition asks for one, has a receptacle to move."""
+    from envs_mjx import libero_scene
+
+    bad, static = [], []
+    for suite in plan.suites:
+        for task in plan.run_tasks(suite):
+            try:
+                sc = libero_scene.build(suite, task)
+            except (ValueError, FileNotFoundError) as e:
+                raise ConfigError(f"{suite} task {task}: {e}") from None
+            if sc.target is None:
+                bad.append(f"{suite} {task}")
+            elif sc.goal_owner not in sc.objects:
+                static.append(f"{suite} {task}")
+    if bad:
+        raise ConfigError(
+            f"tasks {', '.join(bad)} have no single pick-and-place goal (open a drawer, turn on the stove): the "
+            "closed loop runs pick-and-place tasks; leave them out of --tasks"
+        )
+    shifts = [c for c in plan.conditions if c in ("goal_shift", "combined")]
+    if static and shifts:
+        raise ConfigError(
+            f"tasks {', '.join(static)} put the object on a fixture or a table region, which LIBERO holds static: "
+            f"{', '.join(shifts)} cannot shift their goal; leave those tasks or conditions out"
+        )
+
+
 def identity(policy) -> dict:
     """What a policy says it is: an openpi server's metadata frame, or an embedded policy's metadata
     (its resolved knobs), as JSON values (anything else as its text)."""
@@ -383,24 +432,32 @@ def device_label(devices) -> str:
     return str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
 
 
-def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None):
-    """The compiled `Env` of (suite, task, nworld) over `devices` (None: the default device),
-    cached (the last ENV_CACHE_SIZE). `scene_config`: an `envs_mjx.scene.SceneConfig` (None: the
-    default scene, the one every stored protocol assumes)."""
-    return _cached(suite, task, nworld, devices, scene_config)[0]
+def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None, scenes: str = "primitive"):
+    """The compiled env of (suite, task, nworld) over `devices` (None: the default device), cached
+    (the last ENV_CACHE_SIZE). `scenes`: "primitive" (`envs_mjx.env.Env` over the LIBERO-like
+    scenes; `scene_config` an `envs_mjx.scene.SceneConfig`, None: the default scene) or "libero"
+    (`envs_mjx.libero_env.LiberoEnv`: LIBERO's own scene, initial states and controller)."""
+    return _cached(suite, task, nworld, devices, scene_config, scenes)[0]
 
 
-def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None):
+def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None, scenes: str = "primitive"):
     devices = tuple(devices) if devices is not None and len(devices) > 1 else None
-    key = (suite, task, nworld, devices, scene_config)
+    if scenes not in SCENES:
+        raise ConfigError(f"unknown scenes {scenes!r}; choose from {', '.join(SCENES)}")
+    key = (suite, task, nworld, devices, scene_config, scenes)
     if key not in _ENVS:
-        from envs_mjx import scene, suites
-        from envs_mjx.env import Env
-
         while len(_ENVS) >= ENV_CACHE_SIZE:
             _ENVS.popitem(last=False)
-        built = scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig())
-        _ENVS[key] = (Env(built, nworld=nworld, devices=devices), {})
+        if scenes == "libero":
+            from envs_mjx.libero_env import LiberoEnv
+
+            _ENVS[key] = (LiberoEnv(suite, task, nworld=nworld, devices=devices), {})
+        else:
+            from envs_mjx import scene, suites
+            from envs_mjx.env import Env
+
+            built = scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig())
+            _ENVS[key] = (Env(built, nworld=nworld, devices=devices), {})
     _ENVS.move_to_end(key)
     return _ENVS[key]
 
@@ -532,6 +589,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--verifier", default=None, help="learned verifier checkpoint (needed by learned_prompt)")
     cli.add_allow_module(ap)
     ap.add_argument("--policy", default=DEFAULTS["policy"], help="embedded policy name or ws://host:port")
+    ap.add_argument(
+        "--scenes",
+        default=DEFAULTS["scenes"],
+        choices=SCENES,
+        help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
+    )
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
     ap.add_argument(
         "--max-worlds",
@@ -590,8 +653,11 @@ def _run(args, after_batch) -> int:
         args.conditions,
         args.episodes_per_condition,
         parse_shard(args.shard),
+        args.scenes,
     )
     devices = parse_devices(args.devices)
+    if args.scenes == "libero":
+        check_libero_tasks(plan)
     max_worlds = args.max_worlds
     if max_worlds is None:
         max_worlds = (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS) * len(devices)
@@ -616,6 +682,7 @@ def _run(args, after_batch) -> int:
             verifier,
             args.tasks.replace(" ", ""),
             identity(policy),
+            args.scenes,
         )
         with store_mod.writer_lock(args.out, shard=args.shard if plan.shard[1] > 1 else None):
             store = store_mod.Store.open(args.out, proto)
@@ -654,7 +721,7 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                     size, chunks = batches(todo, max_worlds, len(devices))
                     if args.refill:  # one loop call streams the task's episodes through `size` worlds
                         chunks = [sorted(todo, key=lambda k: STREAM_ORDER.index(k[1]))]
-                    env = get_env(suite, task, size, devices)
+                    env = get_env(suite, task, size, devices, scenes=proto.get("scenes", "primitive"))
                     for keys in chunks:
                         ran += _run_chunk(env, policy, suite, task, keys, cfg, pcfg, ckpt, commits, bar, args.refill)
         except PolicyOutage as e:

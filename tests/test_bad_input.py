@@ -74,6 +74,11 @@ CASES = [
     ("eval.expert", lambda p: ["--scenes", "libero", "--condition", "action_noise"], "clean condition only"),
     ("eval.expert", lambda p: ["--scenes", "libero", "--init-states", "49:52"], "initial states 0..49"),
     ("eval.expert", lambda p: ["--scenes", "libero", "--suite", "libero_nowhere"], "unknown suite"),
+    (
+        "eval.run",
+        lambda p: ["--scenes", "libero", "--suites", "libero_nowhere", "--out", str(p / "r")],
+        "LIBERO's suites",
+    ),
     ("eval.noassist", lambda p: ["--arm-kp-scale", "-1"], "--arm-kp-scale"),
     ("eval.noassist", lambda p: ["--policy", "nope"], "unknown policy 'nope'"),
     ("train.verifier", lambda p: ["--data", str(p / "missing"), "--out", str(p / "r")], "missing"),
@@ -128,3 +133,18 @@ def test_bad_input_is_one_line_exit_2(module, argv, says, tmp_path, capsys):
 
 def _files(root) -> list[str]:
     return [os.path.join(d, f) for d, _, fs in os.walk(root) for f in fs]
+
+
+# Refused only after LIBERO's scene is read (its goal), so these need the assets.
+LIBERO_CASES = [
+    (["--suites", "libero_goal", "--tasks", "7"], "no single pick-and-place goal"),
+    (["--suites", "libero_goal", "--tasks", "1", "--conditions", "goal_shift"], "holds static"),
+]
+
+
+@pytest.mark.needs_assets
+@pytest.mark.parametrize("argv, says", LIBERO_CASES)
+def test_libero_tasks_the_loop_cannot_run_are_refused(argv, says, tmp_path, capsys):
+    code, err = run("eval.run", ["--scenes", "libero", *argv, "--out", str(tmp_path / "r")], capsys)
+    assert code == 2 and says in err and "Traceback" not in err, err
+    assert not (tmp_path / "r").exists()  # refused before the results folder is made

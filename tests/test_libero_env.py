@@ -157,3 +157,70 @@ def test_sampled_init_states_are_refused_saying_what_is_available():
         libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="random")
     with pytest.raises(ValueError, match="does not split evenly over 3 devices"):
         libero_env.LiberoEnv(SUITE, TASK, nworld=2, devices=[None] * 3)
+
+
+# --- the closed loop's view: names, privileged state, shifts --------------------------------------
+@pytest.mark.needs_assets
+@pytest.mark.parametrize(
+    "suite, task, target, goal, owner",
+    [
+        ("libero_object", 0, "alphabet_soup_1", "basket_1_contain_region", "basket_1"),
+        ("libero_spatial", 3, "akita_black_bowl_1", "plate_1", "plate_1"),
+        ("libero_goal", 1, "akita_black_bowl_1", "flat_stove_1_cook_region", "flat_stove_1"),
+        ("libero_goal", 5, "plate_1", "main_table_stove_front_region", None),  # a table region: no owner
+        ("libero_goal", 7, None, None, None),  # turn on the stove: no pick-and-place
+    ],
+)
+def test_scene_names_what_the_loop_moves_and_where(suite, task, target, goal, owner):
+    from corrector import prompts
+
+    sc = libero_scene.build(suite, task)
+    assert (sc.target, sc.goal, sc.goal_owner) == (target, goal, owner)
+    assert sc.movable == sc.objects
+    if target is not None:
+        assert prompts.context_names(sc)[0] == target.rsplit("_", 1)[0].replace("_", " ")
+
+
+@pytest.mark.needs_assets
+def test_workspace_and_surface_are_the_scenes_own():
+    from envs_mjx import libero_place
+
+    floor, table = libero_scene.build("libero_object", 0), libero_scene.build("libero_spatial", 0)
+    assert libero_place.surface_z(floor) == pytest.approx(0.0)
+    assert libero_place.surface_z(table) == pytest.approx(0.9)  # LIBERO's table top
+    (lo, hi) = libero_place.workspace(table, floor_margin=10.0, table_margin=0.05)
+    assert lo == pytest.approx((-0.45, -0.55)) and hi == pytest.approx((0.45, 0.55))  # clipped to the table
+    lo, hi = libero_place.workspace(floor, floor_margin=0.0, table_margin=0.05)
+    init = libero_data.init_states("libero_object", floor.stem)[:, 1:]
+    m = floor.model
+    for name in floor.objects:  # every object of every initial state lies inside the regions
+        adr = m.jnt_qposadr[m.joint(f"{name}_joint0").id]
+        xy = init[:, adr : adr + 2]
+        assert (xy >= np.asarray(lo) - 1e-6).all() and (xy <= np.asarray(hi) + 1e-6).all(), name
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_target_shift_moves_the_target_and_what_the_step_observed():
+    import jax.numpy as jnp
+
+    from envs_mjx import perturb
+
+    env, _ = _env_and_replay()
+    pert = perturb.Perturber(env)
+    g = pert.geo
+    assert g.target == env.scene.objects.index(env.scene.target) and g.goal_obj == env.scene.objects.index("basket_1")
+    state = env.reset(np.array([0, 1]))
+    keys = jnp.stack([jnp.array([0, 7], jnp.uint32)] * 2)
+    sched = pert.schedule(keys, jnp.array([perturb.condition_index("clean"), perturb.condition_index("target_shift")]))
+    sched = sched.replace(target_step=jnp.ones(2, jnp.int32))
+    before = np.asarray(env.privileged(state).obj_pos[:, g.target])
+    state, ev, _ = pert.step(state, sched, pert.init_events(sched), jnp.asarray(WAIT, jnp.float32))
+    after = np.asarray(env.privileged(state).obj_pos[:, g.target])
+    assert int(ev.target[0]) == perturb.Shift.OFF and int(ev.target[1]) == perturb.Shift.APPLIED
+    moved = np.linalg.norm((after - before)[:, :2], axis=1)
+    assert moved[0] < 2e-3 and abs(moved[1] - 0.1) < 5e-3, moved
+    name = f"{env.scene.target}_pos"
+    seen = np.asarray(env.libero_observations(state)[name])
+    assert np.abs(seen[1, :2] - after[1, :2]).max() < 0.03  # LIBERO's <object>_pos is the body's, not the box's
+    assert np.linalg.norm(seen[1, :2] - before[1, :2]) > 0.08  # the observation shows the shift

@@ -282,9 +282,7 @@ def main(argv=None) -> int:
                 file=sys.stderr,
             )
             return cli.EXIT_INCOMPLETE
-        write_shard(
-            os.path.join(args.out, name), args.suite, task, env.scene.task.language, episodes, records, rec, configs
-        )
+        write_shard(os.path.join(args.out, name), args.suite, task, env.prompt, episodes, records, rec, configs)
         manifest["shards"][name] = {
             "task": task,
             "episodes": episodes,

@@ -13,8 +13,9 @@ import numpy as np
 from envs_mjx import expert
 from envs_mjx.env import Privileged
 
-# Per-observation privileged keys: the target's pose, the goal, the hand; the task's geometry.
-PRIVILEGED_KEYS = ("target_pos", "target_quat", "goal_pos", "eef_pos", "eef_mat", "eef_vel", "fingers")
+# Per-observation privileged keys: the target's pose, the goal, the hand, where a rim grasp pinches
+# (NaN where the scene leaves it to the expert); the task's geometry.
+PRIVILEGED_KEYS = ("target_pos", "target_quat", "goal_pos", "eef_pos", "eef_mat", "eef_vel", "fingers", "rim_dir")
 TASK_KEYS = (
     "half", "grasp_rim", "goal_is_site", "goal_half_z", "rim_dir", "robot_xy", "surface_z", "down", "finger_axis",
 )  # fmt: skip
@@ -23,8 +24,9 @@ TASK_KEYS = (
 def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
     """Batch `Privileged` (N worlds) -> one dict of `privileged/*` keys (without episode and t)
     per world in `idx` (default: all)."""
-    k = expert.task_consts(env)
-    idx = np.arange(priv.eef_pos.shape[0]) if idx is None else np.asarray(idx)
+    k = env.task_consts()
+    n = priv.eef_pos.shape[0]
+    idx = np.arange(n) if idx is None else np.asarray(idx)
     a = {
         "target_pos": priv.obj_pos[:, k.target],
         "target_quat": priv.obj_quat[:, k.target],
@@ -33,8 +35,9 @@ def privileged_obs(env, priv: Privileged, idx=None) -> list[dict]:
         "eef_mat": priv.eef_mat,
         "eef_vel": priv.eef_vel,
         "fingers": priv.fingers,
+        "rim_dir": priv.rim_dir if priv.rim_dir is not None else np.full((n, 2), np.nan),
     }
-    a = {n: np.asarray(v, np.float32)[idx] for n, v in a.items()}
+    a = {name: np.asarray(v, np.float32)[idx] for name, v in a.items()}
     task = {
         "half": np.asarray(k.half, np.float32),
         "grasp_rim": k.grasp == "rim",

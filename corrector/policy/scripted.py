@@ -222,6 +222,7 @@ class ScriptedPolicy:
             rows.append((o, m, st, stage is not None))
         n = len(rows)
         stack = lambda key: np.stack([r[0][f"privileged/{key}"] for r in rows])  # noqa: E731
+        rim = stack("rim_dir")
         belief = Privileged(
             obj_pos=np.stack([r[1].target_pos for r in rows])[:, None],
             obj_quat=np.stack([r[1].target_quat for r in rows])[:, None],
@@ -234,6 +235,7 @@ class ScriptedPolicy:
             eef_vel=stack("eef_vel"),
             fingers=stack("fingers"),
             touching=np.zeros((n, 3, 3), bool),
+            rim_dir=rim if np.isfinite(rim).all() else None,  # per world where the scene chooses it
         )
         es = ExpertState(**{f: np.stack([r[2][f] for r in rows]) for f in ("phase", "timer", "offset", "grasp_z")})
         careful = np.array([r[3] for r in rows])
