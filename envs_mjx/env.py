@@ -622,6 +622,23 @@ class HostEnv:
         return self.env.step(state, jnp.asarray(a, jnp.float32))
 
 
+def make(suite: str, task: int, nworld: int, devices=None, scenes: str = "primitive", scene_config=None):
+    """The batched env of one task: ``Env`` over the primitive scene (``scene_config``: an
+    ``envs_mjx.scene.SceneConfig``, None the default) or ``libero_env.LiberoEnv`` over LIBERO's own
+    (``scenes="libero"``). Both give the closed loop the same surface (``Env``'s docstring)."""
+    from envs_mjx import suites
+
+    if scenes not in suites.SCENES:
+        raise ValueError(f"unknown scenes {scenes!r}; choose from {', '.join(suites.SCENES)}")
+    if scenes == "libero":
+        from envs_mjx.libero_env import LiberoEnv
+
+        return LiberoEnv(suite, task, nworld=nworld, devices=devices)
+    from envs_mjx import scene
+
+    return Env(scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig()), nworld, devices)
+
+
 def select_worlds(mask, new, old):
     """Leaf-wise `where(mask, new, old)` over the leading world axis of two pytrees of the same
     structure: mask (N,) bool picks `new`'s worlds (e.g. worlds that start a new episode). Leaves

@@ -434,6 +434,31 @@ class LiberoEnv:
         )
 
 
+def check_closed_loop(suite: str, tasks, conditions=()) -> None:
+    """ValueError unless the closed loop (``corrector.loop`` with ``perturb``, the rule teacher and
+    the scripted policies) runs these tasks of LIBERO's scenes under these conditions: a single
+    pick-and-place goal each, and, where a condition shifts the goal, a receptacle that can move
+    (LIBERO's fixtures and table regions are static). Reads the BDDL goals only (``libero_scene.build``)."""
+    bad, static = [], []
+    for task in tasks:
+        sc = libero_scene.build(suite, task)
+        if sc.target is None:
+            bad.append(str(task))
+        elif sc.goal_owner not in sc.objects:
+            static.append(str(task))
+    if bad:
+        raise ValueError(
+            f"{suite} task(s) {', '.join(bad)} have no single pick-and-place goal (open a drawer, turn on the stove): "
+            "the closed loop runs pick-and-place tasks; leave them out of --tasks"
+        )
+    shifts = [c for c in conditions if c in ("goal_shift", "combined")]
+    if static and shifts:
+        raise ValueError(
+            f"{suite} task(s) {', '.join(static)} put the object on a fixture or a table region, which LIBERO "
+            f"holds static: {', '.join(shifts)} cannot shift their goal; leave those tasks or conditions out"
+        )
+
+
 def _footprint_radius(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> float:
     """The largest horizontal distance from ``body`` to a corner of its subtree's collision geoms [m]."""
     inside = np.zeros(m.nbody, bool)

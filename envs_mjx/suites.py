@@ -31,6 +31,10 @@ class Suite:
     max_steps: int  # openpi's per-suite episode cap [control steps]
 
 
+#: Which scenes an env is built over: the LIBERO-like primitive scenes (``envs_mjx.scene``) or
+#: LIBERO's own (``envs_mjx.libero_scene``, ``envs_mjx.libero_env``); ``envs_mjx.env.make``.
+SCENES = ("primitive", "libero")
+
 SUITES = {
     "libero_spatial": Suite(
         "libero_spatial",
@@ -76,9 +80,9 @@ def get_suite(name: str) -> Suite:
 
 def step_cap(suite: str, max_steps: int | None = None) -> int:
     """An episode's cap on normal control steps: `max_steps`, or the suite's own (openpi's) for None.
-    The one place a command's `--max-steps` default is resolved. ValueError for an unknown suite or
-    a cap below 1."""
-    cap = get_suite(suite).max_steps if max_steps is None else int(max_steps)
+    The one place a command's `--max-steps` default is resolved. ValueError for a suite that is not
+    one of LIBERO's or a cap below 1."""
+    cap = openpi_step_cap(suite) if max_steps is None else int(max_steps)
     if cap < 1:
         raise ValueError(f"max_steps must be >= 1 (None: the suite's cap), got {max_steps}")
     return cap

@@ -95,6 +95,7 @@ import numpy as np
 
 from corrector import monitors
 from envs_mjx import cli
+from envs_mjx import suites as suites_mod
 from eval import store as store_mod
 
 DEFAULTS = {
@@ -108,7 +109,6 @@ DEFAULTS = {
     "max_policy_errors": 10,
     "scenes": "primitive",
 }
-SCENES = ("primitive", "libero")  # envs_mjx.scene's LIBERO-like scenes; LIBERO's own (envs_mjx.libero_env)
 GPU_MAX_WORLDS = 4096  # a whole task of the full protocol (3 x 5 x 100 = 1500 worlds) fits one batch; env
 # throughput with rendering was measured up to 8192 worlds on one H200 (docs/BENCHMARKS.md)
 CPU_MAX_WORLDS = 8  # on a CPU a step costs about the same for 2..8 worlds
@@ -232,7 +232,6 @@ def make_plan(
     """Validated grid; ConfigError says what was wrong. `scenes` "libero": the suites and task
     indices are LIBERO's (``libero_data``), LIBERO-Goal included."""
     from envs_mjx import libero_data, perturb
-    from envs_mjx import suites as suites_mod
 
     try:
         names = [s.strip() for s in suites.split(",") if s.strip()]
@@ -368,33 +367,15 @@ def check_verifier(configs, path: str | None) -> dict | None:
 
 
 def check_libero_tasks(plan: Plan) -> None:
-    """ConfigError unless every selected task of LIBERO's scenes is one the closed loop runs (a
-    single pick-and-place: the teacher, the perturbations and the scripted policies need a target
-    and a goal) and its goal shift, where a condition asks for one, has a receptacle to move."""
-    from envs_mjx import libero_scene
+    """ConfigError unless the closed loop runs every selected task of LIBERO's scenes under every
+    selected condition (``libero_env.check_closed_loop``)."""
+    from envs_mjx import libero_env
 
-    bad, static = [], []
     for suite in plan.suites:
-        for task in plan.run_tasks(suite):
-            try:
-                sc = libero_scene.build(suite, task)
-            except (ValueError, FileNotFoundError) as e:
-                raise ConfigError(f"{suite} task {task}: {e}") from None
-            if sc.target is None:
-                bad.append(f"{suite} {task}")
-            elif sc.goal_owner not in sc.objects:
-                static.append(f"{suite} {task}")
-    if bad:
-        raise ConfigError(
-            f"tasks {', '.join(bad)} have no single pick-and-place goal (open a drawer, turn on the stove): the "
-            "closed loop runs pick-and-place tasks; leave them out of --tasks"
-        )
-    shifts = [c for c in plan.conditions if c in ("goal_shift", "combined")]
-    if static and shifts:
-        raise ConfigError(
-            f"tasks {', '.join(static)} put the object on a fixture or a table region, which LIBERO holds static: "
-            f"{', '.join(shifts)} cannot shift their goal; leave those tasks or conditions out"
-        )
+        try:
+            libero_env.check_closed_loop(suite, plan.run_tasks(suite), plan.conditions)
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError(str(e)) from None
 
 
 def identity(policy) -> dict:
@@ -442,22 +423,13 @@ def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None,
 
 def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None, scenes: str = "primitive"):
     devices = tuple(devices) if devices is not None and len(devices) > 1 else None
-    if scenes not in SCENES:
-        raise ConfigError(f"unknown scenes {scenes!r}; choose from {', '.join(SCENES)}")
     key = (suite, task, nworld, devices, scene_config, scenes)
     if key not in _ENVS:
+        from envs_mjx import env as env_mod
+
         while len(_ENVS) >= ENV_CACHE_SIZE:
             _ENVS.popitem(last=False)
-        if scenes == "libero":
-            from envs_mjx.libero_env import LiberoEnv
-
-            _ENVS[key] = (LiberoEnv(suite, task, nworld=nworld, devices=devices), {})
-        else:
-            from envs_mjx import scene, suites
-            from envs_mjx.env import Env
-
-            built = scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig())
-            _ENVS[key] = (Env(built, nworld=nworld, devices=devices), {})
+        _ENVS[key] = (env_mod.make(suite, task, nworld, devices, scenes=scenes, scene_config=scene_config), {})
     _ENVS.move_to_end(key)
     return _ENVS[key]
 
@@ -592,7 +564,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument(
         "--scenes",
         default=DEFAULTS["scenes"],
-        choices=SCENES,
+        choices=suites_mod.SCENES,
         help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
     )
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")

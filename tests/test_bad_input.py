@@ -68,6 +68,7 @@ CASES = [
     ("train.collect", lambda p: ["--out", _write(p / "afile", b"x")], "is a file"),
     ("train.collect", lambda p: ["--out", _manifest(p / "c", b"{not json")], "not a readable collection manifest"),
     ("train.collect", lambda p: ["--out", str(p / "c"), "--policy", "scripted:horizon=abc"], "horizon"),
+    ("train.collect", lambda p: ["--scenes", "libero", "--suite", "libero_nowhere", "--out", str(p / "c")], "LIBERO's"),
     ("train.collect", lambda p: ["--out", str(p / "c"), "--episodes", "7"], "does not spread evenly"),
     ("eval.expert", lambda p: ["--seeds", "0"], "--seeds must be >= 1"),
     ("eval.expert", lambda p: ["--tasks", "12"], "tasks 0..9"),
@@ -137,14 +138,15 @@ def _files(root) -> list[str]:
 
 # Refused only after LIBERO's scene is read (its goal), so these need the assets.
 LIBERO_CASES = [
-    (["--suites", "libero_goal", "--tasks", "7"], "no single pick-and-place goal"),
-    (["--suites", "libero_goal", "--tasks", "1", "--conditions", "goal_shift"], "holds static"),
+    ("eval.run", ["--suites", "libero_goal", "--tasks", "7"], "no single pick-and-place goal"),
+    ("eval.run", ["--suites", "libero_goal", "--tasks", "1", "--conditions", "goal_shift"], "holds static"),
+    ("train.collect", ["--suite", "libero_goal", "--tasks", "0", "--episodes", "1"], "no single pick-and-place goal"),
 ]
 
 
 @pytest.mark.needs_assets
-@pytest.mark.parametrize("argv, says", LIBERO_CASES)
-def test_libero_tasks_the_loop_cannot_run_are_refused(argv, says, tmp_path, capsys):
-    code, err = run("eval.run", ["--scenes", "libero", *argv, "--out", str(tmp_path / "r")], capsys)
+@pytest.mark.parametrize("module, argv, says", LIBERO_CASES)
+def test_libero_tasks_the_loop_cannot_run_are_refused(module, argv, says, tmp_path, capsys):
+    code, err = run(module, ["--scenes", "libero", *argv, "--out", str(tmp_path / "r")], capsys)
     assert code == 2 and says in err and "Traceback" not in err, err
-    assert not (tmp_path / "r").exists()  # refused before the results folder is made
+    assert not (tmp_path / "r").exists()  # refused before the output folder is made

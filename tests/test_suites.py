@@ -10,8 +10,9 @@ def test_step_cap_is_the_suites_own_unless_given():
     assert suites.step_cap("libero_spatial", 30) == 30
     with pytest.raises(ValueError, match=r"max_steps must be >= 1 \(None: the suite's cap\), got 0"):
         suites.step_cap("libero_object", 0)
-    with pytest.raises(ValueError, match="unknown suite 'libero_goal'"):
-        suites.step_cap("libero_goal")
+    assert suites.step_cap("libero_goal") == 300  # LIBERO's scenes run LIBERO-Goal
+    with pytest.raises(ValueError, match="unknown suite 'libero_100'"):
+        suites.step_cap("libero_100")
 
 
 def test_openpi_caps_cover_liberos_five_suites():

@@ -43,6 +43,7 @@ import numpy as np
 from corrector.gate import SAMPLE_EVERY  # env steps between stored samples (the verifier's window stride)
 from corrector.hooks import Observer
 from envs_mjx import cli
+from envs_mjx.suites import SCENES
 
 GOLDEN = 0.6180339887  # low-discrepancy sequence for choosing the Rule + Prompt share
 _ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
@@ -194,6 +195,12 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=64, help="episodes per batch and shard")
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
     ap.add_argument("--devices", default="1", help="local devices to split each shard's worlds over: a count or all")
+    ap.add_argument(
+        "--scenes",
+        default="primitive",
+        choices=SCENES,
+        help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
+    )
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
@@ -201,13 +208,22 @@ def main(argv=None) -> int:
     from corrector import loop, monitors, teacher
     from corrector.policy import PolicyError
     from corrector.policy.registry import from_spec
-    from envs_mjx import perturb, scene, suites
-    from envs_mjx.env import Env, pick_devices
+    from envs_mjx import env as env_mod
+    from envs_mjx import libero_data, perturb, suites
+    from envs_mjx.env import pick_devices
 
     with cli.bad_input(ValueError, FileNotFoundError, PolicyError):
+        libero = args.scenes == "libero"
+        if libero and args.suite not in libero_data.SUITES:
+            raise ValueError(f"unknown suite {args.suite!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
         cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite, args.max_steps))
-        tasks = suites.parse_task_list(args.suite, args.tasks)
+        count = len(libero_data.task_order(args.suite)) if libero else None
+        tasks = suites.parse_task_list(args.suite, args.tasks, count)
         conditions = perturb.parse_conditions(args.conditions)
+        if libero:
+            from envs_mjx import libero_env
+
+            libero_env.check_closed_loop(args.suite, tasks, conditions)
         if args.episodes < 1 or args.shard_size < 1:
             raise ValueError("--episodes and --shard-size must be >= 1")
         if args.episodes % len(tasks):
@@ -231,6 +247,8 @@ def main(argv=None) -> int:
         "max_steps": args.max_steps,
         "sample_every": SAMPLE_EVERY,
     }
+    if args.scenes != "primitive":  # collections made before LIBERO's scenes ran are primitive ones
+        run_args["scenes"] = args.scenes
     manifest = open_manifest(args.out, run_args)
     per_task = args.episodes // len(tasks)
     plan = [(i, e0) for i in tasks for e0 in range(0, per_task, args.shard_size)]
@@ -245,10 +263,10 @@ def main(argv=None) -> int:
         episodes = list(range(e0, min(e0 + args.shard_size, per_task)))
         n = len(episodes)
         worlds = -(-n // len(devices)) * len(devices)  # padded to the device count; extra worlds are not stored
-        key = (args.suite, task, worlds, len(devices))
+        key = (args.suite, task, worlds, len(devices), args.scenes)
         if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
             _ENVS.clear()
-            _ENVS[key] = Env(scene.build_scene(suites.load(args.suite, task)), nworld=worlds, devices=devices)
+            _ENVS[key] = env_mod.make(args.suite, task, worlds, devices, scenes=args.scenes)
         env = _ENVS[key]
         conds = [conditions[e % len(conditions)] for e in episodes]
         # Rule + Prompt for a deterministic fraction of the episodes, by the episode's index in the
