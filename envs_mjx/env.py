@@ -622,10 +622,19 @@ class HostEnv:
         return self.env.step(state, jnp.asarray(a, jnp.float32))
 
 
-def make(suite: str, task: int, nworld: int, devices=None, scenes: str = "primitive", scene_config=None):
+def make(
+    suite: str,
+    task: int,
+    nworld: int,
+    devices=None,
+    scenes: str = "primitive",
+    scene_config=None,
+    init_states: str = "libero",
+):
     """The batched env of one task: ``Env`` over the primitive scene (``scene_config``: an
     ``envs_mjx.scene.SceneConfig``, None the default) or ``libero_env.LiberoEnv`` over LIBERO's own
-    (``scenes="libero"``). Both give the closed loop the same surface (``Env``'s docstring)."""
+    (``scenes="libero"``; ``init_states`` "libero" or "sampled"). Both give the closed loop the same
+    surface (``Env``'s docstring)."""
     from envs_mjx import suites
 
     if scenes not in suites.SCENES:
@@ -633,7 +642,7 @@ def make(suite: str, task: int, nworld: int, devices=None, scenes: str = "primit
     if scenes == "libero":
         from envs_mjx.libero_env import LiberoEnv
 
-        return LiberoEnv(suite, task, nworld=nworld, devices=devices)
+        return LiberoEnv(suite, task, nworld=nworld, devices=devices, init_states=init_states)
     from envs_mjx import scene
 
     return Env(scene.build_scene(suites.load(suite, task), scene_config or scene.SceneConfig()), nworld, devices)

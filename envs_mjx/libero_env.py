@@ -50,8 +50,11 @@ contact buffers (NACONMAX per world) and its own worlds' fixture rows. Rendering
 is not implemented (``libero_obs.Renderer`` holds one device's render context): ``observe`` with
 images raises ValueError there.
 
-``init_states="sampled"`` (seeded placement as LIBERO's samplers draw it) is not implemented:
-ValueError; only ``"libero"`` (the benchmark's 50 fixed initial states) is available for now.
+``init_states="sampled"``: episode e is instead a seeded placement, what the original's
+``env.reset()`` draws after ``env.seed(cfg.sampled_seed + e)`` (fixtures, objects, articulations:
+``libero_place.reset_draws``), the robot as LIBERO's initial state 0 holds it, objects at rest where
+the samplers put them (the waits let them settle): more variety than the benchmark's 50 states,
+for training data.
 """
 
 from __future__ import annotations
@@ -88,6 +91,8 @@ class LiberoConfig:
     wait_steps: int = 10  # num_steps_wait: no-op steps after set_init_state, before the policy
     wait_action: tuple[float, ...] = WAIT_ACTION
     seed: int = libero_place.OPENPI_SEED  # env.seed(7): which fixture poses each episode gets
+    sampled_episodes: int = 1000  # init_states="sampled": draws made (episode e >= this repeats e mod it)
+    sampled_seed: int = 0  # init_states="sampled": episode e is the reset after env.seed(sampled_seed + e)
     naconmax: int = NACONMAX  # contacts per world (MJX-Warp's buffer is NACONMAX x worlds)
     njmax: int = NJMAX  # constraint rows per world
     osc: osc.OSCConfig = osc.OSCConfig()
@@ -153,6 +158,33 @@ def fixture_tables(scene: libero_scene.LiberoScene, episodes: int = EPISODES, se
     return body_pos, body_quat
 
 
+def sampled_tables(scene: libero_scene.LiberoScene, episodes: int, robot_state: np.ndarray, seed: int = 0):
+    """(init_states (E, 1 + nq + nv), body_pos (E, nbody, 3), body_quat (E, nbody, 4)) float64 of
+    ``episodes`` seeded placements: episode e is what the original's ``env.reset()`` draws after
+    ``env.seed(seed + e)`` (``libero_place.reset_draws``: fixtures, objects as LIBERO's region and
+    site samplers place them, articulations), the robot as ``robot_state`` (a LIBERO initial
+    state) holds it, at rest. ``scene`` is built with ``episode=None``."""
+    if episodes < 1:
+        raise ValueError(f"sampled episodes must be >= 1, got {episodes}")
+    m = scene.model
+    body_pos = np.repeat(m.body_pos[None], episodes, axis=0)
+    body_quat = np.repeat(m.body_quat[None], episodes, axis=0)
+    states = np.zeros((episodes, 1 + m.nq + m.nv))
+    for e in range(episodes):
+        draw = libero_place.reset_draws(scene, seed=seed + e, resets=1, model=m)[0]
+        qpos = np.array(robot_state[1 : 1 + m.nq], np.float64)
+        for name, (pos, quat) in draw.objects.items():
+            adr = m.jnt_qposadr[m.joint(f"{name}_joint0").id]
+            qpos[adr : adr + 3], qpos[adr + 3 : adr + 7] = pos, quat
+        for joint, value in draw.joints.items():
+            qpos[m.jnt_qposadr[m.joint(joint).id]] = value
+        for name, (pos, quat) in draw.fixtures.items():
+            bid = m.body(f"{name}_main").id
+            body_pos[e, bid], body_quat[e, bid] = pos, quat
+        states[e, 1 : 1 + m.nq] = qpos
+    return states, body_pos, body_quat
+
+
 class LiberoEnv:
     """One LIBERO task over ``nworld`` worlds (see the module docstring). Compiles on first use
     (CPU: about a minute for reset + step; each view's renderer ~10 s more).
@@ -163,7 +195,8 @@ class LiberoEnv:
         task: index in LIBERO's order, or the BDDL stem.
         nworld: worlds per batch (a multiple of the device count).
         devices: None (the default device) or the devices to split the worlds over.
-        init_states: ``"libero"`` (LIBERO's 50 initial states); ``"sampled"`` is not available yet.
+        init_states: ``"libero"`` (LIBERO's 50 initial states) or ``"sampled"`` (seeded placements
+            as LIBERO's samplers draw them, ``sampled_tables``; ``cfg.sampled_episodes`` of them).
         cfg: :class:`LiberoConfig`.
 
     Raises:
@@ -177,11 +210,6 @@ class LiberoEnv:
     ):
         if init_states not in INIT_MODES:
             raise ValueError(f"init_states={init_states!r}; expected one of {', '.join(INIT_MODES)}")
-        if init_states == "sampled":
-            raise ValueError(
-                "init_states='sampled' (seeded placement) is not implemented; only 'libero' (LIBERO's 50 "
-                "initial states) is available for now"
-            )
         if suite not in libero_data.SUITES:
             raise ValueError(f"unknown suite {suite!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
         index, stem = reference.resolve_task(suite, task)
@@ -200,15 +228,22 @@ class LiberoEnv:
         self.mesh = Mesh(np.array(self.devices), ("worlds",)) if self.devices else None
 
         compiled = libero_scene.build(suite, index, episode=None)
-        body_pos, body_quat = fixture_tables(compiled, seed=cfg.seed)
+        libero_states = libero_data.init_states(suite, stem)  # (50, 1 + nq + nv) float64
+        if libero_states.shape[0] != EPISODES:
+            raise ValueError(f"{suite} task {stem}: {libero_states.shape[0]} initial states; expected {EPISODES}")
+        if init_states == "libero":
+            body_pos, body_quat = fixture_tables(compiled, seed=cfg.seed)
+            self._init_states = libero_states
+        else:
+            self._init_states, body_pos, body_quat = sampled_tables(
+                compiled, cfg.sampled_episodes, libero_states[0], cfg.sampled_seed
+            )
+        self.init_mode, self.episodes = init_states, len(self._init_states)
         m = compiled.model  # a fresh model of this build: placed in place as episode 0's (libero_place.place)
         m.body_pos[:], m.body_quat[:] = body_pos[0], body_quat[0]
         self.scene = compiled
         self.prompt = self.scene.language
         self.max_steps = suites.openpi_step_cap(suite)
-        self._init_states = libero_data.init_states(suite, stem)  # (50, 1 + nq + nv) float64
-        if self._init_states.shape[0] != EPISODES:
-            raise ValueError(f"{suite} task {stem}: {self._init_states.shape[0]} initial states; expected {EPISODES}")
         self._body_pos = body_pos.astype(np.float32)
         self._body_quat = body_quat.astype(np.float32)
         self.consts = osc.model_consts(m, cfg.osc)
@@ -248,7 +283,7 @@ class LiberoEnv:
     # --- pure functions over one device's worlds ----------------------------------------------
     def _model(self, episode: jax.Array):
         """The model with each world's fixture poses (episode mod 50): batched body_pos / body_quat."""
-        e = episode % EPISODES
+        e = episode % self.episodes
         return self.mx.tree_replace({
             "body_pos": jnp.asarray(self._body_pos)[e],
             "body_quat": jnp.asarray(self._body_quat)[e],
@@ -258,7 +293,7 @@ class LiberoEnv:
         m, n, cfg = self.scene.model, episodes.shape[0], self.cfg
         mx = self._model(episodes)
         d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=cfg.naconmax * n, njmax=cfg.njmax))(jnp.arange(n))
-        s = jnp.asarray(self._init_states)[episodes % EPISODES].astype(d.qpos.dtype)
+        s = jnp.asarray(self._init_states)[episodes % self.episodes].astype(d.qpos.dtype)
         d = d.replace(time=s[:, 0], qpos=s[:, 1 : 1 + m.nq], qvel=s[:, 1 + m.nq : 1 + m.nq + m.nv])
         d = jax.vmap(lambda d: mjx.forward(mx, d))(d)  # set_init_state's sim.forward()
         ctl = jax.vmap(lambda d: osc.libero_reset(cfg.osc, self.consts, mx, d))(d)

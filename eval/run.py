@@ -285,6 +285,7 @@ def protocol(
     tasks: str = "all",
     policy_identity: dict | None = None,
     scenes: str = "primitive",
+    init_states: str = "libero",
 ) -> dict:
     """The settings a results folder is bound to. `loop.max_steps` None: each suite's own cap; `gate`
     is Rule + Prompt's (Learned + Prompt's comes with its checkpoint, which `verifier.sha256` pins);
@@ -304,6 +305,7 @@ def protocol(
     }
     if scenes != "primitive":  # folders written before LIBERO's scenes ran are primitive ones
         out["scenes"] = scenes
+        out["init_states"] = init_states
     if policy_identity is not None:
         out["policy_identity"] = policy_identity
     if verifier is not None:  # the bytes are the protocol; the path is where they lay (store.INFO_KEYS)
@@ -413,23 +415,43 @@ def device_label(devices) -> str:
     return str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
 
 
-def get_env(suite: str, task: int, nworld: int, devices=None, scene_config=None, scenes: str = "primitive"):
+def get_env(
+    suite: str,
+    task: int,
+    nworld: int,
+    devices=None,
+    scene_config=None,
+    scenes: str = "primitive",
+    init_states: str = "libero",
+):
     """The compiled env of (suite, task, nworld) over `devices` (None: the default device), cached
     (the last ENV_CACHE_SIZE). `scenes`: "primitive" (`envs_mjx.env.Env` over the LIBERO-like
     scenes; `scene_config` an `envs_mjx.scene.SceneConfig`, None: the default scene) or "libero"
-    (`envs_mjx.libero_env.LiberoEnv`: LIBERO's own scene, initial states and controller)."""
-    return _cached(suite, task, nworld, devices, scene_config, scenes)[0]
+    (`envs_mjx.libero_env.LiberoEnv`: LIBERO's own scene, controller and, by `init_states`, its 50
+    initial states or seeded placements)."""
+    return _cached(suite, task, nworld, devices, scene_config, scenes, init_states)[0]
 
 
-def _cached(suite: str, task: int, nworld: int, devices=None, scene_config=None, scenes: str = "primitive"):
+def _cached(
+    suite: str,
+    task: int,
+    nworld: int,
+    devices=None,
+    scene_config=None,
+    scenes: str = "primitive",
+    init_states: str = "libero",
+):
     devices = tuple(devices) if devices is not None and len(devices) > 1 else None
-    key = (suite, task, nworld, devices, scene_config, scenes)
+    key = (suite, task, nworld, devices, scene_config, scenes, init_states)
     if key not in _ENVS:
         from envs_mjx import env as env_mod
 
         while len(_ENVS) >= ENV_CACHE_SIZE:
             _ENVS.popitem(last=False)
-        _ENVS[key] = (env_mod.make(suite, task, nworld, devices, scenes=scenes, scene_config=scene_config), {})
+        env = env_mod.make(
+            suite, task, nworld, devices, scenes=scenes, scene_config=scene_config, init_states=init_states
+        )
+        _ENVS[key] = (env, {})
     _ENVS.move_to_end(key)
     return _ENVS[key]
 
@@ -567,6 +589,12 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
         choices=suites_mod.SCENES,
         help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
     )
+    ap.add_argument(
+        "--init-states",
+        default="libero",
+        choices=("libero", "sampled"),
+        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
+    )
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
     ap.add_argument(
         "--max-worlds",
@@ -630,6 +658,8 @@ def _run(args, after_batch) -> int:
     devices = parse_devices(args.devices)
     if args.scenes == "libero":
         check_libero_tasks(plan)
+    elif args.init_states != "libero":
+        raise ConfigError("--init-states sampled takes --scenes libero (the primitive scenes always place by seed)")
     max_worlds = args.max_worlds
     if max_worlds is None:
         max_worlds = (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS) * len(devices)
@@ -655,6 +685,7 @@ def _run(args, after_batch) -> int:
             args.tasks.replace(" ", ""),
             identity(policy),
             args.scenes,
+            args.init_states,
         )
         with store_mod.writer_lock(args.out, shard=args.shard if plan.shard[1] > 1 else None):
             store = store_mod.Store.open(args.out, proto)
@@ -693,7 +724,10 @@ def _run_grid(args, plan: Plan, store, policy, verifier, max_worlds: int, after_
                     size, chunks = batches(todo, max_worlds, len(devices))
                     if args.refill:  # one loop call streams the task's episodes through `size` worlds
                         chunks = [sorted(todo, key=lambda k: STREAM_ORDER.index(k[1]))]
-                    env = get_env(suite, task, size, devices, scenes=proto.get("scenes", "primitive"))
+                    scenes = proto.get("scenes", "primitive")
+                    env = get_env(
+                        suite, task, size, devices, scenes=scenes, init_states=proto.get("init_states", "libero")
+                    )
                     for keys in chunks:
                         ran += _run_chunk(env, policy, suite, task, keys, cfg, pcfg, ckpt, commits, bar, args.refill)
         except PolicyOutage as e:

@@ -218,7 +218,8 @@ def replay(folder: str, spec: str, out: str, policy=None, env=None, verifier: st
         raise ValueError(f"{folder} has no episode {spec}; pick one its store holds (see gate.csv / robustness.csv)")
     verifier = _run_verifier(folder, proto, verifier) if config == "learned_prompt" else None
     policy = policy or run.connect_policy(proto["policy"])
-    env = env or run.get_env(suite, task, 1)
+    scenes, inits = proto.get("scenes", "primitive"), proto.get("init_states", "libero")
+    env = env or run.get_env(suite, task, 1, scenes=scenes, init_states=inits)
     monitor = run.task_monitor(env, config, verifier)
     strip = Filmstrip(monitor)
     cfg = run.loop_config(proto, suite)

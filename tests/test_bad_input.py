@@ -80,6 +80,8 @@ CASES = [
         lambda p: ["--scenes", "libero", "--suites", "libero_nowhere", "--out", str(p / "r")],
         "LIBERO's suites",
     ),
+    ("eval.run", lambda p: ["--init-states", "sampled", "--out", str(p / "r")], "takes --scenes libero"),
+    ("train.collect", lambda p: ["--init-states", "sampled", "--out", str(p / "c")], "takes --scenes libero"),
     ("eval.noassist", lambda p: ["--arm-kp-scale", "-1"], "--arm-kp-scale"),
     ("eval.noassist", lambda p: ["--policy", "nope"], "unknown policy 'nope'"),
     ("train.verifier", lambda p: ["--data", str(p / "missing"), "--out", str(p / "r")], "missing"),

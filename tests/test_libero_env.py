@@ -150,9 +150,7 @@ def test_unknown_suite_or_task_is_refused_before_anything_compiles(args, says):
         libero_env.LiberoEnv(*args, nworld=2)
 
 
-def test_sampled_init_states_are_refused_saying_what_is_available():
-    with pytest.raises(ValueError, match="only 'libero'"):
-        libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="sampled")
+def test_bad_init_modes_and_device_splits_are_refused():
     with pytest.raises(ValueError, match="expected one of libero, sampled"):
         libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="random")
     with pytest.raises(ValueError, match="does not split evenly over 3 devices"):
@@ -224,3 +222,50 @@ def test_target_shift_moves_the_target_and_what_the_step_observed():
     seen = np.asarray(env.libero_observations(state)[name])
     assert np.abs(seen[1, :2] - after[1, :2]).max() < 0.03  # LIBERO's <object>_pos is the body's, not the box's
     assert np.linalg.norm(seen[1, :2] - before[1, :2]) > 0.08  # the observation shows the shift
+
+
+# --- seeded placements (init_states="sampled") ---------------------------------------------------
+@pytest.mark.needs_assets
+@pytest.mark.parametrize("suite, task", [("libero_object", 1), ("libero_spatial", 0), ("libero_goal", 8)])
+def test_sampled_placements_are_seeded_in_the_regions_and_clear_of_each_other(suite, task):
+    from envs_mjx import libero_place
+
+    sc = libero_scene.build(suite, task, episode=None)
+    m = sc.model
+    robot = libero_data.init_states(suite, sc.stem)[0]
+    states, body_pos, _ = libero_env.sampled_tables(sc, 6, robot)
+    again, _, _ = libero_env.sampled_tables(sc, 6, robot)
+    assert np.array_equal(states, again)  # the same seeds, the same placements
+    lo, hi = libero_place.workspace(sc, floor_margin=0.0, table_margin=0.0)
+    top = libero_place.surface_z(sc)
+    xy = []
+    for name in sc.objects:
+        adr = m.jnt_qposadr[m.joint(f"{name}_joint0").id]
+        p = states[:, 1 + adr : 1 + adr + 3]
+        xy.append(p[:, :2])
+        assert (p[:, 2] > top - 0.01).all() and (p[:, 2] < top + 0.3).all(), name  # above the surface
+    assert np.ptp(states[:, 1:], axis=0).max() > 1e-3  # seeds differ (LIBERO-Object's regions are points: yaw)
+    xy = np.stack(xy, axis=1)  # (E, K, 2)
+    loose = [i for i, n in enumerate(sc.objects) if n in {s.name for s in libero_place._plan(sc).main}]
+    for e in range(len(states)):
+        assert (xy[e, loose] >= np.asarray(lo) - 1e-6).all() and (xy[e, loose] <= np.asarray(hi) + 1e-6).all()
+        pts = xy[e][loose]  # (L, 2)
+        gap = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(loose))
+        assert gap.min() > 0.01  # LIBERO's samplers keep footprints apart
+    robot_q = slice(1, 1 + m.jnt_qposadr[m.joint(f"{sc.objects[0]}_joint0").id])
+    assert np.allclose(states[:, robot_q], robot[robot_q]) or sc.fixtures  # the robot as LIBERO holds it
+    if sc.fixtures:
+        fid = m.body(f"{sc.fixtures[0]}_main").id
+        assert np.ptp(body_pos[:, fid, :2], axis=0).max() > 1e-3  # fixtures are drawn per episode too
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_sampled_episodes_settle_and_do_not_start_solved():
+    env = libero_env.LiberoEnv("libero_object", 1, nworld=2, init_states="sampled")
+    state = env.reset(np.array([3, 4]))
+    d = state.data
+    speed = np.abs(np.asarray(d.qvel)).max(axis=1)
+    assert (speed < 0.5).all(), speed  # the waits let the placed objects come to rest
+    assert not np.asarray(env.success(state)).any()
+    assert np.abs(np.asarray(d.qpos[0]) - np.asarray(d.qpos[1])).max() > 1e-3  # two different placements

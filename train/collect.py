@@ -201,6 +201,12 @@ def main(argv=None) -> int:
         choices=SCENES,
         help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
     )
+    ap.add_argument(
+        "--init-states",
+        default="libero",
+        choices=("libero", "sampled"),
+        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
+    )
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
@@ -224,6 +230,8 @@ def main(argv=None) -> int:
             from envs_mjx import libero_env
 
             libero_env.check_closed_loop(args.suite, tasks, conditions)
+        elif args.init_states != "libero":
+            raise ValueError("--init-states sampled takes --scenes libero (the primitive scenes always place by seed)")
         if args.episodes < 1 or args.shard_size < 1:
             raise ValueError("--episodes and --shard-size must be >= 1")
         if args.episodes % len(tasks):
@@ -248,7 +256,7 @@ def main(argv=None) -> int:
         "sample_every": SAMPLE_EVERY,
     }
     if args.scenes != "primitive":  # collections made before LIBERO's scenes ran are primitive ones
-        run_args["scenes"] = args.scenes
+        run_args["scenes"], run_args["init_states"] = args.scenes, args.init_states
     manifest = open_manifest(args.out, run_args)
     per_task = args.episodes // len(tasks)
     plan = [(i, e0) for i in tasks for e0 in range(0, per_task, args.shard_size)]
@@ -263,10 +271,12 @@ def main(argv=None) -> int:
         episodes = list(range(e0, min(e0 + args.shard_size, per_task)))
         n = len(episodes)
         worlds = -(-n // len(devices)) * len(devices)  # padded to the device count; extra worlds are not stored
-        key = (args.suite, task, worlds, len(devices), args.scenes)
+        key = (args.suite, task, worlds, len(devices), args.scenes, args.init_states)
         if key not in _ENVS:  # one compiled env at a time (a task's shards share it)
             _ENVS.clear()
-            _ENVS[key] = env_mod.make(args.suite, task, worlds, devices, scenes=args.scenes)
+            _ENVS[key] = env_mod.make(
+                args.suite, task, worlds, devices, scenes=args.scenes, init_states=args.init_states
+            )
         env = _ENVS[key]
         conds = [conditions[e % len(conditions)] for e in episodes]
         # Rule + Prompt for a deterministic fraction of the episodes, by the episode's index in the
