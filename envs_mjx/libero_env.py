@@ -81,7 +81,7 @@ WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 #: LIBERO's initial states per task (``.pruned_init``); episodes wrap modulo this.
 EPISODES = 50
 #: What ``init_states`` takes.
-INIT_MODES = ("libero", "sampled")
+INIT_MODES = suites.INIT_STATES
 
 
 @dataclasses.dataclass(frozen=True)

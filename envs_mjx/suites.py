@@ -34,6 +34,33 @@ class Suite:
 #: Which scenes an env is built over: the LIBERO-like primitive scenes (``envs_mjx.scene``) or
 #: LIBERO's own (``envs_mjx.libero_scene``, ``envs_mjx.libero_env``); ``envs_mjx.env.make``.
 SCENES = ("primitive", "libero")
+#: Where an episode of LIBERO's scenes starts: LIBERO's initial state e mod 50, or a seeded placement.
+INIT_STATES = ("libero", "sampled")
+
+
+def add_scene_arguments(parser) -> None:
+    """``--scenes`` and ``--init-states`` of the commands that build envs (eval.run, train.collect)."""
+    parser.add_argument(
+        "--scenes",
+        default="primitive",
+        choices=SCENES,
+        help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
+    )
+    parser.add_argument(
+        "--init-states",
+        default="libero",
+        choices=INIT_STATES,
+        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
+    )
+
+
+def check_scene_arguments(args) -> None:
+    """ValueError for ``--init-states`` other than LIBERO's without ``--scenes libero``."""
+    if args.scenes != "libero" and args.init_states != "libero":
+        raise ValueError(
+            f"--init-states {args.init_states} takes --scenes libero (the primitive scenes always place by seed)"
+        )
+
 
 SUITES = {
     "libero_spatial": Suite(

@@ -107,7 +107,6 @@ DEFAULTS = {
     "policy": "scripted",
     "out": "results/default",
     "max_policy_errors": 10,
-    "scenes": "primitive",
 }
 GPU_MAX_WORLDS = 4096  # a whole task of the full protocol (3 x 5 x 100 = 1500 worlds) fits one batch; env
 # throughput with rendering was measured up to 8192 worlds on one H200 (docs/BENCHMARKS.md)
@@ -415,21 +414,13 @@ def device_label(devices) -> str:
     return str(devices[0]) if len(devices) == 1 else f"{len(devices)} x {devices[0].device_kind}"
 
 
-def get_env(
-    suite: str,
-    task: int,
-    nworld: int,
-    devices=None,
-    scene_config=None,
-    scenes: str = "primitive",
-    init_states: str = "libero",
-):
+def get_env(suite: str, task: int, nworld: int, devices=None, **options):
     """The compiled env of (suite, task, nworld) over `devices` (None: the default device), cached
-    (the last ENV_CACHE_SIZE). `scenes`: "primitive" (`envs_mjx.env.Env` over the LIBERO-like
-    scenes; `scene_config` an `envs_mjx.scene.SceneConfig`, None: the default scene) or "libero"
-    (`envs_mjx.libero_env.LiberoEnv`: LIBERO's own scene, controller and, by `init_states`, its 50
-    initial states or seeded placements)."""
-    return _cached(suite, task, nworld, devices, scene_config, scenes, init_states)[0]
+    (the last ENV_CACHE_SIZE). `options` (`envs_mjx.env.make`'s): `scenes` "primitive" (`Env` over
+    the LIBERO-like scenes, `scene_config` an `envs_mjx.scene.SceneConfig`, None: the default scene)
+    or "libero" (`LiberoEnv`: LIBERO's own scene, controller and, by `init_states`, its 50 initial
+    states or seeded placements)."""
+    return _cached(suite, task, nworld, devices, **options)[0]
 
 
 def _cached(
@@ -583,18 +574,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--verifier", default=None, help="learned verifier checkpoint (needed by learned_prompt)")
     cli.add_allow_module(ap)
     ap.add_argument("--policy", default=DEFAULTS["policy"], help="embedded policy name or ws://host:port")
-    ap.add_argument(
-        "--scenes",
-        default=DEFAULTS["scenes"],
-        choices=suites_mod.SCENES,
-        help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
-    )
-    ap.add_argument(
-        "--init-states",
-        default="libero",
-        choices=("libero", "sampled"),
-        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
-    )
+    suites_mod.add_scene_arguments(ap)
     ap.add_argument("--out", default=DEFAULTS["out"], help="results folder (created; reruns resume in it)")
     ap.add_argument(
         "--max-worlds",
@@ -658,8 +638,10 @@ def _run(args, after_batch) -> int:
     devices = parse_devices(args.devices)
     if args.scenes == "libero":
         check_libero_tasks(plan)
-    elif args.init_states != "libero":
-        raise ConfigError("--init-states sampled takes --scenes libero (the primitive scenes always place by seed)")
+    try:
+        suites_mod.check_scene_arguments(args)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     max_worlds = args.max_worlds
     if max_worlds is None:
         max_worlds = (GPU_MAX_WORLDS if jax.default_backend() == "gpu" else CPU_MAX_WORLDS) * len(devices)

@@ -43,7 +43,7 @@ import numpy as np
 from corrector.gate import SAMPLE_EVERY  # env steps between stored samples (the verifier's window stride)
 from corrector.hooks import Observer
 from envs_mjx import cli
-from envs_mjx.suites import SCENES
+from envs_mjx.suites import add_scene_arguments, check_scene_arguments
 
 GOLDEN = 0.6180339887  # low-discrepancy sequence for choosing the Rule + Prompt share
 _ENVS: dict = {}  # the compiled env of the task being collected, reused across shards and reruns
@@ -195,18 +195,7 @@ def main(argv=None) -> int:
     ap.add_argument("--shard-size", type=int, default=64, help="episodes per batch and shard")
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
     ap.add_argument("--devices", default="1", help="local devices to split each shard's worlds over: a count or all")
-    ap.add_argument(
-        "--scenes",
-        default="primitive",
-        choices=SCENES,
-        help="primitive: the LIBERO-like scenes; libero: LIBERO's own (assets, initial states, OSC_POSE)",
-    )
-    ap.add_argument(
-        "--init-states",
-        default="libero",
-        choices=("libero", "sampled"),
-        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
-    )
+    add_scene_arguments(ap)
     args = ap.parse_args(argv)
 
     from tqdm import tqdm
@@ -230,8 +219,7 @@ def main(argv=None) -> int:
             from envs_mjx import libero_env
 
             libero_env.check_closed_loop(args.suite, tasks, conditions)
-        elif args.init_states != "libero":
-            raise ValueError("--init-states sampled takes --scenes libero (the primitive scenes always place by seed)")
+        check_scene_arguments(args)
         if args.episodes < 1 or args.shard_size < 1:
             raise ValueError("--episodes and --shard-size must be >= 1")
         if args.episodes % len(tasks):
