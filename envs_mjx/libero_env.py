@@ -477,13 +477,14 @@ def check_closed_loop(suite: str, tasks, conditions=()) -> None:
     bad, static = [], []
     for task in tasks:
         sc = libero_scene.build(suite, task)
-        if sc.target is None:
+        if sc.target is None or not _pick_and_place(sc):
             bad.append(str(task))
         elif sc.goal_owner not in sc.objects:
             static.append(str(task))
     if bad:
         raise ValueError(
-            f"{suite} task(s) {', '.join(bad)} have no single pick-and-place goal (open a drawer, turn on the stove): "
+            f"{suite} task(s) {', '.join(bad)} have no single pick-and-place goal (open a drawer, turn on the stove, "
+            "put it in a closed drawer): "
             "the closed loop runs pick-and-place tasks; leave them out of --tasks"
         )
     shifts = [c for c in conditions if c in ("goal_shift", "combined")]
@@ -494,19 +495,24 @@ def check_closed_loop(suite: str, tasks, conditions=()) -> None:
         )
 
 
+def _pick_and_place(sc: libero_scene.LiberoScene) -> bool:
+    """Whether the expert sees a plain pick-and-place (no drawer to open first, no knob)."""
+    from envs_mjx import libero_expert
+
+    init = libero_data.init_states(sc.suite, sc.stem)[0]
+    try:
+        return libero_expert.task_consts(sc, libero_expert.tables(sc, init), init).skill is None
+    except libero_expert.UnsupportedGoal:
+        return False
+
+
 def _footprint_radius(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> float:
-    """The largest horizontal distance from ``body`` to a corner of its subtree's collision geoms [m]."""
-    inside = np.zeros(m.nbody, bool)
-    inside[body] = True
-    for b in range(body + 1, m.nbody):  # parents come first in MuJoCo's body order
-        inside[b] = inside[m.body_parentid[b]]
-    corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
-    far = 0.0
-    for g in np.flatnonzero(inside[m.geom_bodyid] & (m.geom_group == 0)):
-        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-        world = d.geom_xpos[g] + (centre + corners * half) @ d.geom_xmat[g].reshape(3, 3).T
-        far = max(far, float(np.linalg.norm(world[:, :2] - d.xpos[body, :2], axis=1).max()))
-    return far
+    """The largest horizontal distance from ``body`` to a corner of its subtree's collision box [m]
+    (a fixture: its body frame is upright)."""
+    from envs_mjx import libero_expert
+
+    centre, half = libero_expert.collision_box(m, d, body)
+    return float(np.linalg.norm(np.abs(centre[:2]) + half[:2]))
 
 
 def _is_traced(x) -> bool:

@@ -21,10 +21,14 @@ step. This module gives it LIBERO's ground truth and geometry:
   ``In(object, region)`` (LIBERO-Object: into the basket, down into the region's box) and
   ``On(object, object | region)`` (onto the top face of the object's box or the region's site:
   LIBERO-Spatial's bowl on the plate, LIBERO-Goal's put-on tasks and its plate, carried
-  to the front of the stove), and TurnOn of a knob that turns about the vertical (the stove: grasp
-  its lever from above, turn the wrist; :func:`act_skill`). Goals that need a drawer opened (also
-  one to put something in) raise :class:`UnsupportedGoal` (the pull skill is experimental:
-  :data:`PULL_ENABLED`).
+  to the front of the stove), TurnOn of a knob that turns about the vertical (the stove: grasp
+  its lever from above, turn the wrist; :func:`act_skill`), Open of a drawer (the hand level,
+  pointing into the cabinet, pinches the handle bar from above and below and pulls) and In a
+  drawer's region (:attr:`Task.chained`: open the drawer, then pick and place past the cabinet's
+  front). Other goals raise :class:`UnsupportedGoal`.
+- Body grasps close where the open hand has room (:func:`grasp_shift`): a flat box beside a tall
+  bottle is taken off its centre, along its long side. A carried object that swings in the hand
+  is not given up while both fingers touch it (:func:`make_policy`).
 
 The hand's frame is robosuite's grip site: pointing down at yaw 0 its x axis is the world's y,
 and the fingers close along its x axis (``expert.TaskConsts.down`` / ``finger_axis``).
@@ -76,6 +80,9 @@ OSC_POS_SCALE, OSC_ROT_SCALE = osc.OSCConfig.pos_output_max, osc.OSCConfig.ori_o
 FINGER_JOINTS = ("gripper0_finger_joint1", "gripper0_finger_joint2")
 FINGER_BODIES = ("gripper0_leftfinger", "gripper0_rightfinger")
 ROBOT_BASE = "robot0_base"
+HAND_BODY = "gripper0_right_gripper"  # the gripper's root: the hand, its fingers and their pads
+#: Points sampled on each of the open hand's collision boxes: per axis (finger axis, across, up).
+HAND_GRID = (7, 3, 3)
 
 
 #: The expert's settings on LIBERO's scenes: rim grasps pinch the wall 10 mm inside the collision
@@ -86,7 +93,7 @@ CONFIG = expert.ExpertConfig(rim_inset=0.010, rim_below_top=0.018)
 
 
 class UnsupportedGoal(ValueError):
-    """The task's goal is not one the scripted expert solves (open a drawer, turn a knob, push)."""
+    """The task's goal is not one the scripted expert solves (several conjuncts, a door, ...)."""
 
 
 class Tables(NamedTuple):
@@ -107,6 +114,8 @@ class Tables(NamedTuple):
     tree: arm.ArmTables  # the robot, for the grip site's velocity
     obstacles: np.ndarray  # (G,) collision geoms that are not the robot's (what a finger may hit)
     obstacle_box: np.ndarray  # (G, 2, 3) each one's box in its geom frame: centre, half extents [m]
+    hand_points: np.ndarray  # (P, 3) points on the open hand's collision boxes, from the grip site
+    # along (finger axis, across it, world z) with the hand pointing down [m]
 
 
 def _subtree(m: mujoco.MjModel, root: int) -> np.ndarray:
@@ -118,7 +127,7 @@ def _subtree(m: mujoco.MjModel, root: int) -> np.ndarray:
     return inside
 
 
-def _collision_box(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> tuple[np.ndarray, np.ndarray]:
+def collision_box(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> tuple[np.ndarray, np.ndarray]:
     """(centre, half) of the box around the body subtree's collision geoms, in the body frame."""
     geoms = np.flatnonzero(_subtree(m, body)[m.geom_bodyid] & (m.geom_group == COLLISION_GROUP))
     if not geoms.size:
@@ -149,7 +158,7 @@ def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
     for b in obj_bodies:
         if m.body_jntnum[b] < 1 or m.jnt_type[m.body_jntadr[b]] != mujoco.mjtJoint.mjJNT_FREE:
             raise ValueError(f"object body {m.body(b).name!r} has no free joint")
-        centre, half = _collision_box(m, d, b)
+        centre, half = collision_box(m, d, b)
         up = int(np.argmax(np.abs(d.xmat[b].reshape(3, 3)[2])))  # the body axis nearest world z
         rest = [a for a in range(3) if a != up]
         centres.append(centre)
@@ -180,7 +189,41 @@ def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
         tree=arm.tables(m, cfg.robot_root, GRIP_SITE),
         obstacles=obstacles.astype(np.int32),
         obstacle_box=m.geom_aabb[obstacles].reshape(-1, 2, 3).copy(),
+        hand_points=_hand_points(m, d),
     )
+
+
+def _hand_points(m: mujoco.MjModel, home: mujoco.MjData) -> np.ndarray:
+    """:attr:`Tables.hand_points` from data ``home`` at a pose with the hand pointing down (LIBERO's
+    initial states): the gripper's collision boxes with its fingers opened to their limit, sampled
+    on a :data:`HAND_GRID` grid each (the finger pads lie inside the fingers' boxes: skipped)."""
+    d = mujoco.MjData(m)
+    d.qpos[:] = home.qpos
+    for name in FINGER_JOINTS:
+        j = m.joint(name).id
+        lo, hi = m.jnt_range[j]
+        d.qpos[m.jnt_qposadr[j]] = hi if abs(hi) >= abs(lo) else lo  # open: the end away from closed (0)
+    mujoco.mj_forward(m, d)
+    finger = d.xaxis[m.joint(FINGER_JOINTS[0]).id]
+    finger = finger / np.linalg.norm(finger)
+    frame = np.stack([finger, np.cross([0.0, 0.0, 1.0], finger), [0.0, 0.0, 1.0]])  # rows: finger, across, up
+    site = d.site_xpos[m.site(GRIP_SITE).id]
+    pads = {m.body(f"{j}_tip").id for j in FINGER_JOINTS}
+    geoms = np.flatnonzero(
+        _subtree(m, m.body(HAND_BODY).id)[m.geom_bodyid]
+        & (m.geom_group == COLLISION_GROUP)
+        & ((m.geom_contype | m.geom_conaffinity) > 0)
+    )
+    grid = np.stack(np.meshgrid(*[np.linspace(-1, 1, n) for n in HAND_GRID], indexing="ij"), -1).reshape(-1, 3)
+    points = []
+    for g in geoms:
+        if m.geom_bodyid[g] in pads:
+            continue
+        rot = d.geom_xmat[g].reshape(3, 3)
+        centre = frame @ (d.geom_xpos[g] + rot @ m.geom_aabb[g, :3] - site)
+        half = np.abs(frame @ rot) @ m.geom_aabb[g, 3:]
+        points.append(centre + grid * half)
+    return np.concatenate(points)
 
 
 def touching(t: Tables, geoms, world, valid, n: int):
@@ -259,7 +302,14 @@ class Task:
     consts: expert.TaskConsts
     goal_kind: str  # "site" | "object" ("none" for a skill)
     goal_index: int  # site id, or index into Tables.objects
-    skill: Skill | None = None  # an articulation goal (open a drawer, turn a knob), else pick-and-place
+    # An articulation (open a drawer, turn a knob): the goal itself (goal_kind "none"), or what comes
+    # before the pick-and-place (open the drawer the goal region is in); None: a pick-and-place.
+    skill: Skill | None = None
+
+    @property
+    def chained(self) -> bool:
+        """The skill first, then the pick-and-place (:data:`CHAIN_PHASE`)."""
+        return self.skill is not None and self.goal_kind != "none"
 
 
 class Skill(NamedTuple):
@@ -271,9 +321,18 @@ class Skill(NamedTuple):
     goal_q: float  # drive the joint to this value
     sign: float  # +1: goal_q above the joint's start, -1: below
     direction: tuple[float, float, float]  # pull: where the handle goes (world); twist: the hinge axis
-    pinch: tuple[float, float]  # finger axis (world xy unit)
+    pinch: tuple[float, float]  # twist: finger axis (world xy unit); pull: (0, 0), the fingers close vertically
     offset: tuple[float, float, float]  # grip site - handle geom centre at the grasp (world) [m]
-    approach_z: float  # m: the grip site's height while it comes over the handle (above the fixture)
+    approach_z: (
+        float  # m: twist: the grip site's height while it comes over the lever (above the fixture); pull: unused
+    )
+    hand: tuple | None = None  # pull: the grip site's rotation (columns: its axes, world) at the grasp
+    # Pull before a place into the drawer: the fixture frame's front face along the pull [m] (it
+    # covers the drawer's back part: the object goes past it) and the region's half along the pull.
+    frame_front: float = -np.inf
+    region_half: float = 0.0
+    # pull: the box of the drawer's collision geoms (world axes) from the handle's centre [m]
+    drawer_box: tuple = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
 
 def _hand(scene: libero_scene.LiberoScene, t: Tables, d: mujoco.MjData) -> dict:
@@ -312,6 +371,7 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
             "of one object or a single Open / TurnOn; the scripted expert does not solve it yet"
         )
     what, where = goal[0].args
+    skill = None
     if what not in t.objects:
         raise UnsupportedGoal(f"{scene.stem}: {what!r} is not a movable object of the scene")
     target = t.objects.index(what)
@@ -325,10 +385,7 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
         holder = m.site_bodyid[goal_index]
         joints = range(m.body_jntadr[holder], m.body_jntadr[holder] + m.body_jntnum[holder])
         if any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE for j in joints):
-            raise UnsupportedGoal(
-                f"{scene.stem}: {where!r} is inside an articulated part (a drawer) that must be opened first; "
-                "the scripted expert does not chain opening and placing yet"
-            )
+            skill = _drawer_skill(scene, d, goal_index)  # a region in a drawer: open it first
     consts = expert.TaskConsts(
         target=target,
         half=tuple(float(h) for h in t.box_half[target]),
@@ -340,18 +397,27 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
         rim_dir=None,
         **hand,
     )
-    return Task(consts, goal_kind, goal_index)
+    return Task(consts, goal_kind, goal_index, skill)
 
 
-#: The drawer skill is experimental: its grasp does not clear the cabinet's frame yet (LIBERO-Goal
-#: task 0 fails in the original), so drawer goals raise UnsupportedGoal unless this is set.
-PULL_ENABLED = False
 #: Articulation skills: how far past LIBERO's threshold to drive the joint, where the fingers go.
 SKILL_MARGIN = {"pull": 0.015, "twist": 0.25}  # m, rad
-PULL_FINGER_REACH = 0.05  # m from the drawer front to the grip site: the open inner finger clears it
-HANDLE_PAD_Z = 0.01  # m the grip site sits above the handle's centre (the pads are below the site)
-SMALL_GEOM = 0.015  # m: geoms this small in two dimensions (handle bars, their posts) are not panels
-APPROACH_RADIUS = 0.12  # m: fixture geoms this near the grasp (xy) the hand comes over
+HANDLE_PAD_Z = 0.01  # m the grip site sits above a knob lever's centre (twist)
+#: Pull: the hand points into the drawer's front, level, its fingers pinching the handle bar from
+#: above and below (a hand pointing down does not fit: the gap behind LIBERO's cabinet handles is
+#: 1.6 cm, its fingers 1.4 to 2.6 cm thick along their closing axis).
+PULL_PAD_DEPTH = 0.004  # m: the pads' centre lies this far behind the grip site; it goes this far past
+# the bar's centre so that the pads cover the bar's depth (the fingertips stay 1 cm off the front)
+PULL_RISE = 0.015  # m the grip site sits above the bar's centre: the level hand reaches 10.5 cm
+# below it, and a plate before the drawer (LIBERO-Goal's, 1.8 cm tall) must pass under (the lower
+# finger still opens 1.5 cm below the bar)
+PULL_STANDOFF = 0.06  # m in front of the grasp along the pull: where the hand comes down, level
+PULL_ABOVE = 0.10  # m above that point: the level hand comes over it at this height (over the bowls),
+# and leaves at this height over the retreat point (over the opened drawer)
+PULL_OVER_TOL = 0.02  # m: the hand comes down once over the standoff point (xy) within this
+PULL_RETREAT = 0.10  # m back along the pull after the release
+SKILL_WORK_SPEED = 0.5  # max |action| on translation while pulling or turning
+APPROACH_RADIUS = 0.12  # m: fixture geoms this near the grasp (xy) the hand comes over (twist)
 APPROACH_ABOVE = 0.06  # m above their top
 
 
@@ -360,17 +426,56 @@ def _world_half(m: mujoco.MjModel, d: mujoco.MjData, g: int) -> np.ndarray:
 
 
 def _skill(scene: libero_scene.LiberoScene, d: mujoco.MjData) -> Skill:
-    """The Open / TurnOn goal's joint, handle and grasp (a slide joint: pull its handle bar; a
-    hinge about z: twist its lever)."""
+    """The Open / TurnOn goal's joint, handle and grasp (:func:`_joint_skill`)."""
     from envs_mjx import libero_predicates
 
     m = scene.model
     (term,) = libero_predicates.build(m, scene.spec).terms
     if term.kind != "joints" or len(term.qpos) != 1:
         raise UnsupportedGoal(f"{scene.stem}: the goal drives {len(term.qpos)} joints; the expert drives one")
-    qadr = int(term.qpos[0])
-    j = int(np.flatnonzero(m.jnt_qposadr == qadr)[0])
-    sign = -1.0 if term.op.startswith("<") else 1.0
+    j = int(np.flatnonzero(m.jnt_qposadr == int(term.qpos[0]))[0])
+    return _joint_skill(scene, d, j, term.op, term.threshold)
+
+
+def _drawer_skill(scene: libero_scene.LiberoScene, d: mujoco.MjData, site: int) -> Skill:
+    """The pull that opens the drawer holding region ``site`` past LIBERO's Open threshold of its
+    fixture's category (``libero_predicates.ARTICULATION``); UnsupportedGoal if it is no drawer."""
+    from envs_mjx import libero_predicates
+
+    m = scene.model
+    holder = m.site_bodyid[site]
+    joints = list(range(m.body_jntadr[holder], m.body_jntadr[holder] + m.body_jntnum[holder]))
+    slides = [j for j in joints if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE]
+    root = holder
+    while m.body_parentid[root] != 0:
+        root = m.body_parentid[root]
+    fixture = m.body(root).name.removesuffix("_main")
+    rule = libero_predicates.ARTICULATION.get(scene.spec.fixtures.get(fixture, ""), {}).get("open")
+    if len(slides) != 1 or len(joints) != 1 or rule is None:
+        raise UnsupportedGoal(
+            f"{scene.stem}: region {m.site(site).name!r} is inside a part of {fixture!r} that is no drawer the "
+            "expert opens (one slide joint of a fixture with an Open threshold)"
+        )
+    sk = _joint_skill(scene, d, slides[0], *rule)
+    pull = np.asarray(sk.direction)
+    moving = np.zeros(m.nbody, bool)
+    for j in range(m.njnt):
+        moving |= _subtree(m, m.jnt_bodyid[j])
+    frame = np.flatnonzero(
+        _subtree(m, root)[m.geom_bodyid] & ~moving[m.geom_bodyid] & (m.geom_group == COLLISION_GROUP)
+    )
+    front = max(float(d.geom_xpos[g] @ pull + _world_half(m, d, g) @ np.abs(pull)) for g in frame)
+    region_half = float(np.abs(d.site_xmat[site].reshape(3, 3).T @ pull) @ m.site_size[site])
+    return sk._replace(frame_front=front, region_half=region_half)
+
+
+def _joint_skill(scene: libero_scene.LiberoScene, d: mujoco.MjData, j: int, op: str, threshold: float) -> Skill:
+    """Drive joint ``j`` past ``threshold`` (``op`` "<" or ">"): a slide joint by pulling its
+    body's handle bar (the geom farthest along the pull) with the hand level (:data:`PULL_PAD_DEPTH`),
+    a hinge about z by twisting its lever (the body's highest geom) from above."""
+    m = scene.model
+    qadr = int(m.jnt_qposadr[j])
+    sign = -1.0 if op.startswith("<") else 1.0
     body = m.jnt_bodyid[j]
     geoms = np.flatnonzero((m.geom_bodyid == body) & (m.geom_group == COLLISION_GROUP))
     axis = d.xaxis[j].copy()
@@ -379,49 +484,60 @@ def _skill(scene: libero_scene.LiberoScene, d: mujoco.MjData) -> Skill:
     while m.body_parentid[root] != 0:
         root = m.body_parentid[root]  # the fixture's root body
     fixture = np.flatnonzero(_subtree(m, root)[m.geom_bodyid] & (m.geom_group == COLLISION_GROUP))
-    if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE and not PULL_ENABLED:
-        raise UnsupportedGoal(
-            f"{scene.stem}: opening a drawer ({m.joint(j).name!r}) is not solved yet: the open inner finger lands "
-            "on the cabinet's frame above the handle (set libero_expert.PULL_ENABLED = True to try the pull skill)"
-        )
     if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
         kind = "pull"
         pull = sign * axis
-        along = d.geom_xpos[geoms] @ pull
-        handle = int(geoms[np.argmax(along)])
-        hpos, hhalf = d.geom_xpos[handle], _world_half(m, d, handle)
-        side = np.abs(np.cross(pull, [0.0, 0.0, 1.0]))  # across the drawer, horizontal
-        # The drawer's front: the farthest face along the pull of the fixture's panels and plates (not
-        # handle bars and their posts: small in two dimensions) that the inner finger passes on its
-        # way down to the handle (reaching above the handle's bottom, within its width).
-        front = -np.inf
-        for g in fixture:
-            half = _world_half(m, d, g)
-            if g == handle or np.sum(half <= SMALL_GEOM) >= 2:
-                continue
-            if d.geom_xpos[g, 2] + half[2] < hpos[2] - hhalf[2]:
-                continue
-            if side @ np.abs(d.geom_xpos[g] - hpos) > side @ (half + hhalf):
-                continue
-            front = max(front, float(d.geom_xpos[g] @ pull + half @ np.abs(pull)))
-        offset = pull * (front + PULL_FINGER_REACH - hpos @ pull) + np.array([0.0, 0.0, HANDLE_PAD_Z])
-        pinch, direction = pull[:2] / np.linalg.norm(pull[:2]), pull
+        if abs(pull[2]) > 0.1:
+            raise UnsupportedGoal(f"{scene.stem}: joint {m.joint(j).name!r} slides out of the level ({pull.round(2)})")
+        pull = np.array([pull[0], pull[1], 0.0]) / np.linalg.norm(pull[:2])
+        handle = int(geoms[np.argmax(d.geom_xpos[geoms] @ pull)])
+        offset, direction = -PULL_PAD_DEPTH * pull + np.array([0.0, 0.0, PULL_RISE]), pull
+        hand = _level_hand(scene, d, pull)
+        pinch = (0.0, 0.0)  # the fingers close vertically
+        approach_z = float(d.geom_xpos[handle, 2])
     elif m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE and abs(axis[2]) > 0.9:
         kind = "twist"
         tops = d.geom_xpos[geoms, 2] + np.array([_world_half(m, d, g)[2] for g in geoms])
         handle = int(geoms[np.argmax(tops)])
         half = _world_half(m, d, handle)
-        pinch = np.array([1.0, 0.0]) if half[0] <= half[1] else np.array([0.0, 1.0])
+        pinch = (1.0, 0.0) if half[0] <= half[1] else (0.0, 1.0)
         offset, direction = np.array([0.0, 0.0, HANDLE_PAD_Z]), axis
         sign = sign * float(np.sign(axis[2]))  # the hand turns about world z
+        hand = None
+        approach_z = _approach_z(m, d, fixture, d.geom_xpos[handle] + offset)
     else:
         raise UnsupportedGoal(f"{scene.stem}: joint {m.joint(j).name!r} is neither a drawer slide nor a knob about z")
-    goal_q = term.threshold + (-1 if term.op.startswith("<") else 1) * SKILL_MARGIN[kind]
+    goal_q = threshold + (-1 if op.startswith("<") else 1) * SKILL_MARGIN[kind]
     goal_q = float(np.clip(goal_q, lo + 1e-3, hi - 1e-3))
+    corners = [d.geom_xpos[g] + sgn * _world_half(m, d, g) for g in geoms for sgn in (-1.0, 1.0)]
+    box = (
+        tuple((np.min(corners, 0) - d.geom_xpos[handle]).tolist()),
+        tuple((np.max(corners, 0) - d.geom_xpos[handle]).tolist()),
+    )
     return Skill(
-        kind, handle, qadr, goal_q, sign, tuple(direction.tolist()), tuple(pinch.tolist()), tuple(offset.tolist()),
-        _approach_z(m, d, fixture, d.geom_xpos[handle] + offset),
+        kind, handle, qadr, goal_q, sign, tuple(direction.tolist()), pinch, tuple(offset.tolist()), approach_z, hand,
+        drawer_box=box,
     )  # fmt: skip
+
+
+def _level_hand(scene: libero_scene.LiberoScene, d: mujoco.MjData, pull: np.ndarray) -> tuple:
+    """The grip site's rotation (columns: its axes in the world) pointing level along -``pull``
+    into a drawer's front, fingers closing vertically: of the two such (fingers up or down), the
+    nearer the hand's at ``d``."""
+    m = scene.model
+    now = d.site_xmat[m.site(GRIP_SITE).id].reshape(3, 3)
+    finger = now.T @ d.xaxis[m.joint(FINGER_JOINTS[0]).id]  # the finger axis in the site frame
+    k = int(np.argmax(np.abs(finger)))  # the site axis the fingers close along (x for robosuite's)
+    r = 1 - k  # the third axis (k is 0 or 1: z points to the fingertips)
+    best, angle = None, np.inf
+    for up in (1.0, -1.0):
+        axes = np.zeros((3, 3))
+        axes[:, 2], axes[:, k] = -pull, (0.0, 0.0, up)
+        axes[:, r] = np.cross(axes[:, (r + 1) % 3], axes[:, (r + 2) % 3])
+        err = np.arccos(np.clip((np.trace(now.T @ axes) - 1) / 2, -1.0, 1.0))
+        if err < angle:
+            best, angle = axes, err
+    return tuple(map(tuple, best.tolist()))
 
 
 def _approach_z(m: mujoco.MjModel, d: mujoco.MjData, geoms: np.ndarray, grasp: np.ndarray) -> float:
@@ -432,56 +548,76 @@ def _approach_z(m: mujoco.MjModel, d: mujoco.MjData, geoms: np.ndarray, grasp: n
 
 
 class SkillPhase(enum.IntEnum):
-    APPROACH = 0
-    DESCEND = 1
+    APPROACH = 0  # pull: level, PULL_STANDOFF in front of the handle; twist: above the lever
+    DESCEND = 1  # onto the grasp point (pull: straight in along -pull)
     CLOSE = 2
     WORK = 3  # pull the drawer out / turn the knob
     RELEASE = 4
-    RETREAT = 5
+    RETREAT = 5  # pull: back along the pull PULL_RETREAT, then up PULL_ABOVE, turning down; twist: up
     DONE = 6
 
 
+#: A chained task's pick-and-place phases: expert.Phase + this (after SkillPhase's).
+CHAIN_PHASE = len(SkillPhase)
+
+
 def act_skill(
-    p: Privileged, q, handle, s: expert.ExpertState, k: expert.TaskConsts, sk: Skill, cfg: expert.ExpertConfig
+    p: Privileged,
+    q,
+    handle,
+    s: expert.ExpertState,
+    k: expert.TaskConsts,
+    sk: Skill,
+    cfg: expert.ExpertConfig,
+    leave=None,
 ):
     """One world's step of an articulation skill: privileged state ``p`` (unbatched), the joint's
-    value ``q`` and the handle geom's centre ``handle`` (3,) -> (action (7,), new state)."""
+    value ``q`` and the handle geom's centre ``handle`` (3,) -> (action (7,), new state). A pull
+    leaves with the hand pointing down: ``leave`` (3, 3), the grip site's rotation that comes next
+    (a chained pick-and-place's grasp: the hand turns over the opened drawer, not beside it), else
+    ``k.down``."""
     eef, rot = p.eef_pos, p.eef_mat
-    down = jnp.asarray(k.down, rot.dtype)
-    rel = rot @ down.T
-    hand_yaw = jnp.arctan2(rel[1, 0], rel[0, 0])
     grasp = handle + jnp.asarray(sk.offset)
-    yaw_grasp = expert._yaw_for_axis(jnp.asarray(sk.pinch), hand_yaw, k)
+    direction = jnp.asarray(sk.direction)
     phase, timer = s.phase, s.timer
-    # While turning, the hand's yaw goal runs ahead of where it is (s.offset[0]: the yaw at the close).
-    turned = s.offset[0] + sk.sign * (jnp.abs(sk.goal_q - q) + 0.3)
-    yaw_goal = jnp.where((phase == SkillPhase.WORK) & (sk.kind == "twist"), turned, yaw_grasp)
-    cy, sy = jnp.cos(yaw_goal), jnp.sin(yaw_goal)
-    rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ down
-    pull = jnp.asarray(sk.direction) * (0.05 if sk.kind == "pull" else 0.0)
-    targets = jnp.stack(
-        [
-            grasp.at[2].set(jnp.maximum(grasp[2] + cfg.hover, sk.approach_z)),  # APPROACH
-            grasp,  # DESCEND
-            grasp,  # CLOSE
-            eef + pull if sk.kind == "pull" else grasp,  # WORK
-            eef,  # RELEASE
-            eef + jnp.array([0.0, 0.0, 0.1]),  # RETREAT
-            eef,  # DONE
-        ]
-    )
+    if sk.kind == "pull":
+        rot_goal = jnp.asarray(sk.hand, rot.dtype)
+        hand_yaw = 0.0
+        front = grasp + PULL_STANDOFF * direction
+        over = jnp.linalg.norm((front - eef)[:2]) < PULL_OVER_TOL
+        approach = jnp.where(over, front, front.at[2].add(PULL_ABOVE))  # over it, then down
+        work = eef + 0.05 * direction
+        # Out in front of the opened handle, then up; turning down once half way up.
+        out = grasp + PULL_RETREAT * direction
+        risen = (phase == SkillPhase.RETREAT) & (eef[2] > grasp[2] + PULL_ABOVE / 2)
+        leaving = risen | ((eef - grasp) @ direction > PULL_RETREAT - PULL_OVER_TOL)
+        retreat = jnp.where(leaving, out.at[2].add(PULL_ABOVE), out)
+        rot_goal = jnp.where(risen, jnp.asarray(k.down if leave is None else leave, rot.dtype), rot_goal)
+    else:
+        down = jnp.asarray(k.down, rot.dtype)
+        rel = rot @ down.T
+        hand_yaw = jnp.arctan2(rel[1, 0], rel[0, 0])
+        yaw_grasp = expert._yaw_for_axis(jnp.asarray(sk.pinch), hand_yaw, k)
+        # While turning, the hand's yaw goal runs ahead of where it is (s.offset[0]: the yaw at the close).
+        turned = s.offset[0] + sk.sign * (jnp.abs(sk.goal_q - q) + 0.3)
+        yaw_goal = jnp.where(phase == SkillPhase.WORK, turned, yaw_grasp)
+        cy, sy = jnp.cos(yaw_goal), jnp.sin(yaw_goal)
+        rot_goal = jnp.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ down
+        front = approach = grasp.at[2].set(jnp.maximum(grasp[2] + cfg.hover, sk.approach_z))
+        work = grasp
+        retreat = front  # up over the lever
+    targets = jnp.stack([approach, grasp, grasp, work, eef, retreat, eef])  # by SkillPhase
     err = targets[phase] - eef
     rot_err = jnp.linalg.norm(rotations.rot_error(rot_goal, rot))
     timeout = timer >= cfg.phase_timeout
     grow = 1.0 + timer / cfg.tol_growth
     reached = sk.sign * (q - sk.goal_q) >= 0
+    # pull: the hand must be down in front of the handle; twist: over it (the height is the approach's)
+    to_front = front - eef
+    gap = jnp.linalg.norm(to_front) / 2 if sk.kind == "pull" else jnp.linalg.norm(to_front[:2])
+    arrived = (gap < grow * cfg.reach_tol) & (rot_err < grow * cfg.rot_tol)
     nxt = phase
-    nxt = jnp.where(
-        (phase == SkillPhase.APPROACH)
-        & (((jnp.linalg.norm(err[:2]) < grow * cfg.reach_tol) & (rot_err < grow * cfg.rot_tol)) | timeout),
-        SkillPhase.DESCEND,
-        nxt,
-    )
+    nxt = jnp.where((phase == SkillPhase.APPROACH) & (arrived | timeout), SkillPhase.DESCEND, nxt)
     nxt = jnp.where(
         (phase == SkillPhase.DESCEND) & ((jnp.linalg.norm(err) < grow * cfg.descend_tol) | timeout),
         SkillPhase.CLOSE,
@@ -491,10 +627,15 @@ def act_skill(
     nxt = jnp.where((phase == SkillPhase.WORK) & reached, SkillPhase.RELEASE, nxt)
     nxt = jnp.where((phase == SkillPhase.WORK) & ~reached & timeout, SkillPhase.APPROACH, nxt)  # slipped: again
     nxt = jnp.where((phase == SkillPhase.RELEASE) & (timer >= cfg.release_steps), SkillPhase.RETREAT, nxt)
-    nxt = jnp.where((phase == SkillPhase.RETREAT) & ((jnp.linalg.norm(err) < 0.02) | timeout), SkillPhase.DONE, nxt)
+    left = jnp.linalg.norm(err) < 0.02
+    if sk.kind == "pull":
+        left = left & (rot_err < grow * cfg.rot_tol)  # and turned down, for what comes next
+    nxt = jnp.where((phase == SkillPhase.RETREAT) & (left | timeout), SkillPhase.DONE, nxt)
     closing = (phase == SkillPhase.CLOSE) & (nxt == SkillPhase.WORK)
     offset = jnp.where(closing, jnp.array([hand_yaw, 0.0, 0.0]), s.offset)
-    limit = jnp.where(phase == SkillPhase.WORK, 0.5, jnp.where(phase == SkillPhase.DESCEND, cfg.descend_speed, 1.0))
+    limit = jnp.where(
+        phase == SkillPhase.WORK, SKILL_WORK_SPEED, jnp.where(phase == SkillPhase.DESCEND, cfg.descend_speed, 1.0)
+    )
     dpos = jnp.clip(cfg.pos_gain * err / OSC_POS_SCALE, -limit, limit)
     drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / OSC_ROT_SCALE, -1.0, 1.0)
     grip = jnp.where((phase == SkillPhase.CLOSE) | (phase == SkillPhase.WORK), 1.0, -1.0)
@@ -560,12 +701,117 @@ def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.Expert
     return u[jnp.argmax(score, axis=-1)]
 
 
+#: Body grasps: where along the target's long side the fingers may close, and how that is chosen.
+GRASP_SHIFTS = 9  # candidate grasp points, evenly from one end of the allowed range to the other
+GRASP_PAD_HALF = 0.01  # m: half a finger pad's width (~1.6 cm), which stays on the object
+GRASP_CLEARANCE = 0.02  # m: more room than this around the hand does not make a grasp point better
+GRASP_SHIFT_COST = 0.2  # m of clearance per m off the centre: prefer the centre among equals
+GRASP_SUPPORT = 0.005  # m: geoms whose top is this little above the target's bottom carry it
+GRASP_BELOW_TOP = 0.035  # m below the object's top: expert.act_one's body grasp height
+
+
+def grasp_shift(t: Tables, k: expert.TaskConsts, d, centre, yaw):
+    """(N, 3): where along its long side (world xy) a body grasp pinches the target (centre (N, 3),
+    yaw (N,) of its first box axis), from its centre: of :data:`GRASP_SHIFTS` points, the one whose
+    open hand (:attr:`Tables.hand_points`) has the most room from every other collision geom (up to
+    :data:`GRASP_CLEARANCE`) but what carries the target, nearest the centre among equals. A flat
+    box beside a tall bottle is taken at its far end, where the hand clears the bottle. Only an
+    elongated footprint is shifted (by at most its long half minus its narrow half: a can is not
+    pinched off-centre), keeping the pads on the object."""
+    n = centre.shape[0]
+    hx, hy, hz = k.half
+    narrow, long_ = (hy, hx) if hy <= hx else (hx, hy)
+    reach = max(0.0, min(long_ - narrow, long_ - GRASP_PAD_HALF))
+    c, sn = jnp.cos(yaw), jnp.sin(yaw)
+    ax = jnp.stack([c, sn], axis=-1)  # (N, 2) the box's first axis
+    ay = jnp.stack([-sn, c], axis=-1)
+    finger, along = (ay, ax) if hy <= hx else (ax, ay)  # as expert.act_one closes: across the narrow side
+    shifts = jnp.linspace(-reach, reach, GRASP_SHIFTS)  # (S,)
+    grasp_z = jnp.maximum(centre[:, 2], centre[:, 2] + hz - GRASP_BELOW_TOP)
+    base = jnp.concatenate([centre[:, :2], grasp_z[:, None]], axis=-1)  # (N, 3)
+    across = jnp.stack([-finger[:, 1], finger[:, 0]], axis=-1)
+    hp = jnp.asarray(t.hand_points)
+    offset_xy = hp[:, 0, None] * finger[:, None] + hp[:, 1, None] * across[:, None]  # (N, P, 2)
+    hand = jnp.concatenate([offset_xy, jnp.broadcast_to(hp[:, 2], (n, hp.shape[0]))[..., None]], axis=-1)
+    move = jnp.concatenate([shifts[None, :, None] * along[:, None], jnp.zeros((n, GRASP_SHIFTS, 1))], axis=-1)
+    points = (base[:, None, None] + move[:, :, None] + hand[:, None]).reshape(n, -1, 3)  # (N, S * P, 3)
+    g = jnp.asarray(t.obstacles)
+    geom_mat = jnp.reshape(d.geom_xmat, (n, -1, 3, 3))[:, g]
+    box = jnp.asarray(t.obstacle_box)
+    dist = jax.vmap(_box_distance, in_axes=(0, 0, 0, None))(points, d.geom_xpos[:, g], geom_mat, box)
+    top = d.geom_xpos[:, g, 2] + jnp.einsum("ngj,gj->ng", geom_mat[:, :, 2], box[:, 0])
+    top = top + jnp.einsum("ngj,gj->ng", jnp.abs(geom_mat[:, :, 2]), box[:, 1])
+    ignore = jnp.asarray(t.geom_track[t.obstacles] == k.target) | (top < (centre[:, 2] - hz + GRASP_SUPPORT)[:, None])
+    dist = jnp.where(ignore[:, None], jnp.inf, dist).reshape(n, GRASP_SHIFTS, -1).min(axis=-1)  # (N, S)
+    score = jnp.minimum(dist, GRASP_CLEARANCE) - GRASP_SHIFT_COST * jnp.abs(shifts)
+    best = shifts[jnp.argmax(score, axis=-1)]
+    return jnp.concatenate([best[:, None] * along, jnp.zeros((n, 1))], axis=-1)
+
+
+def _still_held(t: Tables, k: expert.TaskConsts, priv: Privileged, state: expert.ExpertState, new: expert.ExpertState):
+    """``new`` (expert.act_one's next state) unless it gave the carried target up as lost while
+    both fingers still touch it: a bowl pinched by its wall swings about the pinch while carried,
+    moving its centre past ``lost_dist`` from where the grasp held it (LIBERO-Spatial's bowl out of
+    the drawer). Then the carry goes on, from where the target now sits in the hand. Not while it
+    is lifted: an object sliding out of the fingers then is a poor grasp, better taken again."""
+    left = len(t.objects) + len(t.fixtures)
+    held = priv.touching[:, k.target, left] & priv.touching[:, k.target, left + 1]
+    carrying = (state.phase == expert.Phase.MOVE) | (state.phase == expert.Phase.LOWER)
+    keep = carrying & (new.phase == expert.Phase.APPROACH) & held
+    offset = priv.obj_pos[:, k.target] - priv.eef_pos
+    return new.replace(
+        phase=jnp.where(keep, state.phase, new.phase),
+        timer=jnp.where(keep, state.timer + 1, new.timer),
+        offset=jnp.where(keep[:, None], offset, new.offset),
+    )
+
+
+def _slide_out(sk: Skill, k: expert.TaskConsts, d, priv: Privileged, phase, cfg: expert.ExpertConfig):
+    """(N, 2): the action's xy added while the target is lifted (``phase``: expert.Phase) from under
+    the opened drawer (its footprint over the target's, its bottom above the target's top): out
+    along the pull until the target clears the drawer's front, so that it does not rise into it."""
+    obj, r = priv.obj_pos[:, k.target], max(k.half[:2])
+    handle = d.geom_xpos[:, sk.geom]
+    lo, hi = handle + jnp.asarray(sk.drawer_box[0]), handle + jnp.asarray(sk.drawer_box[1])
+    pull = jnp.asarray(sk.direction)
+    over = jnp.all((obj[:, :2] + r > lo[:, :2]) & (obj[:, :2] - r < hi[:, :2]), axis=-1)
+    below = obj[:, 2] + k.half[2] < lo[:, 2]
+    front = jnp.max(jnp.stack([lo, hi], -1) * pull[None, :, None], axis=-1).sum(-1)  # the box's front along the pull
+    need = front + DRAWER_PLACE_MARGIN - (obj @ pull - r)
+    slide = (phase == expert.Phase.LIFT) & over & below & (need > 0)
+    speed = jnp.clip(cfg.pos_gain * need / OSC_POS_SCALE, 0.0, cfg.carry_speed)
+    return jnp.where(slide, speed, 0.0)[:, None] * pull[:2]
+
+
+def _grasp_axis(task: Task, priv: Privileged):
+    """(N, 2): the world axis the fingers close along on the task's target (``expert.act_one``'s):
+    a rim grasp's direction (``priv.rim_dir``), else the narrow horizontal axis of the body."""
+    k = task.consts
+    if k.grasp == "rim":
+        return priv.rim_dir
+    yaw = rotations.quat_yaw(priv.obj_quat[:, k.target])
+    c, sn = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([-sn, c], -1) if k.half[1] <= k.half[0] else jnp.stack([c, sn], -1)
+
+
+DRAWER_PLACE_MARGIN = 0.01  # m: between an object placed in a drawer and the cabinet's frame
+
+
 def goal_position(
     task: Task, d, priv: Privileged, t: Tables | None = None, cfg: expert.ExpertConfig = CONFIG
 ) -> Privileged:
     """``priv`` with ``goal_pos`` (N, 3) (the goal site's position or the goal object's centre)
     and, for a rim grasp when ``t`` is given, ``rim_dir`` (:func:`rim_direction`)."""
-    if task.goal_kind == "site":
+    if task.chained and task.skill.kind == "pull":
+        # Into a drawer: past the frame's front by the object's half, inside the region (a drawer
+        # the hand pushed back a little while it went for the object still takes it).
+        sk, site = task.skill, d.site_xpos[:, task.goal_index]
+        pull, half = jnp.asarray(sk.direction), max(task.consts.half[:2])
+        past = jnp.clip(
+            sk.frame_front + half + DRAWER_PLACE_MARGIN - site @ pull, 0.0, sk.region_half - DRAWER_PLACE_MARGIN
+        )
+        priv = priv.replace(goal_pos=site + past[:, None] * pull)
+    elif task.goal_kind == "site":
         priv = priv.replace(goal_pos=d.site_xpos[:, task.goal_index])
     else:
         priv = priv.replace(goal_pos=priv.obj_pos[:, task.goal_index])
@@ -592,22 +838,70 @@ class _Data(NamedTuple):
 
 
 def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
-    """``act(d, contacts, expert_state) -> (actions (N, 7), expert_state)``, jitted."""
-    if task.skill is not None:
-        sk = task.skill
-        fn = jax.vmap(lambda p, q, h, s: act_skill(p, q, h, s, task.consts, sk, cfg))
+    """``act(d, contacts, expert_state) -> (actions (N, 7), expert_state)``, jitted. A chained task's
+    phase runs through :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`."""
+    k = task.consts
+    place = jax.vmap(lambda p, s: expert.act_one(p, s, k, cfg))
+
+    def pick_and_place(d, priv, state: expert.ExpertState):
+        priv = goal_position(task, d, priv, t, cfg)
+        if k.grasp == "rim":
+            action, new = place(priv, state)
+        else:
+            # A body grasp aims at the grasp point (grasp_shift) as if it were the target's centre, up
+            # to the close; from the grasp on, the object's offset in the hand is its centre's again.
+            yaw = rotations.quat_yaw(priv.obj_quat[:, k.target])
+            aiming = (state.phase <= expert.Phase.CLOSE)[:, None]
+            shift = jnp.where(aiming, grasp_shift(t, k, d, priv.obj_pos[:, k.target], yaw), 0.0)
+            action, new = place(priv.replace(obj_pos=priv.obj_pos.at[:, k.target].add(shift)), state)
+            grasped = ((state.phase == expert.Phase.CLOSE) & (new.phase == expert.Phase.LIFT))[:, None]
+            new = new.replace(offset=jnp.where(grasped, new.offset - shift, new.offset))
+        return action, _still_held(t, k, priv, state, new)
+
+    if task.skill is None:
 
         @jax.jit
         def act(d, contacts, state: expert.ExpertState):
-            return fn(privileged(t, d, contacts), d.qpos[:, sk.qpos], d.geom_xpos[:, sk.geom], state)
+            return pick_and_place(d, privileged(t, d, contacts), state)
 
         return act
-    fn = jax.vmap(lambda p, s: expert.act_one(p, s, task.consts, cfg))
+    sk = task.skill
+    skill = jax.vmap(lambda p, q, h, s: act_skill(p, q, h, s, k, sk, cfg))
+
+    def articulate(d, priv, state: expert.ExpertState):
+        return skill(priv, d.qpos[:, sk.qpos], d.geom_xpos[:, sk.geom], state)
+
+    if not task.chained:
+
+        @jax.jit
+        def act(d, contacts, state: expert.ExpertState):
+            return articulate(d, privileged(t, d, contacts), state)
+
+        return act
+
+    leave = jax.vmap(lambda p, s, q, h, r: act_skill(p, q, h, s, k, sk, cfg, r))
+    down = jnp.asarray(k.down)
 
     @jax.jit
     def act(d, contacts, state: expert.ExpertState):
-        priv = goal_position(task, d, privileged(t, d, contacts), t, cfg)
-        return fn(priv, state)
+        priv = privileged(t, d, contacts)
+        # The hand leaves the opened drawer turned for the grasp that comes next.
+        axis = _grasp_axis(task, goal_position(task, d, priv, t, cfg))
+        yaw = jax.vmap(lambda u: expert._yaw_for_axis(u, 0.0, k))(axis)
+        c, sn, z, o = jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw), jnp.ones_like(yaw)
+        turn = jnp.stack([jnp.stack([c, -sn, z], -1), jnp.stack([sn, c, z], -1), jnp.stack([z, z, o], -1)], -2)
+        a_skill, s_skill = leave(priv, state, d.qpos[:, sk.qpos], d.geom_xpos[:, sk.geom], turn @ down)
+        done = s_skill.phase == SkillPhase.DONE  # the skill is over: the pick-and-place starts
+        s_skill = s_skill.replace(
+            phase=jnp.where(done, CHAIN_PHASE, s_skill.phase), timer=jnp.where(done, 0, s_skill.timer)
+        )
+        a_place, s_place = pick_and_place(d, priv, state.replace(phase=state.phase - CHAIN_PHASE))
+        slide = _slide_out(sk, k, d, priv, state.phase - CHAIN_PHASE, cfg)
+        a_place = a_place.at[:, :2].set(jnp.clip(a_place[:, :2] + slide, -1.0, 1.0))
+        s_place = s_place.replace(phase=s_place.phase + CHAIN_PHASE)
+        first = state.phase < CHAIN_PHASE
+        pick = lambda a, b: jnp.where(jnp.reshape(first, (-1,) + (1,) * (a.ndim - 1)), a, b)  # noqa: E731
+        return pick(a_skill, a_place), jax.tree.map(pick, s_skill, s_place)
 
     return act
 
@@ -708,7 +1002,8 @@ def run_reference(
 
     Returns {"episodes": [...], "success": [...], "steps": [...], "actions": [(T_e, 7) arrays as
     executed, wait steps included], "phases": [(T_e - wait_steps,) the expert's phase before each
-    of its steps], "seconds"}.
+    of its steps (a chained task's: :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`)],
+    "seconds"}.
     """
     from envs_mjx import suites
 

@@ -1,17 +1,20 @@
 """envs_mjx.libero_expert: the expert's view of LIBERO's scenes. The tables read LIBERO's objects
 as they lie (a can on its side: its up axis is a body axis other than z), privileged() reads the
 grip site, fingers, contacts and goal from MuJoCo data, the task's constants come from the BDDL
-goal, and goals the expert does not solve are refused by name. C MuJoCo only (no MJX compile)."""
+goal (a drawer goal: a level pull of its handle, alone or before the place into the drawer; a body
+grasp moves along a flat box away from a neighbour), and goals the expert does not solve are refused
+by name. C MuJoCo only (no MJX compile)."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import mujoco
 import numpy as np
 import pytest
 
-from envs_mjx import expert, libero_data, libero_expert
+from envs_mjx import expert, libero_data, libero_expert, rotations
 
 pytestmark = pytest.mark.needs_assets
 
@@ -51,9 +54,7 @@ def test_privileged_reads_the_hand_goal_and_contacts():
     p = _priv(t, task, d)
     np.testing.assert_allclose(np.asarray(p.eef_pos[0]), d.site_xpos[m.site("gripper0_grip_site").id], atol=1e-6)
     np.testing.assert_allclose(np.asarray(p.fingers[0]), d.qpos[t.finger_qpos], atol=1e-6)
-    np.testing.assert_allclose(
-        np.asarray(p.goal_pos[0]), d.site_xpos[m.site("basket_1_contain_region").id], atol=1e-6
-    )
+    np.testing.assert_allclose(np.asarray(p.goal_pos[0]), d.site_xpos[m.site("basket_1_contain_region").id], atol=1e-6)
     assert np.abs(np.asarray(p.eef_vel)).max() < 1e-6  # LIBERO's initial states are at rest
     touching = np.asarray(p.touching[0])
     assert (touching == touching.T).all()
@@ -90,8 +91,89 @@ def test_expert_aims_at_the_target_first():
 
 
 def test_unsupported_goals_are_refused_by_name():
-    with pytest.raises(libero_expert.UnsupportedGoal, match="open"):
-        libero_expert.setup("libero_goal", 0)  # open the middle drawer: not solved yet
+    """A region in a part that is no drawer (the stove's cook region) is not opened: refused, named."""
+    scene, _, _ = libero_expert.setup("libero_goal", 3)
+    m = scene.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    with pytest.raises(libero_expert.UnsupportedGoal, match="flat_stove_1_cook_region"):
+        libero_expert._drawer_skill(scene, d, m.site("flat_stove_1_cook_region").id)
+
+
+def test_open_the_drawer_is_a_level_pull_of_its_handle():
+    scene, _, task = libero_expert.setup("libero_goal", 0)  # open the middle drawer
+    sk, m = task.skill, scene.model
+    assert task.goal_kind == "none" and not task.chained
+    assert sk.kind == "pull" and m.body(m.geom_bodyid[sk.geom]).name == "wooden_cabinet_1_cabinet_middle"
+    # LIBERO's Open of a wooden cabinet: its slide joint below -0.14 m (drawers slide out negative).
+    assert sk.sign == -1.0 and sk.goal_q < -0.14
+    # The hand points level into the cabinet (its z against the pull), fingers closing vertically.
+    hand = np.asarray(sk.hand)
+    np.testing.assert_allclose(hand[:, 2], -np.asarray(sk.direction), atol=1e-9)
+    np.testing.assert_allclose(np.abs(hand[:, 0]), [0, 0, 1], atol=1e-9)
+    assert np.linalg.det(hand) == pytest.approx(1.0)
+    assert sk.offset[2] == pytest.approx(libero_expert.PULL_RISE)
+
+
+def test_put_in_the_drawer_opens_it_first():
+    scene, t, task = libero_expert.setup("libero_goal", 3)  # open the top drawer and put the bowl inside
+    sk, m = task.skill, scene.model
+    assert task.chained and task.goal_kind == "site"
+    assert t.objects[task.consts.target] == "akita_black_bowl_1" and task.consts.grasp == "rim"
+    assert m.body(m.geom_bodyid[sk.geom]).name == "wooden_cabinet_1_cabinet_top" and sk.goal_q < -0.14
+    # The bowl is aimed past the cabinet's front (its top covers the drawer's back), inside the region.
+    assert sk.frame_front > -np.inf and 0.05 < sk.region_half < 0.1
+    init = libero_data.init_states("libero_goal", scene.stem)[0]
+    d = mujoco.MjData(m)
+    d.qpos[:] = init[1 : 1 + m.nq]
+    d.qpos[sk.qpos] = -0.10  # the drawer pulled open, less than the pull does: the aim moves out
+    mujoco.mj_forward(m, d)
+    p = _priv(t, task, d)
+    pull = np.asarray(sk.direction)
+    aim = float(np.asarray(p.goal_pos[0]) @ pull)
+    site = float(d.site_xpos[task.goal_index] @ pull)
+    assert aim >= sk.frame_front + max(task.consts.half[:2]) - 1e-6
+    assert site + 0.01 < aim <= site + sk.region_half
+
+
+def test_chained_policy_starts_with_the_pull():
+    """A chained task's first action heads for the drawer's handle, not for the bowl."""
+    scene, t, task = libero_expert.setup("libero_goal", 3)
+    m = scene.model
+    init = libero_data.init_states("libero_goal", scene.stem)[0]
+    d = mujoco.MjData(m)
+    d.qpos[:] = init[1 : 1 + m.nq]
+    mujoco.mj_forward(m, d)
+    act = libero_expert.make_policy(t, task)
+    a, es = act(libero_expert._batched(d), libero_expert.mujoco_contacts(d), expert.init_state(1))
+    a = np.asarray(a[0])
+    to_handle = d.geom_xpos[task.skill.geom] - d.site_xpos[t.grip_site]
+    assert a[6] == -1.0 and np.dot(a[:2], to_handle[:2]) > 0
+    assert int(es.phase[0]) == libero_expert.SkillPhase.APPROACH < libero_expert.CHAIN_PHASE
+
+
+def test_body_grasp_moves_along_the_box_away_from_a_neighbour():
+    """LIBERO-Object's cream cheese (a flat box) beside a tall bottle: the grasp point moves along
+    the box's long side, away from the bottle, by at most its long half minus its narrow half."""
+    scene, t, task = libero_expert.setup("libero_object", 1)
+    m, k = scene.model, task.consts
+    init = libero_data.init_states("libero_object", scene.stem)[1]
+    d = mujoco.MjData(m)
+    d.qpos[:] = init[1 : 1 + m.nq]
+    mujoco.mj_forward(m, d)
+    b = libero_expert._batched(d)
+    p = libero_expert.privileged(t, b, libero_expert.mujoco_contacts(d))
+    centre = np.asarray(p.obj_pos[0, k.target])
+    yaw = rotations.quat_yaw(p.obj_quat[:, k.target])
+    shift = np.asarray(libero_expert.grasp_shift(t, k, b, p.obj_pos[:, k.target], yaw)[0])
+    bottle = np.asarray(p.obj_pos[0, t.objects.index("tomato_sauce_1")])
+    hx, hy, _ = k.half
+    assert shift[2] == 0 and 0 < np.linalg.norm(shift) <= hx - hy + 1e-6
+    assert np.linalg.norm((centre + shift - bottle)[:2]) > np.linalg.norm((centre - bottle)[:2])
+    # A can is never pinched off its axis.
+    can = dataclasses.replace(k, target=t.objects.index("alphabet_soup_1"), half=tuple(t.box_half[2]))
+    pos = p.obj_pos[:, can.target]
+    assert np.abs(np.asarray(libero_expert.grasp_shift(t, can, b, pos, yaw))).max() == 0
 
 
 def test_turn_on_the_stove_is_a_twist_of_its_lever():
@@ -103,3 +185,25 @@ def test_turn_on_the_stove_is_a_twist_of_its_lever():
     # The lever is long along world x: the fingers pinch across it, along y.
     assert abs(sk.pinch[1]) == 1.0
     assert sk.approach_z > scene.model.geom_aabb[sk.geom, 5]
+
+
+def test_a_carried_object_is_given_up_only_when_it_left_the_fingers():
+    """expert.act_one gives a carried object up once it moved lost_dist in the hand; a bowl pinched
+    by its wall swings that far while both fingers still hold it: the carry goes on, re-anchored."""
+    _, t, task, d = _object0()
+    k = task.consts
+    p = _priv(t, task, d)
+    left = len(t.objects) + len(t.fixtures)
+    held = np.zeros(p.touching.shape, bool)
+    held[0, k.target, [left, left + 1]] = held[0, [left, left + 1], k.target] = True
+    state = expert.ExpertState(
+        phase=np.array([expert.Phase.MOVE]), timer=np.array([5]), offset=np.zeros((1, 3)), grasp_z=np.zeros(1)
+    )
+    lost = state.replace(phase=np.array([expert.Phase.APPROACH]), timer=np.array([0]))
+    kept = libero_expert._still_held(t, k, p.replace(touching=held), state, lost)
+    assert int(kept.phase[0]) == expert.Phase.MOVE and int(kept.timer[0]) == 6
+    np.testing.assert_allclose(np.asarray(kept.offset[0]), np.asarray(p.obj_pos[0, k.target] - p.eef_pos[0]), atol=1e-6)
+    one_finger = held.copy()
+    one_finger[0, k.target, left + 1] = one_finger[0, left + 1, k.target] = False
+    gone = libero_expert._still_held(t, k, p.replace(touching=one_finger), state, lost)
+    assert int(gone.phase[0]) == expert.Phase.APPROACH
