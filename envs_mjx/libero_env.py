@@ -71,7 +71,18 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from mujoco import mjx
 
 from envs_mjx import images as images_mod
-from envs_mjx import libero_data, libero_obs, libero_place, libero_predicates, libero_scene, osc, reference, suites
+from envs_mjx import (
+    libero_data,
+    libero_expert,
+    libero_obs,
+    libero_place,
+    libero_predicates,
+    libero_scene,
+    osc,
+    perturb,
+    reference,
+    suites,
+)
 from envs_mjx.replay import NACONMAX, NJMAX, check_assets
 
 __all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables"]
@@ -401,8 +412,6 @@ class LiberoEnv:
         """(``libero_expert.Tables``, ``libero_expert.Task``) of this scene, read from initial
         state 0: the privileged view the rule teacher, the perturbations and the scripted policies
         share. ValueError for a goal that is not a single pick-and-place (In / On)."""
-        from envs_mjx import libero_expert  # it runs this env; import it when first asked
-
         t = libero_expert.tables(self.scene, self._init_states[0])
         task = libero_expert.task_consts(self.scene, t, self._init_states[0])
         if task.skill is not None:
@@ -419,8 +428,6 @@ class LiberoEnv:
         return self._privileged(state)
 
     def _privileged_of(self, state: LiberoState):
-        from envs_mjx import libero_expert
-
         t, task = self.expert_view
         d = state.data
         priv = libero_expert.privileged(t, d, libero_expert.mjx_contacts(d))
@@ -443,8 +450,6 @@ class LiberoEnv:
     def shift_geometry(self, cfg):
         """What ``envs_mjx.perturb`` needs to move this task's target and goal. LIBERO's fixtures
         are static bodies, so a goal on a fixture (stove, cabinet) cannot be shifted."""
-        from envs_mjx import perturb
-
         t, task = self.expert_view
         sc, m = self.scene, self.scene.model
         owner = sc.goal_owner
@@ -473,11 +478,12 @@ def check_closed_loop(suite: str, tasks, conditions=()) -> None:
     """ValueError unless the closed loop (``corrector.loop`` with ``perturb``, the rule teacher and
     the scripted policies) runs these tasks of LIBERO's scenes under these conditions: a single
     pick-and-place goal each, and, where a condition shifts the goal, a receptacle that can move
-    (LIBERO's fixtures and table regions are static). Reads the BDDL goals only (``libero_scene.build``)."""
+    (LIBERO's fixtures and table regions are static). Builds each scene and reads its goal as the
+    expert does (C MuJoCo, no compile)."""
     bad, static = [], []
     for task in tasks:
         sc = libero_scene.build(suite, task)
-        if sc.target is None or not _pick_and_place(sc):
+        if not _pick_and_place(sc):
             bad.append(str(task))
         elif sc.goal_owner not in sc.objects:
             static.append(str(task))
@@ -487,7 +493,7 @@ def check_closed_loop(suite: str, tasks, conditions=()) -> None:
             "put it in a closed drawer): "
             "the closed loop runs pick-and-place tasks; leave them out of --tasks"
         )
-    shifts = [c for c in conditions if c in ("goal_shift", "combined")]
+    shifts = [c for c in conditions if perturb.shifts_goal(c)]
     if static and shifts:
         raise ValueError(
             f"{suite} task(s) {', '.join(static)} put the object on a fixture or a table region, which LIBERO "
@@ -497,8 +503,6 @@ def check_closed_loop(suite: str, tasks, conditions=()) -> None:
 
 def _pick_and_place(sc: libero_scene.LiberoScene) -> bool:
     """Whether the expert sees a plain pick-and-place (no drawer to open first, no knob)."""
-    from envs_mjx import libero_expert
-
     init = libero_data.init_states(sc.suite, sc.stem)[0]
     try:
         return libero_expert.task_consts(sc, libero_expert.tables(sc, init), init).skill is None
@@ -509,8 +513,6 @@ def _pick_and_place(sc: libero_scene.LiberoScene) -> bool:
 def _footprint_radius(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> float:
     """The largest horizontal distance from ``body`` to a corner of its subtree's collision box [m]
     (a fixture: its body frame is upright)."""
-    from envs_mjx import libero_expert
-
     centre, half = libero_expert.collision_box(m, d, body)
     return float(np.linalg.norm(np.abs(centre[:2]) + half[:2]))
 

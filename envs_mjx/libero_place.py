@@ -434,33 +434,36 @@ def workspace(scene, floor_margin: float, table_margin: float) -> tuple:
     if not np.isfinite(lo).all():
         raise ValueError(f"{scene.stem}: no placement region in :init to take the workspace from")
     lo, hi = lo - floor_margin, hi + floor_margin
-    m = scene.model
-    if "table" in scene.spec.fixtures.values():
-        top = _table_top(m)
+    top = _table_top(scene)
+    if top is not None:
         lo, hi = np.maximum(lo, top[0] + table_margin), np.minimum(hi, top[1] - table_margin)
     return tuple(float(v) for v in lo), tuple(float(v) for v in hi)
 
 
 def surface_z(scene) -> float:
     """Height [m, world] of the surface a scene's objects rest on: the table top, else the floor."""
+    top = _table_top(scene)
+    if top is not None:
+        return top[2]
     m = scene.model
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    if "table" in scene.spec.fixtures.values():
-        g = m.geom("table_collision").id
-        return float(d.geom_xpos[g, 2] + m.geom_size[g, 2])
     return float(d.geom_xpos[m.geom("floor").id, 2])
 
 
-def _table_top(m: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
-    """(lo, hi) xy [m, world] of the table's collision box (LIBERO's ``table_collision``)."""
+def _table_top(scene) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(lo, hi) xy and the height [m, world] of the table's collision box (LIBERO's
+    ``table_collision``); None for a scene without a table."""
+    if "table" not in scene.spec.fixtures.values():
+        return None
+    m = scene.model
     g = m.geom("table_collision").id
     if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_BOX:
         raise ValueError("the table's collision geom is not a box")
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
-    half = np.abs(d.geom_xmat[g].reshape(3, 3)[:2, :2]) @ m.geom_size[g, :2]
-    return d.geom_xpos[g, :2] - half, d.geom_xpos[g, :2] + half
+    half = np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g]
+    return d.geom_xpos[g, :2] - half[:2], d.geom_xpos[g, :2] + half[:2], float(d.geom_xpos[g, 2] + half[2])
 
 
 def _sample_main(rng, plan: _Plan, placed: dict) -> None:

@@ -151,6 +151,11 @@ def outcome_counts(outcomes) -> dict:
     return {Shift(v).name.lower(): int((outcomes == v).sum()) for v in np.unique(outcomes) if v != Shift.OFF}
 
 
+def shifts_goal(name: str) -> bool:
+    """Whether condition `name` moves the goal receptacle (ValueError for an unknown one)."""
+    return bool(_FLAGS[condition_index(name)][2])
+
+
 def condition_index(name: str) -> int:
     if name not in CONDITIONS:
         raise ValueError(f"unknown perturbation condition {name!r}; choose from {', '.join(CONDITIONS)}")
@@ -199,7 +204,7 @@ class Perturber:
     def check(self, conditions) -> None:
         """Raises ValueError for conditions this task cannot run (host side, before a run)."""
         for name in conditions:
-            if _FLAGS[condition_index(name)][2] and not self.can_shift_goal:
+            if shifts_goal(name) and not self.can_shift_goal:
                 raise ValueError(
                     f"{self.geo.task}: goal {self.geo.goal!r} has no receptacle the protocol can move (an "
                     f"arena region, or a fixture the scene holds static), so {name!r} cannot shift it; use "

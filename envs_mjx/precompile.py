@@ -40,7 +40,7 @@ import subprocess
 import sys
 import time
 
-from envs_mjx import cli, images
+from envs_mjx import cli, images, suites
 
 DEFAULT_ARCH = 90  # H100 and H200
 RENDER_RES = (images.VERIFIER_RES, images.POLICY_RENDER)  # the verifier's views, the policy cameras
@@ -52,7 +52,7 @@ def touch_task(suite: str, task: int, res=RENDER_RES) -> None:
     import jax
     import jax.numpy as jnp
 
-    from envs_mjx import scene, suites
+    from envs_mjx import scene
     from envs_mjx.env import Env
 
     env = Env(scene.build_scene(suites.load(suite, task)), nworld=2)
@@ -83,35 +83,7 @@ def touch_libero_task(suite: str, task: int, res=RENDER_RES) -> None:
 TOUCH = {"primitive": touch_task, "libero": touch_libero_task}
 #: `--suites` when not given: the stand-in's two suites; LIBERO-Object of LIBERO's scenes.
 DEFAULT_SUITES = {"primitive": "libero_object,libero_spatial", "libero": "libero_object"}
-#: The suites `LiberoEnv` builds (LIBERO's floor and tabletop scenes).
-LIBERO_SUITES = ("libero_object", "libero_spatial", "libero_goal")
-
-
-def task_list(scenes: str, suite: str, spec: str | None) -> list[int]:
-    """`--tasks` of `suite` ('0,3'; None: every task) -> task indices in LIBERO's order. LIBERO's
-    scenes also take BDDL stems. ValueError for an unknown suite or task, FileNotFoundError
-    (saying what to fetch) where LIBERO's assets are not cached."""
-    from envs_mjx import suites
-
-    if scenes == "primitive":
-        if suite not in suites.SUITES:
-            raise ValueError(
-                f"unknown suite {suite!r}; the stand-in scenes build {', '.join(suites.SUITES)} (LIBERO's own "
-                f"scenes, {', '.join(LIBERO_SUITES)}: --scenes libero)"
-            )
-        return suites.parse_task_list(suite, spec)
-    from envs_mjx import libero_data, reference, replay
-
-    if suite not in LIBERO_SUITES:
-        raise ValueError(f"--scenes libero: unknown suite {suite!r}; LiberoEnv builds {', '.join(LIBERO_SUITES)}")
-    if not replay.assets_available():
-        raise FileNotFoundError(
-            f"--scenes libero: LIBERO's assets or robosuite's robot models are not cached; fetch them with "
-            f"{replay.FETCH_ASSETS} (~550 MB)"
-        )
-    if not spec:
-        return list(range(len(libero_data.task_order(suite))))
-    return [reference.resolve_task(suite, t)[0] for t in spec.split(",") if t.strip()]
+LIBERO_SUITES, task_list = suites.LIBERO_SUITES, suites.task_list  # the suites and --tasks of both scenes
 
 
 def loaded_modules() -> list:

@@ -54,6 +54,37 @@ def add_scene_arguments(parser) -> None:
     )
 
 
+#: The suites `LiberoEnv` builds (LIBERO's floor and tabletop scenes).
+LIBERO_SUITES = ("libero_object", "libero_spatial", "libero_goal")
+
+
+def task_list(scenes: str, suite: str, spec: str | None) -> list[int]:
+    """`--tasks` of `suite` ('0,3'; None: every task) -> task indices in LIBERO's order. LIBERO's
+    scenes also take BDDL stems. ValueError for an unknown suite or task, FileNotFoundError
+    (saying what to fetch) where LIBERO's assets are not cached."""
+    if scenes == "primitive":
+        if suite not in SUITES:
+            raise ValueError(
+                f"unknown suite {suite!r}; the stand-in scenes build {', '.join(SUITES)} (LIBERO's own "
+                f"scenes, {', '.join(LIBERO_SUITES)}: --scenes libero)"
+            )
+        return parse_task_list(suite, spec)
+    from envs_mjx import libero_data, reference, replay
+
+    if suite not in LIBERO_SUITES:
+        raise ValueError(
+            f"--scenes libero: unknown suite {suite!r}; LiberoEnv builds {', '.join(LIBERO_SUITES)} of LIBERO's suites"
+        )
+    if not replay.assets_available():
+        raise FileNotFoundError(
+            f"--scenes libero: LIBERO's assets or robosuite's robot models are not cached; fetch them with "
+            f"{replay.FETCH_ASSETS} (~550 MB)"
+        )
+    if not spec:
+        return list(range(len(libero_data.task_order(suite))))
+    return [reference.resolve_task(suite, t)[0] for t in spec.split(",") if t.strip()]
+
+
 def check_scene_arguments(args) -> None:
     """ValueError for ``--init-states`` other than LIBERO's without ``--scenes libero``."""
     if args.scenes != "libero" and args.init_states != "libero":
@@ -133,10 +164,9 @@ def load(suite: str, task: int | str) -> bddl.TaskSpec:
     return bddl.load_task(suite, task)
 
 
-def parse_task_list(suite: str, spec: str | None, count: int | None = None) -> list[int]:
-    """'0,3' -> [0, 3]; None -> all tasks of the suite (``count`` of them; None: this module's
-    suite of that name, which validates the name)."""
-    n = len(get_suite(suite).tasks) if count is None else int(count)
+def parse_task_list(suite: str, spec: str | None) -> list[int]:
+    """'0,3' -> [0, 3]; None -> all tasks of the suite."""
+    n = len(get_suite(suite).tasks)
     if not spec:
         return list(range(n))
     try:

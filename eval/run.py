@@ -229,24 +229,17 @@ def make_plan(
     scenes: str = "primitive",
 ) -> Plan:
     """Validated grid; ConfigError says what was wrong. `scenes` "libero": the suites and task
-    indices are LIBERO's (``libero_data``), LIBERO-Goal included."""
-    from envs_mjx import libero_data, perturb
+    indices are LIBERO's (`suites.task_list`), LIBERO-Goal included."""
+    from envs_mjx import perturb
 
     try:
         names = [s.strip() for s in suites.split(",") if s.strip()]
         if not names:
             raise ValueError("no suite given; pass e.g. --suites libero_object")
-        if scenes == "libero":
-            for s in names:
-                if s not in libero_data.SUITES:
-                    raise ValueError(f"unknown suite {s!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
-            count = {s: len(libero_data.task_order(s)) for s in names}
-        else:
-            count = {s: None for s in names}
-        task_lists = {s: suites_mod.parse_task_list(s, tasks, count[s]) for s in names}  # validates the suite too
+        task_lists = {s: suites_mod.task_list(scenes, s, tasks) for s in names}  # validates the suite too
         conds = perturb.parse_conditions(conditions)
         cfgs = monitors.check_configs([c.strip() for c in configs.split(",") if c.strip()])
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:
         raise ConfigError(str(e)) from None
     if episodes < 1:
         raise ConfigError(f"--episodes-per-condition must be >= 1, got {episodes}")

@@ -204,18 +204,14 @@ def main(argv=None) -> int:
     from corrector.policy import PolicyError
     from corrector.policy.registry import from_spec
     from envs_mjx import env as env_mod
-    from envs_mjx import libero_data, perturb, suites
+    from envs_mjx import perturb, suites
     from envs_mjx.env import pick_devices
 
     with cli.bad_input(ValueError, FileNotFoundError, PolicyError):
-        libero = args.scenes == "libero"
-        if libero and args.suite not in libero_data.SUITES:
-            raise ValueError(f"unknown suite {args.suite!r}; LIBERO's suites are {', '.join(libero_data.SUITES)}")
+        tasks = suites.task_list(args.scenes, args.suite, args.tasks)
         cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite, args.max_steps))
-        count = len(libero_data.task_order(args.suite)) if libero else None
-        tasks = suites.parse_task_list(args.suite, args.tasks, count)
         conditions = perturb.parse_conditions(args.conditions)
-        if libero:
+        if args.scenes == "libero":
             from envs_mjx import libero_env
 
             libero_env.check_closed_loop(args.suite, tasks, conditions)
