@@ -666,6 +666,17 @@ def _box_distance(points, centre, mat, box):
     return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
+def _obstacle_distance(t: Tables, d, points):
+    """(distance (N, P, G) from points (N, P, 3) to every obstacle geom's box, negative inside,
+    the geoms' rotations (N, G, 3, 3))."""
+    g = jnp.asarray(t.obstacles)
+    geom_mat = jnp.reshape(d.geom_xmat, (points.shape[0], -1, 3, 3))[:, g]
+    dist = jax.vmap(_box_distance, in_axes=(0, 0, 0, None))(
+        points, d.geom_xpos[:, g], geom_mat, jnp.asarray(t.obstacle_box)
+    )
+    return dist, geom_mat
+
+
 def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG):
     """(N, 2): of :data:`RIM_DIRECTIONS` directions around the target's rim (centre (N, 3)), the one
     whose outer finger and hand have the most room from every other collision geom (up to
@@ -688,11 +699,7 @@ def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.Expert
         ],
         axis=-1,
     ).reshape(n, -1, 3)
-    g = jnp.asarray(t.obstacles)
-    geom_mat = jnp.reshape(d.geom_xmat, (n, -1, 3, 3))[:, g]
-    dist = jax.vmap(_box_distance, in_axes=(0, 0, 0, None))(
-        points, d.geom_xpos[:, g], geom_mat, jnp.asarray(t.obstacle_box)
-    )
+    dist, _ = _obstacle_distance(t, d, points)
     own = jnp.asarray(t.geom_track[t.obstacles] == k.target)  # the target's own geoms never block
     dist = jnp.where(own, jnp.inf, dist).reshape(n, RIM_DIRECTIONS, -1).min(axis=-1)  # (N, A)
     to_robot = jnp.asarray(k.robot_xy) - centre[:, :2]
@@ -735,10 +742,8 @@ def grasp_shift(t: Tables, k: expert.TaskConsts, d, centre, yaw):
     hand = jnp.concatenate([offset_xy, jnp.broadcast_to(hp[:, 2], (n, hp.shape[0]))[..., None]], axis=-1)
     move = jnp.concatenate([shifts[None, :, None] * along[:, None], jnp.zeros((n, GRASP_SHIFTS, 1))], axis=-1)
     points = (base[:, None, None] + move[:, :, None] + hand[:, None]).reshape(n, -1, 3)  # (N, S * P, 3)
-    g = jnp.asarray(t.obstacles)
-    geom_mat = jnp.reshape(d.geom_xmat, (n, -1, 3, 3))[:, g]
-    box = jnp.asarray(t.obstacle_box)
-    dist = jax.vmap(_box_distance, in_axes=(0, 0, 0, None))(points, d.geom_xpos[:, g], geom_mat, box)
+    dist, geom_mat = _obstacle_distance(t, d, points)
+    g, box = jnp.asarray(t.obstacles), jnp.asarray(t.obstacle_box)
     top = d.geom_xpos[:, g, 2] + jnp.einsum("ngj,gj->ng", geom_mat[:, :, 2], box[:, 0])
     top = top + jnp.einsum("ngj,gj->ng", jnp.abs(geom_mat[:, :, 2]), box[:, 1])
     ignore = jnp.asarray(t.geom_track[t.obstacles] == k.target) | (top < (centre[:, 2] - hz + GRASP_SUPPORT)[:, None])
@@ -844,15 +849,21 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     place = jax.vmap(lambda p, s: expert.act_one(p, s, k, cfg))
 
     def pick_and_place(d, priv, state: expert.ExpertState):
-        priv = goal_position(task, d, priv, t, cfg)
+        """``priv``: with the goal (:func:`goal_position`)."""
         if k.grasp == "rim":
             action, new = place(priv, state)
         else:
             # A body grasp aims at the grasp point (grasp_shift) as if it were the target's centre, up
             # to the close; from the grasp on, the object's offset in the hand is its centre's again.
-            yaw = rotations.quat_yaw(priv.obj_quat[:, k.target])
             aiming = (state.phase <= expert.Phase.CLOSE)[:, None]
-            shift = jnp.where(aiming, grasp_shift(t, k, d, priv.obj_pos[:, k.target], yaw), 0.0)
+
+            def aim():
+                yaw = rotations.quat_yaw(priv.obj_quat[:, k.target])
+                return grasp_shift(t, k, d, priv.obj_pos[:, k.target], yaw)
+
+            # Skipped once no world aims any more: the search over grasp points is the costly part.
+            zero = jnp.zeros_like(priv.obj_pos[:, k.target])
+            shift = jnp.where(aiming, jax.lax.cond(jnp.any(aiming), aim, lambda: zero), 0.0)
             action, new = place(priv.replace(obj_pos=priv.obj_pos.at[:, k.target].add(shift)), state)
             grasped = ((state.phase == expert.Phase.CLOSE) & (new.phase == expert.Phase.LIFT))[:, None]
             new = new.replace(offset=jnp.where(grasped, new.offset - shift, new.offset))
@@ -862,7 +873,7 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
 
         @jax.jit
         def act(d, contacts, state: expert.ExpertState):
-            return pick_and_place(d, privileged(t, d, contacts), state)
+            return pick_and_place(d, goal_position(task, d, privileged(t, d, contacts), t, cfg), state)
 
         return act
     sk = task.skill
@@ -884,9 +895,9 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
 
     @jax.jit
     def act(d, contacts, state: expert.ExpertState):
-        priv = privileged(t, d, contacts)
+        priv = goal_position(task, d, privileged(t, d, contacts), t, cfg)
         # The hand leaves the opened drawer turned for the grasp that comes next.
-        axis = _grasp_axis(task, goal_position(task, d, priv, t, cfg))
+        axis = _grasp_axis(task, priv)
         yaw = jax.vmap(lambda u: expert._yaw_for_axis(u, 0.0, k))(axis)
         c, sn, z, o = jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw), jnp.ones_like(yaw)
         turn = jnp.stack([jnp.stack([c, -sn, z], -1), jnp.stack([sn, c, z], -1), jnp.stack([z, z, o], -1)], -2)
