@@ -4,6 +4,7 @@ import json
 import os
 import types
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -94,6 +95,138 @@ def test_risk_labels_horizon_and_exclusion():
     want = np.where(t < 10, 0, np.where(t < 20, -1, np.where(t <= 30, 1, 0)))
     np.testing.assert_array_equal(lab, want)
     np.testing.assert_array_equal(dataset.stage_targets(np.array([0, 4, 5, 6])), [0, 4, -1, -1])
+
+
+def test_onset_labels_run_from_the_observable_onset_to_recovery():
+    from corrector.stages import Stage
+    from corrector.teacher import Failure
+
+    A, L, G, M, P, S = (
+        int(x) for x in (Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.MOVE, Stage.PLACE, Stage.SUCCESS)
+    )
+    stage = np.array([A, A, A, A, L, L, G, G, M, A, A, L, G, M, P, P, P, S])
+    failure = np.zeros(len(stage), np.int8)
+    failure[2] = Failure.TARGET_MOVED  # the shift shows at sample 2; nothing before it is positive
+    failure[7] = Failure.TIMEOUT  # a timer, not an observable onset
+    failure[9] = Failure.DROPPED  # back to APPROACH; positive until the re-reach aligns (sample 11)
+    failure[15] = Failure.MISPLACED  # positive until SUCCESS
+    want = [0, 0, 1, 1, 0, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0, 1, 1, 0]
+    np.testing.assert_array_equal(dataset.onset_labels(failure, stage), want)
+    ep = dataset.Episode(
+        "k",
+        0,
+        0,
+        "combined",
+        "no_assist",
+        True,
+        np.zeros((18, 123), np.float32),
+        stage,
+        failure,
+        2 * np.arange(1, 19, dtype=np.int32),
+        seed=3,
+    )
+    np.testing.assert_array_equal(ep.onsets(), [6, 20, 32])  # env steps of samples 2, 9, 15
+    part = dataset.make_part([ep], dataset.WindowConfig(labels="onset"))
+    np.testing.assert_array_equal(part.risk, want)
+    np.testing.assert_array_equal(part.t, ep.t)
+    np.testing.assert_array_equal(part.padded(part.risk, -1)[0], want)
+    with pytest.raises(ValueError, match="unknown label rule 'early'"):
+        dataset.WindowConfig(labels="early")
+
+
+def _episodes(tasks, seeds):
+    z = np.zeros(4, np.int8)
+    return [
+        dataset.Episode(
+            f"e{i}",
+            int(k),
+            i,
+            "clean",
+            "no_assist",
+            True,
+            np.zeros((4, 123), np.float32),
+            z,
+            z,
+            2 * np.arange(1, 5, dtype=np.int32),
+            seed=int(s),
+        )
+        for i, (k, s) in enumerate(zip(tasks, seeds))
+    ]
+
+
+def test_split_by_seed_and_by_task():
+    # ten tasks sharing seeds 0..5: a seed split keeps every seed's episodes in one part
+    eps = _episodes(np.repeat(np.arange(10), 6), np.tile(np.arange(6), 10))
+    parts = dataset.split_indices(eps, dataset.WindowConfig(split_by="seed"))
+    seeds = [{eps[i].seed for i in p} for p in parts]
+    assert (
+        sum(len(p) for p in parts) == 60
+        and all(seeds)
+        and not (seeds[0] & seeds[1] or seeds[0] & seeds[2] or seeds[1] & seeds[2])
+    )
+    # by task: tasks 8 and 9 held out whole, the rest split by seed into train and validation
+    eps = _episodes(np.repeat(np.arange(10), 6), np.arange(60))
+    tr, va, te = dataset.split_indices(eps, dataset.WindowConfig(split_by="task", test_tasks=(8, 9)))
+    assert {eps[i].task for i in te} == {8, 9} and not {eps[i].task for i in (*tr, *va)} & {8, 9}
+    assert len(tr) + len(va) == 48 and 0.7 < len(tr) / 48 < 0.8
+    drawn = dataset.split_indices(eps, dataset.WindowConfig(split_by="task"))[2]
+    assert len({eps[i].task for i in drawn}) == dataset.HELD_OUT_TASKS
+    with pytest.raises(dataset.DatasetError, match="held-out tasks \\[11\\]"):
+        dataset.split_indices(eps, dataset.WindowConfig(split_by="task", test_tasks=(11,)))
+    with pytest.raises(dataset.DatasetError, match="2 distinct seed"):
+        dataset.split_indices(_episodes([0] * 6, [0, 1] * 3), dataset.WindowConfig(split_by="seed"))
+    with pytest.raises(dataset.DatasetError, match="do not record their seed"):
+        dataset.split_indices(_episodes([0] * 6, [-1] * 6), dataset.WindowConfig(split_by="seed"))
+
+
+def test_temperature_fit_and_fold():
+    rng = np.random.default_rng(0)
+    z = rng.normal(0, 3, 20000)
+    y = (rng.random(20000) < 1 / (1 + np.exp(-z / 2.5))).astype(float)  # true temperature 2.5
+    assert abs(tv.fit_temperature(z, y) - 2.5) < 0.15
+    assert tv.fit_temperature(z, np.ones_like(z)) == 1.0
+    from corrector import verifiers
+    from corrector.verifier import Inputs
+
+    model = verifiers.make("gru", seed=0)
+    x = Inputs.split(jnp.asarray(rng.normal(size=(2, 5, 123)), jnp.float32))
+    before = np.asarray(model(x)[0])
+    tv.fold_temperature(model, 4.0)
+    np.testing.assert_allclose(np.asarray(model(x)[0]), before / 4.0, rtol=1e-5, atol=1e-6)
+
+
+def test_sequence_objective_trains_as_deployed(data_dir, tmp_path):
+    out = str(tmp_path / "seq")
+    args = [
+        "--data",
+        data_dir,
+        "--out",
+        out,
+        "--epochs",
+        "4",
+        "--latency-calls",
+        "5",
+        "--objective",
+        "sequences",
+        "--class-weight",
+        "balanced",
+        "--select",
+        "loss",
+        "--patience",
+        "2",
+        "--temperature",
+        "--batch",
+        "8",
+    ]
+    assert tv.main(args, progress=False) == 0
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    assert m["test_streaming"]["auroc"] > 0.95 and m["pos_weight"] > 1 and m["temperature"] != 1.0
+    log = json.load(open(os.path.join(out, "train_log.json")))
+    assert m["best_epoch"] == 1 + int(np.argmin([r["val_loss"] for r in log]))
+    from corrector import checkpoint
+
+    _, meta = checkpoint.load(out)
+    assert meta["temperature"] == m["temperature"] and meta["objective"] == "sequences"
 
 
 def test_windows_split_and_normalisation(data_dir):

@@ -5,8 +5,10 @@
     [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64] [--devices all]
 
 `--episodes` in all, spread evenly over the selected tasks (120 over LIBERO-Object's 10 tasks = 12
-per task, the paper's dataset size); a task's episode e runs seed e under condition
-`conditions[e % len(conditions)]`.
+per task, the paper's dataset size); a task's episode e runs under condition
+`conditions[e % len(conditions)]` with seed e (`--seeds shared`: every task repeats the same
+perturbation schedules and placements) or seed task * per_task + e (`--seeds distinct`: no two
+episodes of the collection share one, so a split by seed holds out schedules as well as episodes).
 Every `corrector.gate.SAMPLE_EVERY` (2) env steps it stores: agent-view and wrist RGB at 112x112
 uint8, the 8-D state, the 7-D action actually executed (after noise), the teacher's stage and any
 teacher failure event since the last sample. Rollouts are No Assistance; `--mix-recovery F` runs a
@@ -194,6 +196,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mix-recovery", type=float, default=0.0, help="fraction of episodes run as Rule + Prompt")
     ap.add_argument("--shard-size", type=int, default=64, help="episodes per batch and shard")
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
+    ap.add_argument(
+        "--seeds", choices=("shared", "distinct"), default="shared", help="seed e per task, or one seed per episode"
+    )
     ap.add_argument("--devices", default="1", help="local devices to split each shard's worlds over: a count or all")
     add_scene_arguments(ap)
     args = ap.parse_args(argv)
@@ -239,6 +244,8 @@ def main(argv=None) -> int:
         "max_steps": args.max_steps,
         "sample_every": SAMPLE_EVERY,
     }
+    if args.seeds != "shared":  # collections made before --seeds existed share them
+        run_args["seeds"] = args.seeds
     if args.scenes != "primitive":  # collections made before LIBERO's scenes ran are primitive ones
         run_args["scenes"], run_args["init_states"] = args.scenes, args.init_states
     manifest = open_manifest(args.out, run_args)
@@ -275,10 +282,11 @@ def main(argv=None) -> int:
             if rule.any()
             else None
         )
+        seeds = [e + (task * per_task if args.seeds == "distinct" else 0) for e in episodes]
         records = loop.run_episodes(
             env,
             policy,
-            np.asarray(episodes + [episodes[0]] * pad),
+            np.asarray(seeds + [seeds[0]] * pad),
             conds + [conds[0]] * pad,
             cfg,
             monitor=masked,

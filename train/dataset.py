@@ -8,13 +8,30 @@ Samples are `corrector.gate.SAMPLE_EVERY` (2) env steps apart (`labels/t`). Samp
 is the end of the window of samples i - 7 .. i; the first samples of an episode repeat sample 0 in
 front (edge padding), which is also what the online verifier sees at an episode's start.
 
-Risk label of sample i at env step t_i (`labels/failure[j]` is an event in env steps
-(t_j - 2, t_j], read as happening at t_j): with d the distance t_j - t_i >= 0 to the nearest such
-event at or after sample i (so an event recorded at sample i itself counts, d = 0):
+Risk labels, two rules (`WindowConfig.labels`):
+
+`"onset"` (observable failures): a failure's onset is the sample at which the teacher fires a
+failure event (`labels/failure[i]` != 0: the event happened in env steps (t_i - 2, t_i]): the
+first moment the failure shows in the scene (the target is displaced from the hand's course, the
+jaws closed on nothing, the object left the hand, it rests off the goal, the goal moved away).
+Positives run from the onset until recovery, the teacher's alarm: the first later sample whose
+stage is past the previous sample's (forward progress: the reach re-aligned, the re-grasp lifted,
+...), or SUCCESS, else to the episode's end. TIMEOUT events fire on a timer with no observable
+onset and start no positives. Every other sample is 0, including the samples before an exogenous
+shift: nothing observable precedes it. Nothing is excluded.
+
+`"horizon"` (the paper's): with d the distance t_j - t_i >= 0 from sample i to the nearest event
+at or after it (an event recorded at sample i itself counts, d = 0), TIMEOUT included:
 
     1   if d <= horizon (10 env steps: this sample and the next 5)
     0   if d > exclusion (20 env steps) or there is no later event
     -1  excluded (10 < d <= 20): neither, left out of the risk loss and the metrics
+
+Episodes split three ways (`WindowConfig.split_by`): `"episode"` a seeded permutation of
+episodes; `"seed"` of perturbation seeds, so every episode of one seed lands in one part
+(collections whose tasks share seeds share their schedules); `"task"` holds out whole tasks for
+test (`test_tasks`, or two drawn with the seed) and splits the other tasks' seeds into train and
+validation.
 
 Stage target: `labels/stage` at sample i where it is APPROACH .. PLACE, else -1 (no stage loss).
 
@@ -42,13 +59,21 @@ class DatasetError(ValueError):
     """A collection that cannot be read as it is; the message names the file and what to do."""
 
 
+LABEL_RULES = ("horizon", "onset")
+SPLITS = ("episode", "seed", "task")
+HELD_OUT_TASKS = 2  # tasks held out for test by split_by="task" when test_tasks is not given
+
+
 @dataclasses.dataclass(frozen=True)
 class WindowConfig:
     window: int = 8  # samples per window (16 env steps)
-    horizon: int = 10  # env steps: a failure this close ahead -> label 1
-    exclusion: int = 20  # env steps: a failure farther than this (or none) -> label 0; between: excluded
-    split: tuple[float, float, float] = (0.6, 0.2, 0.2)  # train / val / test fractions of episodes
-    seed: int = 0  # the episode permutation of the split
+    labels: str = "horizon"  # risk label rule, LABEL_RULES (module docstring)
+    horizon: int = 10  # env steps ("horizon" labels): a failure this close ahead -> label 1
+    exclusion: int = 20  # env steps ("horizon" labels): a failure farther than this (or none) -> 0; between: excluded
+    split: tuple[float, float, float] = (0.6, 0.2, 0.2)  # train / val / test fractions (of episodes or seeds)
+    split_by: str = "episode"  # SPLITS: what the split permutes
+    test_tasks: tuple[int, ...] = ()  # split_by="task": the held-out tasks (empty: HELD_OUT_TASKS drawn)
+    seed: int = 0  # the permutation of the split
 
     def __post_init__(self):
         if self.window < 1 or self.horizon < 0 or self.exclusion < self.horizon:
@@ -56,6 +81,10 @@ class WindowConfig:
                 f"need window >= 1 and 0 <= horizon <= exclusion; got window={self.window}, "
                 f"horizon={self.horizon}, exclusion={self.exclusion}"
             )
+        if self.labels not in LABEL_RULES:
+            raise ValueError(f"unknown label rule {self.labels!r}; choose one of {', '.join(LABEL_RULES)}")
+        if self.split_by not in SPLITS:
+            raise ValueError(f"unknown split {self.split_by!r}; choose one of {', '.join(SPLITS)}")
         if len(self.split) != 3 or min(self.split) <= 0 or abs(sum(self.split) - 1) > 1e-6:
             raise ValueError(f"split={self.split}: need three positive fractions summing to 1")
 
@@ -72,6 +101,11 @@ class Episode:
     stage: np.ndarray  # (T,) int8 corrector.stages.Stage
     failure: np.ndarray  # (T,) int8 corrector.teacher.Failure (0: none)
     t: np.ndarray  # (T,) int32 env step of each sample
+    seed: int = -1  # the perturbation seed it ran (-1: not recorded)
+
+    def onsets(self) -> np.ndarray:
+        """Env steps of its observable failure onsets: teacher events other than TIMEOUT."""
+        return self.t[observable_events(self.failure)].astype(np.int64)
 
 
 # ---- reading -----------------------------------------------------------------------------------
@@ -202,6 +236,7 @@ def _read_demo(path: str, data, demo: str, expected: int | None, task: int) -> E
         stage=arrays["stage"].astype(np.int8),
         failure=arrays["failure"].astype(np.int8),
         t=arrays["t"].astype(np.int32),
+        seed=int(a.get("seed", -1)),
     )
 
 
@@ -236,6 +271,38 @@ def risk_labels(t: np.ndarray, failure: np.ndarray, horizon: int, exclusion: int
     return np.where(gap <= horizon, 1, np.where(gap > exclusion, 0, -1)).astype(np.int8)
 
 
+def observable_events(failure: np.ndarray) -> np.ndarray:
+    """(T,) teacher failure events -> (T,) bool: an observable failure onset at this sample (any
+    event but TIMEOUT, which a timer raises)."""
+    from corrector.teacher import Failure
+
+    f = np.asarray(failure)
+    return (f != Failure.NONE) & (f != Failure.TIMEOUT)
+
+
+def onset_labels(failure: np.ndarray, stage: np.ndarray) -> np.ndarray:
+    """(T,) failure events, (T,) stages -> (T,) int8 risk labels of the "onset" rule: 1 from an
+    observable onset until the stage moves forward (or reaches SUCCESS), else 0."""
+    from corrector.stages import Stage
+
+    onset = observable_events(failure)
+    stage = np.asarray(stage, np.int64)
+    out = np.zeros(len(stage), np.int8)
+    alarm = False
+    for i in range(len(stage)):
+        forward = i > 0 and stage[i] > stage[i - 1]
+        alarm = bool(onset[i]) or (alarm and not forward and stage[i] != Stage.SUCCESS)
+        out[i] = alarm
+    return out
+
+
+def episode_labels(ep: Episode, cfg: WindowConfig) -> np.ndarray:
+    """(T,) int8 risk labels of one episode under `cfg.labels`."""
+    if cfg.labels == "onset":
+        return onset_labels(ep.failure, ep.stage)
+    return risk_labels(ep.t, ep.failure, cfg.horizon, cfg.exclusion)
+
+
 def stage_targets(stage: np.ndarray) -> np.ndarray:
     """(T,) Stage -> (T,) int32 class in 0..4 (APPROACH .. PLACE) or -1 (SUCCESS etc.: no stage loss)."""
     s = np.asarray(stage, np.int32)
@@ -266,6 +333,7 @@ class Part:
     risk: np.ndarray  # (N,) int8 1 / 0 / -1 excluded
     stage: np.ndarray  # (N,) int32 0..4 or -1
     episode: np.ndarray  # (N,) int32 episode (position in `episodes`) of each window
+    t: np.ndarray | None = None  # (N,) int32 env step of each sample
 
     def sequences(self) -> tuple[np.ndarray, np.ndarray]:
         """Whole episodes for streaming: (E, T_max, 123) padded with their last sample, lengths (E,)."""
@@ -273,6 +341,15 @@ class Part:
         t_max = int(lengths.max())
         rows = self.offsets[:-1, None] + np.minimum(np.arange(t_max)[None], lengths[:, None] - 1)
         return self.table[rows], lengths
+
+    def padded(self, values: np.ndarray, fill) -> np.ndarray:
+        """Per-sample values (N, ...) in row order -> (E, T_max, ...), `fill` past each episode's end."""
+        lengths = np.diff(self.offsets)
+        t_max = int(lengths.max())
+        out = np.full((len(lengths), t_max, *np.shape(values)[1:]), fill, np.asarray(values).dtype)
+        valid = np.arange(t_max)[None] < lengths[:, None]
+        out[valid] = values
+        return out
 
 
 def make_part(episodes: list[Episode], cfg: WindowConfig) -> Part:
@@ -283,10 +360,11 @@ def make_part(episodes: list[Episode], cfg: WindowConfig) -> Part:
     index = np.concatenate(
         [o + np.maximum(np.arange(n)[:, None] + back[None], 0) for o, n in zip(offsets[:-1], lengths)]
     ).astype(np.int32)
-    risk = np.concatenate([risk_labels(e.t, e.failure, cfg.horizon, cfg.exclusion) for e in episodes])
+    risk = np.concatenate([episode_labels(e, cfg) for e in episodes])
     stage = np.concatenate([stage_targets(e.stage) for e in episodes])
     ep = np.repeat(np.arange(len(episodes)), lengths).astype(np.int32)
-    return Part(episodes, table.astype(np.float32), offsets, index, risk, stage, ep)
+    t = np.concatenate([e.t for e in episodes]).astype(np.int32)
+    return Part(episodes, table.astype(np.float32), offsets, index, risk, stage, ep, t)
 
 
 @dataclasses.dataclass
@@ -298,10 +376,56 @@ class Splits:
     std: np.ndarray  # (123,) floored at STD_FLOOR
 
 
+def split_groups(groups: np.ndarray, fractions=(0.6, 0.2, 0.2), seed: int = 0) -> tuple[np.ndarray, ...]:
+    """(E,) group id (seed) per episode -> episode indices, one array per fraction: a seeded
+    permutation of the distinct groups cut by `fractions` (each part at least one group), so all
+    episodes of one group land in one part."""
+    ids, inverse = np.unique(np.asarray(groups), return_inverse=True)
+    if len(ids) < len(fractions):
+        raise DatasetError(
+            f"{len(ids)} distinct seed(s): a seed-disjoint split into {len(fractions)} parts needs at least "
+            f"{len(fractions)}; collect with distinct seeds (train.collect --seeds distinct) or split by episode"
+        )
+    perm = np.random.default_rng(seed).permutation(len(ids))
+    sizes = [max(1, int(round(f * len(ids)))) for f in fractions[1:]]
+    cuts = np.cumsum([len(ids) - sum(sizes), *sizes])[:-1]
+    return tuple(np.flatnonzero(np.isin(inverse, p)) for p in np.split(perm, cuts))
+
+
+def split_indices(episodes: list[Episode], cfg: WindowConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Episode indices (train, val, test) under `cfg.split_by` (module docstring)."""
+    if cfg.split_by == "episode":
+        return split_episodes(len(episodes), cfg.split, cfg.seed)
+    seeds = np.array([e.seed for e in episodes])
+    if (seeds < 0).any():
+        raise DatasetError(
+            f"split by {cfg.split_by}: {int((seeds < 0).sum())} episode(s) do not record their seed "
+            "(demo attrs 'seed'); recollect with this version of train.collect or split by episode"
+        )
+    if cfg.split_by == "seed":
+        return split_groups(seeds, cfg.split, cfg.seed)
+    tasks = np.array([e.task for e in episodes])
+    present = np.unique(tasks)
+    held = np.asarray(cfg.test_tasks, np.int64)
+    if not len(held):
+        held = np.sort(np.random.default_rng(cfg.seed).permutation(present)[:HELD_OUT_TASKS])
+    if set(held.tolist()) - set(present.tolist()) or len(np.unique(held)) >= len(present):
+        raise DatasetError(
+            f"split by task: held-out tasks {held.tolist()} but the collection holds tasks {present.tolist()}; "
+            "hold out tasks it has and keep at least one for training"
+        )
+    test = np.flatnonzero(np.isin(tasks, held))
+    rest = np.flatnonzero(~np.isin(tasks, held))
+    train_share = cfg.split[0] / (cfg.split[0] + cfg.split[1])
+    tr, va = split_groups(seeds[rest], (train_share, 1 - train_share), cfg.seed)
+    return rest[tr], rest[va], test
+
+
 def make_splits(episodes: list[Episode], cfg: WindowConfig = WindowConfig()) -> Splits:
-    """Episode-disjoint train / val / test parts and the training split's normalisation."""
+    """Train / val / test parts (disjoint by episode, seed or task: `cfg.split_by`) and the
+    training split's normalisation."""
     episodes = [e for e in episodes if len(e.t)]
-    tr, va, te = split_episodes(len(episodes), cfg.split, cfg.seed)
+    tr, va, te = split_indices(episodes, cfg)
     parts = [make_part([episodes[i] for i in idx], cfg) for idx in (tr, va, te)]
     train = parts[0]
     if not (train.risk >= 0).any():

@@ -3,13 +3,25 @@ validation, and report test metrics.
 
     python -m train.verifier --data data/verifier/object --out runs/object [--epochs 30] [--model gru]
         [--batch 32] [--lr 1e-3] [--weight-decay 1e-4] [--seed 0] [--mask full] [--ablations]
+    python -m train.verifier --data D --out R --labels onset --split-by seed --objective sequences \
+        --class-weight balanced --select loss --patience 5 --temperature      # trained as deployed
 
-Episode-disjoint 60/20/20 split (seeded), windows of 8 samples (2 env steps apart), label 1 if a
-teacher failure is within 10 env steps, 0 if farther than 20, excluded between (train.dataset).
-Loss: BCE on the risk logit of each window's last sample over non-excluded windows, plus
-cross-entropy of the stage head over windows whose stage is APPROACH .. PLACE. AdamW. The best
-epoch is the one with the highest validation AUPRC (the threshold-free measure of the rare positive
-class; validation loss where validation has no positive window); its weights are saved.
+The paper's protocol by default: episode-disjoint 60/20/20 split (seeded), windows of 8 samples
+(2 env steps apart), label 1 if a teacher failure is within 10 env steps, 0 if farther than 20,
+excluded between (train.dataset, `--labels horizon`). Loss: BCE on the risk logit of each window's
+last sample over non-excluded windows, plus cross-entropy of the stage head over windows whose
+stage is APPROACH .. PLACE. AdamW. The best epoch is the one with the highest validation AUPRC
+(the threshold-free measure of the rare positive class; validation loss where validation has no
+positive window); its weights are saved.
+
+Trained as deployed instead: `--labels onset` (positives from an observable failure onset until
+recovery, train.dataset), `--split-by seed|task` (held-out perturbation seeds, or whole tasks:
+`--test-tasks 8,9`), `--objective sequences` (batches of whole episodes from a zero carry, the loss
+at every sample, as the monitor streams them online: no windows, no edge padding),
+`--class-weight balanced` (positives weighted by the training split's negatives / positives),
+`--select loss` (the epoch with the lowest validation loss; `--patience N` stops after N epochs
+without improvement), `--temperature` (one temperature fitted on validation by NLL and folded
+into the risk head's weights, so the checkpoint's probabilities are calibrated as saved).
 
 On validation, then fixed: the offline detector threshold (best positive F1 over validation
 windows) and the gate (tau, k, cooldown, interval) by a grid simulated with `corrector.gate` over
@@ -65,8 +77,23 @@ class TrainConfig:
     horizon: int = 10  # env steps
     exclusion: int = 20  # env steps
     stage_weight: float = 1.0  # stage cross-entropy relative to the risk BCE
+    labels: str = "horizon"  # train.dataset.LABEL_RULES
+    split_by: str = "episode"  # train.dataset.SPLITS
+    test_tasks: str = ""  # --split-by task: held-out tasks, comma-separated (empty: drawn with the seed)
+    objective: str = "windows"  # OBJECTIVES
+    class_weight: str = "none"  # CLASS_WEIGHTS
+    select: str = "auprc"  # SELECT: the epoch kept
+    patience: int = 0  # epochs without a better validation score before stopping (0: run all epochs)
+    temperature: bool = False  # fit a temperature on validation and fold it into the risk head
     latency_calls: int = 1000  # online steps timed for the latency figure
     ablations: bool = False
+
+
+OBJECTIVES = ("windows", "sequences")  # the paper's last-sample window loss, or whole episodes as deployed
+CLASS_WEIGHTS = ("none", "balanced")  # balanced: positives weighted by negatives / positives (training split)
+SELECT = ("auprc", "loss")  # highest validation AUPRC, or lowest validation loss
+SELECT_TITLES = {"auprc": "AUPRC", "loss": "loss"}
+TEMPERATURES = np.exp(np.linspace(np.log(0.05), np.log(20.0), 401))  # candidates, log-spaced
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,24 +112,48 @@ class GateGrid:
 # ---- model steps ---------------------------------------------------------------------------------
 
 
-def window_loss(model, x: Inputs, risk, stage, stage_weight):
-    """Windows x (B, W, ...), risk (B,) 1/0/-1, stage (B,) 0..4/-1 -> (loss, (risk BCE, stage CE)),
-    both on each window's last sample and averaged over the windows that carry the label."""
-    risk_logit, stage_logits = model(x)
-    r, s = risk_logit[:, -1], stage_logits[:, -1]
+def label_loss(risk_logit, stage_logits, risk, stage, stage_weight, pos_weight=1.0):
+    """Logits (...), (..., 5) and their labels risk (...) 1/0/-1, stage (...) 0..4/-1 ->
+    (loss, (risk BCE, stage CE)), each averaged over the samples that carry its label; positives'
+    BCE weighted by `pos_weight` (the risk average divides by the weighted count)."""
     rm, sm = (risk >= 0).astype(jnp.float32), (stage >= 0).astype(jnp.float32)
-    bce = optax.sigmoid_binary_cross_entropy(r, jnp.clip(risk, 0, 1).astype(jnp.float32))
-    ce = optax.softmax_cross_entropy_with_integer_labels(s, jnp.clip(stage, 0))
-    risk_loss = (bce * rm).sum() / jnp.maximum(rm.sum(), 1.0)
+    y = jnp.clip(risk, 0, 1).astype(jnp.float32)
+    w = rm * jnp.where(y > 0, pos_weight, 1.0)
+    bce = optax.sigmoid_binary_cross_entropy(risk_logit, y)
+    ce = optax.softmax_cross_entropy_with_integer_labels(stage_logits, jnp.clip(stage, 0))
+    risk_loss = (bce * w).sum() / jnp.maximum(w.sum(), 1.0)
     stage_loss = (ce * sm).sum() / jnp.maximum(sm.sum(), 1.0)
     return risk_loss + stage_weight * stage_loss, (risk_loss, stage_loss)
 
 
+def window_loss(model, x: Inputs, risk, stage, stage_weight, pos_weight=1.0):
+    """Windows x (B, W, ...), risk (B,), stage (B,): `label_loss` on each window's last sample."""
+    risk_logit, stage_logits = model(x)
+    return label_loss(risk_logit[:, -1], stage_logits[:, -1], risk, stage, stage_weight, pos_weight)
+
+
+def sequence_loss(model, x: Inputs, risk, stage, stage_weight, pos_weight=1.0):
+    """Whole episodes x (B, T, ...) from the model's zero carry, risk (B, T), stage (B, T) (-1 past
+    an episode's end): `label_loss` at every sample, as the verifier runs online."""
+    return label_loss(*model(x), risk, stage, stage_weight, pos_weight)
+
+
 @nnx.jit
-def train_step(model, optimizer, table, index, risk, stage, stage_weight):
+def train_step(model, optimizer, table, index, risk, stage, stage_weight, pos_weight=1.0):
     """One AdamW step on the windows `index` (B, W) (rows of `table` (N, 123))."""
     grad_fn = nnx.value_and_grad(
-        lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight), has_aux=True
+        lambda m: window_loss(m, Inputs.split(table[index]), risk, stage, stage_weight, pos_weight), has_aux=True
+    )
+    (loss, parts), grads = grad_fn(model)
+    optimizer.update(model, grads)
+    return loss, parts
+
+
+@nnx.jit
+def sequence_step(model, optimizer, seq, risk, stage, stage_weight, pos_weight):
+    """One AdamW step on whole episodes seq (B, T, 123), risk / stage (B, T)."""
+    grad_fn = nnx.value_and_grad(
+        lambda m: sequence_loss(m, Inputs.split(seq), risk, stage, stage_weight, pos_weight), has_aux=True
     )
     (loss, parts), grads = grad_fn(model)
     optimizer.update(model, grads)
@@ -120,6 +171,31 @@ def eval_windows(model, table, index):
 def eval_sequences(model, seq):
     """(E, T, 123) whole episodes -> risk (E, T), stage probabilities (E, T, 5), as streamed online."""
     return probabilities(*model(Inputs.split(seq)))
+
+
+@nnx.jit
+def sequence_logits(model, seq):
+    """(E, T, 123) whole episodes -> risk logits (E, T), as streamed online."""
+    return model(Inputs.split(seq))[0]
+
+
+def fit_temperature(logits: np.ndarray, y: np.ndarray) -> float:
+    """The temperature T (risk probability sigmoid(logit / T)) of least BCE on labelled samples
+    logits (M,), y (M,) in {0, 1}, over `TEMPERATURES`; 1.0 without both classes."""
+    logits, y = np.asarray(logits, np.float64), np.asarray(y, np.float64)
+    if y.min(initial=1) == y.max(initial=0):
+        return 1.0
+    z = logits[None] / TEMPERATURES[:, None]
+    nll = (np.logaddexp(0.0, z) - y[None] * z).mean(axis=1)  # BCE of sigmoid(z), stable
+    return float(TEMPERATURES[int(np.argmin(nll))])
+
+
+def fold_temperature(model, temperature: float) -> None:
+    """Divides the risk head's weights and bias by `temperature`: the logit becomes logit / T, so
+    the saved model (and the online monitor) gives calibrated probabilities."""
+    head = model.heads.risk
+    head.kernel[...] = head.kernel[...] / temperature
+    head.bias[...] = head.bias[...] / temperature
 
 
 def predict_windows(model, part: Part) -> tuple[np.ndarray, np.ndarray]:
@@ -239,44 +315,48 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     model.encoder.set_normalization(data.mean, data.std)
     optimizer = nnx.Optimizer(model, optax.adamw(cfg.lr, weight_decay=cfg.weight_decay), wrt=nnx.Param)
     tr = data.train
-    use = np.nonzero((tr.risk >= 0) | (tr.stage >= 0))[0]
-    table = jnp.asarray(tr.table)
+    pos_weight = positive_weight(tr.risk, cfg.class_weight)
+    batches = SequenceBatches(tr) if cfg.objective == "sequences" else WindowBatches(tr)
+    evaluate = _evaluate_streaming if cfg.objective == "sequences" else _evaluate_windows
     rng = np.random.default_rng(cfg.seed)
-    n_batches = max(1, math.ceil(len(use) / cfg.batch))
-    log, best, best_key, best_epoch = [], None, None, -1
+    log, best, best_key, best_epoch, stale = [], None, None, -1, 0
     for epoch in range(1, cfg.epochs + 1):
-        order = rng.permutation(use)
-        order = np.resize(order, n_batches * cfg.batch)  # wraps around: every batch full, one compiled shape
         bar = tqdm(
-            range(n_batches), desc=f"{mask} epoch {epoch}/{cfg.epochs}", unit="batch", leave=False, disable=not progress
+            batches.epoch(rng, cfg.batch),
+            total=batches.count(cfg.batch),
+            desc=f"{mask} epoch {epoch}/{cfg.epochs}",
+            unit="batch",
+            leave=False,
+            disable=not progress,
         )
         losses = []
-        for b in bar:
-            sel = order[b * cfg.batch : (b + 1) * cfg.batch]
-            loss, _ = train_step(
-                model,
-                optimizer,
-                table,
-                jnp.asarray(tr.index[sel]),
-                jnp.asarray(tr.risk[sel]),
-                jnp.asarray(tr.stage[sel]),
-                cfg.stage_weight,
-            )
+        for b, batch in enumerate(bar):
+            loss, _ = batches.step(model, optimizer, batch, cfg.stage_weight, pos_weight)
             losses.append(loss)
             if b % 50 == 0:
                 bar.set_postfix(loss=f"{float(loss):.3f}")
-        val = _evaluate_windows(model, data.val)
+        val = evaluate(model, data.val, pos_weight)
         row = {"epoch": epoch, "train_loss": float(np.mean(jax.device_get(losses))), **val}
         log.append(row)
-        key = (-val["val_loss"],) if math.isnan(val["val_auprc"]) else (val["val_auprc"], -val["val_loss"])
+        if cfg.select == "loss" or math.isnan(val["val_auprc"]):
+            key = (-val["val_loss"],)
+        else:
+            key = (val["val_auprc"], -val["val_loss"])
         if best_key is None or key > best_key:
-            best, best_key, best_epoch = jax.tree.map(np.array, nnx.state(model)), key, epoch
+            best, best_key, best_epoch, stale = jax.tree.map(np.array, nnx.state(model)), key, epoch, 0
+        else:
+            stale += 1
         if progress:
             tqdm.write(
                 f"{mask} epoch {epoch}: train loss {row['train_loss']:.4f}, val loss {val['val_loss']:.4f}, "
                 f"val AUPRC {val['val_auprc']:.3f}"
             )
+        if cfg.patience and stale >= cfg.patience:
+            break
     nnx.update(model, best)
+    temperature = 1.0
+    if cfg.temperature:
+        temperature = calibrate_temperature(model, data.val)
     train_s = time.time() - t0
 
     # Validation: threshold (windows) and gate (streamed episodes), then fixed.
@@ -303,6 +383,9 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
         "exclusion": cfg.exclusion,
         "data": cfg.data,
         "best_epoch": best_epoch,
+        "temperature": temperature,
+        "labels": cfg.labels,
+        "objective": cfg.objective,
     }
     ckpt = checkpoint.save(os.path.join(out, "checkpoint"), model, cfg.model, meta)
     result = {
@@ -313,7 +396,10 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
         "episodes": {"train": len(tr.episodes), "val": len(data.val.episodes), "test": len(te.episodes)},
         "windows": {k: _window_counts(p) for k, p in (("train", tr), ("val", data.val), ("test", te))},
         "best_epoch": best_epoch,
+        "epochs_run": len(log),
         "best_val": log[best_epoch - 1],
+        "temperature": temperature,
+        "pos_weight": pos_weight,
         "threshold": threshold,
         "val_f1_at_threshold": val_f1,
         "gate": chosen,
@@ -333,6 +419,91 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     return result
 
 
+def positive_weight(risk: np.ndarray, rule: str) -> float:
+    """The positives' BCE weight: 1, or negatives / positives among labelled samples ("balanced")."""
+    if rule == "none":
+        return 1.0
+    pos, neg = int((risk == 1).sum()), int((risk == 0).sum())
+    if not pos:
+        raise DatasetError("--class-weight balanced: the training split has no positive sample")
+    return neg / pos
+
+
+class WindowBatches:
+    """The paper's objective: shuffled windows of every sample with a label."""
+
+    def __init__(self, part: Part):
+        self.part, self.table = part, jnp.asarray(part.table)
+        self.use = np.nonzero((part.risk >= 0) | (part.stage >= 0))[0]
+
+    def count(self, batch: int) -> int:
+        return max(1, math.ceil(len(self.use) / batch))
+
+    def epoch(self, rng, batch: int):
+        n = self.count(batch)
+        order = np.resize(rng.permutation(self.use), n * batch)  # wraps around: full batches, one compiled shape
+        for b in range(n):
+            yield order[b * batch : (b + 1) * batch]
+
+    def step(self, model, optimizer, sel, stage_weight, pos_weight):
+        p = self.part
+        return train_step(
+            model,
+            optimizer,
+            self.table,
+            jnp.asarray(p.index[sel]),
+            jnp.asarray(p.risk[sel]),
+            jnp.asarray(p.stage[sel]),
+            stage_weight,
+            pos_weight,
+        )
+
+
+class SequenceBatches:
+    """As deployed: shuffled whole episodes, padded to the split's longest (labels -1 past the end)."""
+
+    def __init__(self, part: Part):
+        self.seq, _ = part.sequences()
+        self.risk = part.padded(part.risk, -1)
+        self.stage = part.padded(part.stage, -1)
+
+    def count(self, batch: int) -> int:
+        return max(1, math.ceil(len(self.seq) / batch))
+
+    def epoch(self, rng, batch: int):
+        n = self.count(batch)
+        order = np.resize(rng.permutation(len(self.seq)), n * batch)
+        for b in range(n):
+            yield order[b * batch : (b + 1) * batch]
+
+    def step(self, model, optimizer, sel, stage_weight, pos_weight):
+        return sequence_step(
+            model,
+            optimizer,
+            jnp.asarray(self.seq[sel]),
+            jnp.asarray(self.risk[sel]),
+            jnp.asarray(self.stage[sel]),
+            stage_weight,
+            pos_weight,
+        )
+
+
+def calibrate_temperature(model, part: Part) -> float:
+    """Fits the risk temperature on `part`'s labelled samples streamed online (`fit_temperature`)
+    and folds it into the model; returns it."""
+    seq, lengths = part.sequences()
+    logits = np.asarray(sequence_logits(model, jnp.asarray(seq)))
+    valid = np.arange(seq.shape[1])[None] < lengths[:, None]
+    z, lab = logits[valid], part.risk >= 0
+    temperature = fit_temperature(z[lab], part.risk[lab])
+    if not hasattr(getattr(model, "heads", None), "risk"):
+        raise ValueError(
+            f"--temperature needs a model with heads.risk (corrector.verifier.Heads); {type(model)} has none"
+        )
+    fold_temperature(model, temperature)
+    return temperature
+
+
 def _report(part: Part, risk, stage_probs, threshold: float) -> dict:
     """Detection metrics over the labelled windows at `threshold`, plus stage accuracy."""
     lab, slab = part.risk >= 0, part.stage >= 0
@@ -350,14 +521,26 @@ def _window_counts(p: Part) -> dict:
     }
 
 
-def _evaluate_windows(model, part: Part) -> dict:
-    """Validation loss (risk BCE + stage CE, as trained, stage weight 1) and AUPRC over its windows."""
+def _evaluate_windows(model, part: Part, pos_weight: float = 1.0) -> dict:
+    """Validation loss (risk BCE + stage CE, stage weight 1) and AUPRC over its windows."""
     risk, stage = predict_windows(model, part)
+    return _evaluate(part, risk, stage, pos_weight)
+
+
+def _evaluate_streaming(model, part: Part, pos_weight: float = 1.0) -> dict:
+    """`_evaluate_windows` over every sample of whole episodes streamed online."""
+    risk, stage, _, _ = predict_streaming(model, part)
+    return _evaluate(part, risk, stage, pos_weight)
+
+
+def _evaluate(part: Part, risk, stage, pos_weight: float) -> dict:
+    """The loss as trained (positives weighted by `pos_weight`, stage weight 1), AUPRC and AUROC."""
     lab, slab = part.risk >= 0, part.stage >= 0
     eps = 1e-7  # keeps log() finite for saturated probabilities
     y = part.risk[lab].astype(np.float64)
     p = np.clip(risk[lab].astype(np.float64), eps, 1 - eps)
-    bce = float(-(y * np.log(p) + (1 - y) * np.log(1 - p)).mean()) if lab.any() else 0.0
+    w = np.where(y > 0, pos_weight, 1.0)
+    bce = float(-(w * (y * np.log(p) + (1 - y) * np.log(1 - p))).sum() / w.sum()) if lab.any() else 0.0
     ce = float(-np.log(np.clip(stage[slab, part.stage[slab]], eps, 1)).mean()) if slab.any() else 0.0
     return {
         "val_loss": bce + ce,
@@ -389,7 +572,7 @@ def metrics_markdown(r: dict) -> str:
     return (
         f"# Learned verifier `{r['model']}` ({MASK_TITLES.get(r['mask'], r['mask'])})\n\n"
         f"Data `{r['data']}`: {ep['train']} / {ep['val']} / {ep['test']} episodes (train / val / test); "
-        f"best epoch {r['best_epoch']} by validation AUPRC. Threshold {r['threshold']:.3f} (best F1 on "
+        f"best epoch {r['best_epoch']} by validation {SELECT_TITLES[r['config']['select']]}. Threshold {r['threshold']:.3f} (best F1 on "
         f"validation windows).\n\n"
         + HEADER.format("Test")
         + _row("Windows (paper protocol)", t)
@@ -428,10 +611,11 @@ def parse_args(argv) -> TrainConfig:
     ap.add_argument("--data", required=True, help="train.collect folder")
     ap.add_argument("--out", required=True, help="run folder (created)")
     for f in dataclasses.fields(TrainConfig):
-        if f.name in ("data", "out", "ablations"):
+        if f.name in ("data", "out", "ablations", "temperature"):
             continue
         ap.add_argument("--" + f.name.replace("_", "-"), type=type(getattr(d, f.name)), default=getattr(d, f.name))
     ap.add_argument("--ablations", action="store_true", help="train all five input configurations")
+    ap.add_argument("--temperature", action="store_true", help="fit a risk temperature on validation")
     cli.add_allow_module(ap)
     args = vars(ap.parse_args(argv))
     cli.import_allowed(args.pop("allow_module"))  # a --model pkg.mod:name variant needs its module allowed
@@ -447,7 +631,33 @@ def check(cfg: TrainConfig) -> None:
             f"need --epochs >= 1, --batch >= 1, --lr > 0, --weight-decay >= 0, --latency-calls >= 1; got "
             f"{cfg.epochs}, {cfg.batch}, {cfg.lr}, {cfg.weight_decay}, {cfg.latency_calls}"
         )
-    WindowConfig(window=cfg.window, horizon=cfg.horizon, exclusion=cfg.exclusion)
+    for name, value, known in (
+        ("--objective", cfg.objective, OBJECTIVES),
+        ("--class-weight", cfg.class_weight, CLASS_WEIGHTS),
+        ("--select", cfg.select, SELECT),
+    ):
+        if value not in known:
+            raise ValueError(f"{name} {value!r} is not one of {', '.join(known)}")
+    if cfg.patience < 0:
+        raise ValueError(f"--patience {cfg.patience}: pass 0 (run every epoch) or a positive count")
+    window_config(cfg)
+
+
+def window_config(cfg: TrainConfig) -> WindowConfig:
+    """The dataset's labels and split for `cfg` (ValueError for bad values)."""
+    try:
+        held = tuple(int(x) for x in cfg.test_tasks.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"--test-tasks {cfg.test_tasks!r}: pass task indices separated by commas, e.g. 8,9") from None
+    return WindowConfig(
+        window=cfg.window,
+        labels=cfg.labels,
+        horizon=cfg.horizon,
+        exclusion=cfg.exclusion,
+        split_by=cfg.split_by,
+        test_tasks=held,
+        seed=cfg.seed,
+    )
 
 
 @cli.command
@@ -458,9 +668,7 @@ def main(argv=None, progress: bool = True) -> int:
     with cli.bad_input():
         check(cfg)
         episodes = read_collection(cfg.data, progress=progress)
-        data = make_splits(
-            episodes, WindowConfig(window=cfg.window, horizon=cfg.horizon, exclusion=cfg.exclusion, seed=cfg.seed)
-        )
+        data = make_splits(episodes, window_config(cfg))
     os.makedirs(cfg.out, exist_ok=True)
     if cfg.ablations:
         rows = {m: train_one(cfg, data, os.path.join(cfg.out, m), m, progress) for m in MASKS}
