@@ -8,7 +8,10 @@ A loop monitor (`corrector.hooks.Monitor`) like `teacher.RuleMonitor`. Every cal
 verifier views, featurizes them, runs one online step of the verifier per world (the carry is per
 world, so no window is recomputed) and feeds risk and stage probabilities to `corrector.gate`,
 which is updated every `gate_cfg.interval` env steps. The step needs the action executed in the
-last env step, which the loop hands to `on_step(env, state, success, executed)`.
+last env step, which the loop hands to `on_step(env, state, success, executed)`. A checkpoint
+whose alarm is a time-indexed band (`corrector.calibrate.Band`, `train.verifier --alarm band`)
+feeds the gate the band's exceedance (1 where risk > the band at the world's env step in its
+episode, else 0) instead of the risk.
 
 `online_step(model)` is the compiled single-sample step used here, by `train.verifier`'s latency
 figure and by `eval.bench verifier`.
@@ -23,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from corrector import checkpoint, gate, prompts
+from corrector import calibrate, checkpoint, gate, prompts
 from corrector.features import featurize
 from corrector.hooks import Monitor
 from corrector.stages import Stage
@@ -106,10 +109,12 @@ class LearnedMonitor(Monitor):
                 f"gate interval {self.gate_cfg.interval} is not a multiple of the verifier's sample "
                 f"stride {self.sample_every} env steps"
             )
+        self.band = calibrate.Band.from_dict(meta["band"]) if meta.get("band") else None
         self.uses_actions = model.encoder.mask.state_action
         self.init, self.step = online_step(model)
         self.object, self.goal = prompts.context_names(env.scene)
         self.carry = self.gate = self.executed = self.last_t = self.fresh = None
+        self.start = None  # (N,) loop step of each world's first sample in its episode (for the band)
         self.risk = self.stage_probs = None  # the latest verifier outputs (N,), (N, 5), for logging
 
     @classmethod
@@ -120,7 +125,7 @@ class LearnedMonitor(Monitor):
         return cls(model, meta, env, gate_cfg)
 
     def reset(self, env, state) -> None:
-        self.carry = self.last_t = self.executed = self.risk = self.stage_probs = self.fresh = None
+        self.carry = self.last_t = self.executed = self.risk = self.stage_probs = self.fresh = self.start = None
         self.gate = gate.init(env.nworld)
 
     @property
@@ -158,14 +163,20 @@ class LearnedMonitor(Monitor):
         x = observation_inputs(obs["agentview"], obs["wrist"], obs["state"], jnp.asarray(self.executed))
         if self.carry is None:
             self.carry = self.init(x)
+            self.start = np.full(env.nworld, t)
         elif self.fresh is not None and self.fresh.any():
             self.carry = select_worlds(self.fresh, self.init(x), self.carry)
+            self.start = np.where(self.fresh, t, self.start)
         self.fresh = None
         self.carry, self.risk, self.stage_probs = self.step(self.carry, x)
         if t % self.gate_cfg.interval:
             route = np.asarray(gate.route(self.stage_probs, self.gate_cfg.route_confidence))
             return np.zeros(env.nworld, bool), route, [None] * env.nworld
-        self.gate, trig, route = gate.update(self.gate_cfg, self.gate, self.risk, self.stage_probs)
+        signal = self.risk
+        if self.band is not None:  # the episode's own clock: its first sample is at env step sample_every
+            steps = t - self.start + self.sample_every
+            signal = jnp.asarray(self.band.exceeds(np.asarray(self.risk, np.float64), steps), jnp.float32)
+        self.gate, trig, route = gate.update(self.gate_cfg, self.gate, signal, self.stage_probs)
         trig, route = np.asarray(trig), np.asarray(route)
         ctx = [
             prompts.RecoveryRecord(Stage(int(route[i])), self.object, self.goal) if trig[i] else None

@@ -94,6 +94,23 @@ def test_stored_gate_interval_and_override():
     assert override.gate_cfg.tau == 1.0
 
 
+def test_band_gates_on_its_exceedance_at_each_worlds_episode_step():
+    from corrector.calibrate import Band
+
+    # risk is constant sigmoid(0) = 0.5; the band is 0.9 before env step 8 and 0.1 from it on
+    band = Band(edges=[0.0, 8.0, 100.0], mean=[0.9, 0.1], std=[1.0, 1.0], multiplier=0.0)
+    meta = {"gate": {"tau": 0.5, "k": 1, "cooldown": 0, "interval": 2}, "band": band.as_dict()}
+    mon, env = monitor(meta=meta, risk_bias=0.0), FakeEnv()
+    out = run(mon, env, 6, np.zeros((6, N, 7), np.float32))
+    assert [c for c, o in enumerate(out) if o[0].all()] == [3, 4, 5]  # env steps 8, 10, 12
+    # a world refilled at loop step 12 restarts its clock: below the band again until its step 8
+    mon.reset_worlds(env, None, np.array([True, False, False]))
+    for t in (14, 16, 18, 20):
+        mon.on_step(env, None, np.zeros(N, bool), executed=np.zeros((N, 7), np.float32))
+        trig = mon(env, None, t)[0]
+        assert trig[1:].all() and trig[0] == (t >= 20), t  # world 0: episode steps 2, 4, 6, 8
+
+
 def test_errors_say_what_to_do(tmp_path):
     mon, env = monitor(), FakeEnv()
     mon.reset(env, None)

@@ -229,6 +229,48 @@ def test_sequence_objective_trains_as_deployed(data_dir, tmp_path):
     assert meta["temperature"] == m["temperature"] and meta["objective"] == "sequences"
 
 
+def test_k_run_scores_are_the_highest_tau_that_triggers():
+    risk = np.array([[0.1, 0.8, 0.9, 0.7, 0.2, 0.95, 0.95, 0.1], [0.5] * 8])
+    t = 2 * np.arange(1, 9)
+    s = tv.k_run_scores(risk, t, np.array([8, 2]), k=3, interval=2)
+    # episode 0: best run of 3 is (0.8, 0.9, 0.7) -> 0.7; episode 1 has 2 samples, shorter than k
+    np.testing.assert_allclose(s, [0.7, -np.inf])
+    from corrector.gate import GateConfig
+
+    for tau in (0.69, 0.7, 0.71):  # the gate agrees: it fires at tau <= 0.7 only
+        fired = tv.simulate_gate(GateConfig(tau=tau, k=3), risk[:1], np.zeros((1, 8, 5)), t, np.array([8]))
+        assert bool(fired[0]) == (tau <= 0.7)
+
+
+def test_conformal_alarm_bounds_false_alarms_on_validation(data_dir, tmp_path):
+    out = str(tmp_path / "conf")
+    args = [
+        "--data",
+        data_dir,
+        "--out",
+        out,
+        "--epochs",
+        "2",
+        "--latency-calls",
+        "5",
+        "--alarm",
+        "conformal",
+        "--alpha",
+        "0.2",
+        "--bootstrap",
+        "50",
+    ]
+    assert tv.main(args, progress=False) == 0
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    g = m["gate"]
+    assert g["alarm"] == "conformal" and (g["gate"]["k"], g["gate"]["cooldown"]) == (4, 10)
+    assert g["gate"]["tau"] > g["conformal_threshold"] or g["gate"]["tau"] == 1.0
+    e = m["test_episodes"]
+    assert e["episodes"]["all"] == m["episodes"]["test"] and e["step_auroc"]["low"] <= e["step_auroc"]["estimate"]
+    assert "## Episodes (test, alarm `conformal`, alpha 0.2" in open(os.path.join(out, "metrics.md")).read()
+    assert tv.main([*args[:-2], "--bootstrap", "0"], progress=False) == 2
+
+
 def test_windows_split_and_normalisation(data_dir):
     eps = dataset.read_collection(data_dir)
     assert len(eps) == 30 and eps[3].inputs.shape == (T, 123)

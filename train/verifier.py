@@ -53,7 +53,7 @@ import optax
 from flax import nnx
 from tqdm import tqdm
 
-from corrector import checkpoint, gate, learned, metrics, verifiers
+from corrector import calibrate, checkpoint, gate, learned, metrics, verifiers
 from corrector.gate import SAMPLE_EVERY, GateConfig
 from corrector.verifier import MASK_TITLES, MASKS, Inputs, mask_named, probabilities
 from envs_mjx import cli
@@ -85,6 +85,9 @@ class TrainConfig:
     select: str = "auprc"  # SELECT: the epoch kept
     patience: int = 0  # epochs without a better validation score before stopping (0: run all epochs)
     temperature: bool = False  # fit a temperature on validation and fold it into the risk head
+    alarm: str = "grid"  # ALARMS: how the gate's threshold is set on validation
+    alpha: float = calibrate.ALPHA  # --alarm conformal / band: false-alarm rate allowed on successful episodes
+    bootstrap: int = metrics.BOOTSTRAP_RESAMPLES  # seed-clustered resamples for the test intervals
     latency_calls: int = 1000  # online steps timed for the latency figure
     ablations: bool = False
 
@@ -93,6 +96,10 @@ OBJECTIVES = ("windows", "sequences")  # the paper's last-sample window loss, or
 CLASS_WEIGHTS = ("none", "balanced")  # balanced: positives weighted by negatives / positives (training split)
 SELECT = ("auprc", "loss")  # highest validation AUPRC, or lowest validation loss
 SELECT_TITLES = {"auprc": "AUPRC", "loss": "loss"}
+# grid: the best trigger F1 of a (tau, k, cooldown, interval) grid; paper: tau 0.40, k 4, cooldown 10;
+# conformal: the paper's k / cooldown / interval with tau set so that at most alpha of successful
+# validation episodes trigger; band: a time-indexed conformal band (corrector.calibrate) the gate reads.
+ALARMS = ("grid", "paper", "conformal", "band")
 TEMPERATURES = np.exp(np.linspace(np.log(0.05), np.log(20.0), 401))  # candidates, log-spaced
 
 
@@ -304,6 +311,114 @@ def gate_scores(gate_fields: dict, risk, stage_probs, part: Part, tolerance: int
     return trigger_scores(simulate_gate(GateConfig(**gate_fields), risk, stage_probs, t, lengths), events, tolerance)
 
 
+def k_run_scores(risk: np.ndarray, t: np.ndarray, lengths: np.ndarray, k: int, interval: int) -> np.ndarray:
+    """(E, T) risk, (T,) env steps, (E,) lengths -> (E,) the highest tau at which a gate with `k`
+    consecutive samples (read every `interval` env steps) would trigger in each episode: the max
+    over its gate samples of the min of the last k. -inf for an episode shorter than k gate samples."""
+    cols = np.nonzero(t % interval == 0)[0]
+    r = np.where(cols[None] < lengths[:, None], risk[:, cols], -np.inf)
+    if r.shape[1] < k:
+        return np.full(len(risk), -np.inf)
+    runs = np.lib.stride_tricks.sliding_window_view(r, k, axis=1).min(axis=-1)
+    return runs.max(axis=1)
+
+
+def choose_alarm(cfg: TrainConfig, risk, stage_probs, part: Part, grid: GateGrid = GateGrid()) -> dict:
+    """The gate (and band) of `cfg.alarm` set on `part` (validation) from its streamed risk (E, T):
+    {"gate", "band" (dict or None), "validation", "default", "tolerance", "alarm", ...}."""
+    if cfg.alarm == "grid":
+        return {**choose_gate(risk, stage_probs, part, grid), "band": None, "alarm": "grid"}
+    t, lengths, events = _episode_arrays(part)
+    ok = np.array([ep.success for ep in part.episodes])
+    paper = GateConfig()
+    out = {"alarm": cfg.alarm, "band": None, "alpha": cfg.alpha, "calibration_episodes": int(ok.sum())}
+    fields = ("tau", "k", "cooldown", "interval")
+    if cfg.alarm == "paper":
+        gcfg = paper
+    elif cfg.alarm == "conformal":
+        scores = k_run_scores(risk[ok], t, lengths[ok], paper.k, paper.interval)
+        thr = calibrate.conformal_threshold(scores, cfg.alpha)
+        out["conformal_threshold"] = thr
+        # the gate fires at risk >= tau; the conformal alarm is score > threshold: the next float up
+        tau = min(1.0, float(np.nextafter(thr, np.inf))) if np.isfinite(thr) else 1.0
+        gcfg = dataclasses.replace(paper, tau=tau)
+    else:
+        band = calibrate.conformal_band(
+            risk[ok],
+            np.broadcast_to(t, risk[ok].shape),
+            lengths[ok],
+            calibrate.BandConfig(alpha=cfg.alpha, seed=cfg.seed),
+        )
+        out["band"] = band.as_dict()
+        gcfg = dataclasses.replace(paper, tau=0.5)  # the gate reads the band's exceedance, 0 or 1
+    out["gate"] = {f: getattr(gcfg, f) for f in fields}
+    signal = gate_signal(risk, t, out["band"])
+    out["validation"] = trigger_scores(simulate_gate(gcfg, signal, stage_probs, t, lengths), events, grid.tolerance)
+    out["default"] = trigger_scores(simulate_gate(paper, risk, stage_probs, t, lengths), events, grid.tolerance)
+    out["tolerance"] = grid.tolerance
+    return out
+
+
+def gate_signal(risk: np.ndarray, t: np.ndarray, band: dict | None) -> np.ndarray:
+    """What the gate reads: the risk (E, T), or with a band its exceedance at env steps t (T,) as 0 / 1."""
+    if band is None:
+        return risk
+    return calibrate.Band.from_dict(band).exceeds(risk, np.broadcast_to(t, risk.shape)).astype(np.float32)
+
+
+def episode_report(part: Part, risk, samples, threshold: float, alarm: dict, n_boot: int, seed: int = 0) -> dict:
+    """Episode-level figures of the streamed verifier on `part` (test): risk (E, T) streamed, samples
+    (N,) the same in row order, the chosen alarm. Each with its seed-clustered bootstrap 95% interval
+    (`corrector.metrics.bootstrap`, clusters = perturbation seeds): step AUROC and F1 (at
+    `threshold`), episode AUROC (running max), false alarms (share of successful episodes with a
+    trigger), triggers before the first observable onset, median detection delay after an onset;
+    and, without intervals, the early-prefix AUROC (first quarter of the longest episode's steps,
+    episodes at least that long) with its episode-length AUROC, and lead times before the end of
+    failed episodes."""
+    t, lengths, _ = _episode_arrays(part)
+    eps = part.episodes
+    success = np.array([ep.success for ep in eps])
+    onsets = [ep.onsets() for ep in eps]
+    gcfg = GateConfig(**alarm["gate"])
+    fired = simulate_gate(gcfg, gate_signal(risk, t, alarm.get("band")), np.zeros((*risk.shape, 5)), t, lengths)
+    clusters = np.array([ep.seed if ep.seed >= 0 else i for i, ep in enumerate(eps)])
+    rows = [np.arange(a, b) for a, b in zip(part.offsets[:-1], part.offsets[1:])]
+
+    def step_rows(idx):
+        r = np.concatenate([rows[i] for i in idx])
+        return r[part.risk[r] >= 0]
+
+    def safe(fn):
+        def wrapped(idx):
+            try:
+                return fn(np.asarray(idx))
+            except ValueError:
+                return float("nan")
+
+        return wrapped
+
+    stats = {
+        "step_auroc": safe(lambda i: metrics.roc_auc(part.risk[step_rows(i)], samples[step_rows(i)])),
+        "step_f1": safe(lambda i: metrics.f1(part.risk[step_rows(i)], samples[step_rows(i)] >= threshold)),
+        "episode_auroc": safe(lambda i: metrics.episode_auroc(risk[i], lengths[i], ~success[i])),
+        "false_alarm_rate": safe(lambda i: metrics.false_alarm_rate([fired[j] for j in i], success[i])),
+        "pre_onset_share": safe(
+            lambda i: metrics.pre_onset_share([fired[j] for j in i], [onsets[j] for j in i])["share"]
+        ),
+        "median_delay_steps": safe(
+            lambda i: metrics.detection_summary([fired[j] for j in i], [onsets[j] for j in i])["median"]
+        ),
+    }
+    out = {k: metrics.bootstrap(fn, clusters, n_resamples=n_boot, seed=seed) for k, fn in stats.items()}
+    prefix = metrics.early_prefix_steps(int(t[lengths.max() - 1]))
+    out["early_prefix"] = metrics.early_prefix_auroc(risk, np.broadcast_to(t, risk.shape), lengths, ~success, prefix)
+    out["detection"] = metrics.detection_summary(fired, onsets)
+    lead = metrics.lead_times(fired, onsets, t[lengths - 1], ~success)
+    out["lead_time_median_steps"] = float(np.nanmedian(lead)) if np.isfinite(lead).any() else float("nan")
+    out["episodes"] = {"all": len(eps), "successful": int(success.sum()), "clusters": int(len(np.unique(clusters)))}
+    return out
+
+
 # ---- training ------------------------------------------------------------------------------------
 
 
@@ -364,20 +479,27 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
     lab = data.val.risk >= 0
     threshold, val_f1 = metrics.best_f1_threshold(data.val.risk[lab], val_risk[lab])
     _, _, v_r, v_s = predict_streaming(model, data.val)
-    chosen = choose_gate(v_r, v_s, data.val)
+    chosen = choose_alarm(cfg, v_r, v_s, data.val)
 
     # Test.
     te = data.test
     test = _report(te, *predict_windows(model, te), threshold)
     s_risk, s_stage, e_r, e_s = predict_streaming(model, te)
     streaming = _report(te, s_risk, s_stage, threshold)
-    test_gate = gate_scores(chosen["gate"], e_r, e_s, te, chosen["tolerance"])
+    t_te, len_te, ev_te = _episode_arrays(te)
+    test_gate = trigger_scores(
+        simulate_gate(GateConfig(**chosen["gate"]), gate_signal(e_r, t_te, chosen["band"]), e_s, t_te, len_te),
+        ev_te,
+        chosen["tolerance"],
+    )
+    episodes = episode_report(te, e_r, s_risk, threshold, chosen, cfg.bootstrap, cfg.seed)
     latency = learned.step_latency(model, batch=1, calls=cfg.latency_calls)
 
     meta = {
         "sample_every": SAMPLE_EVERY,
         "threshold": threshold,
         "gate": chosen["gate"],
+        "band": chosen["band"],
         "window": cfg.window,
         "horizon": cfg.horizon,
         "exclusion": cfg.exclusion,
@@ -406,6 +528,7 @@ def train_one(cfg: TrainConfig, data: Splits, out: str, mask: str, progress: boo
         "test": test,
         "test_streaming": streaming,
         "test_gate": test_gate,
+        "test_episodes": episodes,
         "latency": latency,
         "train_seconds": round(train_s, 1),
         "config": dataclasses.asdict(cfg),
@@ -589,6 +712,44 @@ def metrics_markdown(r: dict) -> str:
         f"| Test | {100 * gt['trigger_precision']:.1f} | {100 * gt['event_recall']:.1f} | {100 * gt['f1']:.1f} | "
         f"{gt['triggers']} | {gt['events']} |\n\n"
         f"A trigger within {g['tolerance']} env steps of a teacher failure event counts as correct.\n"
+        + episodes_markdown(r["test_episodes"], g)
+    )
+
+
+EPISODE_ROWS = (
+    ("step_auroc", "Step AUROC", "{:.3f}"),
+    ("step_f1", "Step F1 (%)", "{:.1f}", 100),
+    ("episode_auroc", "Episode AUROC (running max)", "{:.3f}"),
+    ("false_alarm_rate", "False alarms on successful episodes (%)", "{:.1f}", 100),
+    ("pre_onset_share", "Triggers before the first onset (%)", "{:.1f}", 100),
+    ("median_delay_steps", "Median detection delay (env steps)", "{:.1f}"),
+)
+
+
+def episodes_markdown(e: dict, g: dict) -> str:
+    """The test's episode-level table (estimate and seed-clustered 95% interval)."""
+    alarm = g.get("alarm", "grid")
+    head = (
+        f"\n## Episodes (test, alarm `{alarm}`"
+        + (f", alpha {g['alpha']}" if alarm in ("conformal", "band") else "")
+        + f"; {e['episodes']['all']} episodes, {e['episodes']['successful']} successful, "
+        f"{e['episodes']['clusters']} seeds)\n\n| Figure | Estimate | 95% interval |\n| --- | --- | --- |\n"
+    )
+    lines = []
+    for key, title, fmt, *scale in EPISODE_ROWS:
+        k = scale[0] if scale else 1
+        b = e[key]
+        lines.append(
+            f"| {title} | {fmt.format(k * b['estimate'])} | {fmt.format(k * b['low'])} - {fmt.format(k * b['high'])} |"
+        )
+    p = e["early_prefix"]
+    return (
+        head
+        + "\n".join(lines)
+        + f"\n\nEarly-prefix AUROC (first {p['prefix_steps']} env steps, {p['episodes']} episodes at least that "
+        f"long): {p['auroc']:.3f}; the episode length alone scores {p['length_auroc']:.3f} on them. Detected onsets "
+        f"{e['detection']['n_detected']} of {e['detection']['n_onsets']}; median lead time before a failed episode's "
+        f"end {e['lead_time_median_steps']:.0f} env steps.\n"
     )
 
 
@@ -635,9 +796,12 @@ def check(cfg: TrainConfig) -> None:
         ("--objective", cfg.objective, OBJECTIVES),
         ("--class-weight", cfg.class_weight, CLASS_WEIGHTS),
         ("--select", cfg.select, SELECT),
+        ("--alarm", cfg.alarm, ALARMS),
     ):
         if value not in known:
             raise ValueError(f"{name} {value!r} is not one of {', '.join(known)}")
+    if not 0.0 < cfg.alpha < 1.0 or cfg.bootstrap < 1:
+        raise ValueError(f"need 0 < --alpha < 1 and --bootstrap >= 1; got {cfg.alpha}, {cfg.bootstrap}")
     if cfg.patience < 0:
         raise ValueError(f"--patience {cfg.patience}: pass 0 (run every epoch) or a positive count")
     window_config(cfg)
