@@ -405,3 +405,16 @@ def test_single_run_prints_its_summary(data_dir, tmp_path, capsys):
     m = json.load(open(os.path.join(out, "metrics.json")))
     assert summary["test"] == m["test"] and summary["checkpoint"].endswith("checkpoint")
     assert m["model"] == "tcn" and m["mask"] == "vision_only"
+
+
+def test_label_timing_figure(data_dir, tmp_path, capsys):
+    from train import label_figure
+
+    out = str(tmp_path / "labels.png")
+    assert label_figure.main(["--data", data_dir, "--out", out, "--episodes", "4"]) == 0
+    r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert os.path.getsize(out) > 10_000 and r["path"] == out
+    eps = dataset.read_collection(data_dir)
+    want = np.concatenate([dataset.onset_labels(e.failure, e.stage) for e in eps])
+    assert r["positive_share"]["onset"] == pytest.approx((want == 1).mean())
+    assert label_figure.main(["--data", data_dir, "--out", out, "--episodes", "0"]) == 2

@@ -102,6 +102,7 @@ class Episode:
     failure: np.ndarray  # (T,) int8 corrector.teacher.Failure (0: none)
     t: np.ndarray  # (T,) int32 env step of each sample
     seed: int = -1  # the perturbation seed it ran (-1: not recorded)
+    perturbation: dict = dataclasses.field(default_factory=dict)  # `perturb.Events.record` of the episode
 
     def onsets(self) -> np.ndarray:
         """Env steps of its observable failure onsets: teacher events other than TIMEOUT."""
@@ -237,7 +238,15 @@ def _read_demo(path: str, data, demo: str, expected: int | None, task: int) -> E
         failure=arrays["failure"].astype(np.int8),
         t=arrays["t"].astype(np.int32),
         seed=int(a.get("seed", -1)),
+        perturbation=_json_attr(a, "perturbation"),
     )
+
+
+def _json_attr(attrs, name: str) -> dict:
+    try:
+        return json.loads(attrs.get(name, "{}"))
+    except (TypeError, ValueError):
+        return {}
 
 
 def featurize_frames(frames: np.ndarray) -> np.ndarray:
