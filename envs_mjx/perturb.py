@@ -12,20 +12,38 @@ Conditions (`CONDITIONS`, in the paper's column order):
   or the plate) is moved 0.1 m in XY once, at a seeded step; whatever rests in or on it moves too.
 - `combined`: all three.
 
-The schedule (`Schedule`) is a pytree drawn from one key per world: which perturbations are on,
-the step of each shift and the order in which shift directions are tried. Directions are tried at
-the moment of the shift, from the then-current scene: a candidate is taken when the moved
-footprint stays inside the workspace (the table, or on the floor the area LIBERO's regions span)
-and clear of every other object and fixture resting on the surface. If no direction is clear, or
-the target is held in the gripper at that moment, the shift is skipped and `Events` says why.
-A target that does not rest on the arena surface (on a cookie box, on the stove, in a drawer) is
-not shifted (SKIPPED_BLOCKED): no 0.1 m move keeps it on its support. Shifted objects keep their
-height and orientation and start at rest.
+When the shifts happen (`PerturbConfig.timing`):
+
+- `"window"` (the paper's, the default): at a control step drawn per world, uniform in
+  `target_window` (the approach) and in `goal_window` (mostly while the object is carried).
+- `"stage"`: by the episode's own progress, so that the time in an episode does not tell when a
+  shift comes. The target shift fires at the first control step t >= target_window[0] at which the
+  grip site has covered a share u_t of its XY distance d0 to the target at the episode's start
+  (before its first step): ||eef_xy - target_xy|| <= (1 - u_t) * d0. The goal shift fires at the
+  first step at which the target is lifted (more than `lift` above its height at the start) and has
+  covered a share u_g of its XY distance d1 to the goal at lift-off (the first step it was lifted):
+  ||target_xy - goal_xy|| <= (1 - u_g) * d1. u_t ~ U(target_progress), u_g ~ U(goal_progress) per
+  world. Positions (`env.privileged`) are read after the step's physics, before its shifts
+  (`stage_due`); d0, the rest height and d1 travel in `Events.progress`. A shift whose moment has
+  not come by step `stage_cap` does not happen (it stays PENDING, as a drawn step past the
+  episode's end does). `config_record` is the config as a results folder records it: the stage
+  timing's settings only under it.
+
+The schedule (`Schedule`) is a pytree drawn from one key per world (`draw_schedule`): which
+perturbations are on, the step of each shift ("window"), the progress share of each ("stage",
+drawn from a key of its own, so the other draws are the same under either timing), and the order
+in which shift directions are tried. Directions are tried at the moment of the shift, from the
+then-current scene: a candidate is taken when the moved footprint stays inside the workspace (the
+table, or on the floor the area LIBERO's regions span) and clear of every other object and fixture
+resting on the surface. If no direction is clear, or the target is held in the gripper at that
+moment, the shift is skipped and `Events` says why. A target that does not rest on the arena
+surface (on a cookie box, on the stove, in a drawer) is not shifted (SKIPPED_BLOCKED): no 0.1 m
+move keeps it on its support. Shifted objects keep their height and orientation and start at rest.
 Same key, same schedule; same schedule and same trajectory, same shift.
 
     pert = Perturber(env)
     sched = pert.schedule(keys, jnp.full(n, CONDITIONS.index("combined")))
-    ev = pert.init_events(n)
+    ev = pert.init_events(sched)
     state, ev, executed = pert.step(state, sched, ev, actions)   # replaces env.step
 """
 
@@ -42,6 +60,10 @@ from flax import struct
 from envs_mjx.env import EnvState
 
 CONDITIONS = ("clean", "action_noise", "target_shift", "goal_shift", "combined")
+TIMINGS = ("window", "stage")  # `PerturbConfig.timing`
+# `PerturbConfig` fields that only the "stage" timing reads (`config_record` leaves them out otherwise).
+STAGE_FIELDS = ("timing", "target_progress", "goal_progress", "lift", "stage_cap")
+_PROGRESS_KEY = 0x57A6E  # fold_in data of the key the progress shares are drawn from (apart from the other draws)
 # (noise, target shift, goal shift) per condition
 _FLAGS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], bool)
 
@@ -50,7 +72,7 @@ class Shift(enum.IntEnum):
     """Outcome of one scheduled shift (`Events.target` / `Events.goal`)."""
 
     OFF = 0  # not part of this condition
-    PENDING = 1  # scheduled, step not reached yet
+    PENDING = 1  # scheduled, its step (or its share of the stage) not reached yet
     APPLIED = 2
     SKIPPED_HELD = 3  # the target was in the gripper at the shift step
     SKIPPED_BLOCKED = 4  # no direction kept it on the surface and clear of other objects
@@ -69,6 +91,29 @@ class PerturbConfig:
     clearance: float = 0.01  # m of free space kept between footprints after a shift
     floor_margin: float = 0.10  # m around LIBERO's placement regions that counts as workspace on the floor
     table_margin: float = 0.05  # m kept from the table edge
+    # When shifts happen (module docstring): "window", a drawn step in the windows above; "stage",
+    # a drawn share of the reach / the carry. "stage" also reads target_window[0]: not before it.
+    timing: str = "window"
+    # "stage": share of the reach (grip site to target, XY) / of the carry (target to goal, XY)
+    # covered when the shift fires, uniform in [lo, hi) per world; away from both ends of the stage.
+    target_progress: tuple[float, float] = (0.2, 0.8)
+    goal_progress: tuple[float, float] = (0.2, 0.8)
+    # m above its height at the episode's start: the target is lifted, the carry has begun ("stage").
+    # corrector.teacher.TeacherConfig.lift's value, not imported: envs_mjx does not depend on corrector.
+    lift: float = 0.02
+    # "stage": last control step a shift may fire at (10 s at 20 Hz; the window shifts all come before
+    # step 60): a reach or carry not that far along by then has stalled, and its shift does not happen.
+    stage_cap: int = 200
+
+    def __post_init__(self):
+        if self.timing not in TIMINGS:
+            raise ValueError(f"PerturbConfig.timing={self.timing!r}; choose from {', '.join(TIMINGS)}")
+        for name in ("target_progress", "goal_progress"):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi <= 1.0:
+                raise ValueError(
+                    f"PerturbConfig.{name}={(lo, hi)}: expected shares 0 <= lo <= hi <= 1 of the stage's distance"
+                )
 
 
 @struct.dataclass
@@ -79,10 +124,22 @@ class Schedule:
     noise: jax.Array  # (N,) bool
     target_on: jax.Array  # (N,) bool
     goal_on: jax.Array  # (N,) bool
-    target_step: jax.Array  # (N,) int32 control step of the target shift
+    target_step: jax.Array  # (N,) int32 control step of the target shift ("window" timing)
     goal_step: jax.Array  # (N,) int32
+    target_frac: jax.Array  # (N,) share of the reach covered when the target shift fires ("stage" timing)
+    goal_frac: jax.Array  # (N,) share of the carry covered when the goal shift fires ("stage" timing)
     angle0: jax.Array  # (N, 2) first candidate direction of (target, goal) shift [rad]
     key: jax.Array  # (N, 2) noise key, folded with the step
+
+
+@struct.dataclass
+class Progress:
+    """Where each world's reach and carry began, what the "stage" timing measures progress from
+    (shapes for N worlds; -1: not measured yet)."""
+
+    reach0: jax.Array  # (N,) grip site's XY distance to the target at the episode's start [m]
+    rest_z: jax.Array  # (N,) the target's height then [m]
+    carry0: jax.Array  # (N,) the target's XY distance to the goal at lift-off [m]
 
 
 @struct.dataclass
@@ -95,6 +152,7 @@ class Events:
     goal: jax.Array  # (N,) int32 `Shift`
     goal_at: jax.Array  # (N,) int32
     goal_delta: jax.Array  # (N, 2) [m]
+    progress: Progress | None = None  # the "stage" timing's references (None under "window")
 
     def record(self, i: int) -> dict:
         """World i's events as plain Python, for episode records."""
@@ -133,6 +191,96 @@ def schedule_keys(reset_keys: jax.Array) -> jax.Array:
     """(N, 2) schedule keys from the episodes' reset keys: the schedule is a function of the seed
     alone, so every configuration and condition of a seed shares shift steps and directions."""
     return jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(reset_keys)
+
+
+def draw_schedule(cfg: PerturbConfig, keys: jax.Array, condition: jax.Array, can_shift_goal: bool = True) -> Schedule:
+    """keys (N, 2), condition (N,) int -> Schedule; `can_shift_goal`: the task has a goal
+    receptacle the protocol can move (else goal_on is False everywhere)."""
+    flags = jnp.asarray(_FLAGS)[condition]
+    c = cfg
+
+    def one(key):
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        ts = jax.random.randint(k1, (), *c.target_window)
+        gs = jax.random.randint(k2, (), *c.goal_window)
+        # The progress shares from a key of their own, so the draws above keep their values.
+        kt, kg = jax.random.split(jax.random.fold_in(key, _PROGRESS_KEY))
+        ft = jax.random.uniform(kt, (), minval=c.target_progress[0], maxval=c.target_progress[1])
+        fg = jax.random.uniform(kg, (), minval=c.goal_progress[0], maxval=c.goal_progress[1])
+        return ts, gs, jax.random.uniform(k3, (2,), maxval=2 * jnp.pi), k4, ft, fg
+
+    ts, gs, a0, nk, ft, fg = jax.vmap(one)(keys)
+    return Schedule(
+        condition=condition.astype(jnp.int32),
+        noise=flags[:, 0],
+        target_on=flags[:, 1],
+        goal_on=flags[:, 2] & can_shift_goal,
+        target_step=ts.astype(jnp.int32),
+        goal_step=gs.astype(jnp.int32),
+        target_frac=ft,
+        goal_frac=fg,
+        angle0=a0,
+        key=nk,
+    )
+
+
+def config_record(cfg: PerturbConfig) -> dict:
+    """``cfg`` as a results folder's protocol records it: the "stage" timing's settings
+    (`STAGE_FIELDS`) only under that timing, so a "window" protocol reads as one recorded before
+    the timing option existed (and such folders still resume)."""
+    out = dataclasses.asdict(cfg)
+    if cfg.timing == "window":
+        for k in STAGE_FIELDS:
+            del out[k]
+    return out
+
+
+def progress_reached(dist: jax.Array, start: jax.Array, frac: jax.Array) -> jax.Array:
+    """(N,) bool: a distance that was ``start`` (N,) [m] when its stage began and is ``dist`` (N,)
+    [m] now has had a share ``frac`` (N,) of it covered: dist <= (1 - frac) * start. A negative
+    ``start`` (stage not begun) is never reached."""
+    return (start >= 0) & (dist <= (1.0 - frac) * start)
+
+
+def begin_reach(prog: Progress, eef_pos: jax.Array, target_pos: jax.Array) -> Progress:
+    """``prog`` with the reach's start measured where it is not yet (reach0 < 0): grip site and
+    target positions (N, 3) [m] -> their XY distance, and the target's height as its rest height."""
+    new = prog.reach0 < 0
+    d = jnp.linalg.norm(eef_pos[:, :2] - target_pos[:, :2], axis=-1).astype(prog.reach0.dtype)
+    return prog.replace(
+        reach0=jnp.where(new, d, prog.reach0),
+        rest_z=jnp.where(new, target_pos[:, 2].astype(prog.rest_z.dtype), prog.rest_z),
+    )
+
+
+def stage_due(
+    cfg: PerturbConfig,
+    prog: Progress,
+    t: jax.Array,
+    eef_pos: jax.Array,
+    target_pos: jax.Array,
+    goal_pos: jax.Array,
+    target_frac: jax.Array,
+    goal_frac: jax.Array,
+) -> tuple[jax.Array, jax.Array, Progress]:
+    """The "stage" timing's firing rule at control step t (N,), from the grip site, the target and
+    the goal (N, 3) [m] and each world's drawn shares (N,) (module docstring):
+
+    - target: t >= target_window[0], and the reach covered target_frac of reach0;
+    - goal: the target lifted (z > rest_z + lift), and the carry covered goal_frac of carry0, its
+      XY distance to the goal at the first step it was lifted (recorded here);
+    - neither after step ``stage_cap``.
+
+    Returns (target due (N,) bool, goal due (N,) bool, ``prog`` with lift-off recorded). Whether a
+    shift is still pending is the caller's to check."""
+    lifted = (prog.reach0 >= 0) & (target_pos[:, 2] > prog.rest_z + cfg.lift)
+    to_goal = jnp.linalg.norm(target_pos[:, :2] - goal_pos[:, :2], axis=-1).astype(prog.carry0.dtype)
+    carry0 = jnp.where(lifted & (prog.carry0 < 0), to_goal, prog.carry0)
+    reach = jnp.linalg.norm(eef_pos[:, :2] - target_pos[:, :2], axis=-1)
+    open_ = t <= cfg.stage_cap
+    due_t = open_ & (t >= cfg.target_window[0]) & progress_reached(reach, prog.reach0, target_frac)
+    due_g = open_ & lifted & progress_reached(to_goal, carry0, goal_frac)
+    return due_t, due_g, prog.replace(carry0=carry0)
 
 
 def parse_conditions(text: str) -> list[str]:
@@ -179,27 +327,8 @@ class Perturber:
         return self.goal_obj >= 0 or self.goal_fix >= 0
 
     def _schedule(self, keys: jax.Array, condition: jax.Array) -> Schedule:
-        """keys (N, 2), condition (N,) int -> Schedule."""
-        flags = jnp.asarray(_FLAGS)[condition]
-        c = self.cfg
-
-        def one(key):
-            k1, k2, k3, k4 = jax.random.split(key, 4)
-            ts = jax.random.randint(k1, (), *c.target_window)
-            gs = jax.random.randint(k2, (), *c.goal_window)
-            return ts, gs, jax.random.uniform(k3, (2,), maxval=2 * jnp.pi), k4
-
-        ts, gs, a0, nk = jax.vmap(one)(keys)
-        return Schedule(
-            condition=condition.astype(jnp.int32),
-            noise=flags[:, 0],
-            target_on=flags[:, 1],
-            goal_on=flags[:, 2] & self.can_shift_goal,
-            target_step=ts.astype(jnp.int32),
-            goal_step=gs.astype(jnp.int32),
-            angle0=a0,
-            key=nk,
-        )
+        """keys (N, 2), condition (N,) int -> Schedule (`draw_schedule`)."""
+        return draw_schedule(self.cfg, keys, condition, self.can_shift_goal)
 
     def check(self, conditions) -> None:
         """Raises ValueError for conditions this task cannot run (host side, before a run)."""
@@ -221,6 +350,15 @@ class Perturber:
             goal=pend(sched.goal_on),
             goal_at=jnp.full(n, -1, jnp.int32),
             goal_delta=jnp.zeros((n, 2)),
+            progress=(
+                Progress(
+                    reach0=jnp.full(n, -1.0, jnp.float32),
+                    rest_z=jnp.zeros(n, jnp.float32),
+                    carry0=jnp.full(n, -1.0, jnp.float32),
+                )
+                if self.cfg.timing == "stage"
+                else None
+            ),
         )
 
     def noisy(self, sched: Schedule, t: jax.Array, actions: jax.Array) -> jax.Array:
@@ -234,6 +372,14 @@ class Perturber:
         (state, events, executed actions (N, 7)). Shifts due at the new step are applied after
         physics, so the next observation already shows them."""
         executed = self.noisy(sched, state.t, actions)
+        if self.cfg.timing == "stage":  # a world's reach is measured from the state before its first step
+            if ev.progress is None:
+                raise ValueError(
+                    "events without progress references under timing='stage'; make them with this "
+                    "Perturber's init_events"
+                )
+            priv = self.env.privileged(state)
+            ev = ev.replace(progress=begin_reach(ev.progress, priv.eef_pos, priv.obj_pos[:, self.target]))
         state = self.env.step(state, executed)
         state, ev = self._shift(state, sched, ev)
         return state, ev, executed
@@ -241,8 +387,23 @@ class Perturber:
     # --- shifts -----------------------------------------------------------------------------
     def _shift(self, state: EnvState, sched: Schedule, ev: Events):
         t = state.t
-        due_t = (ev.target == Shift.PENDING) & (t >= sched.target_step)
-        due_g = (ev.goal == Shift.PENDING) & (t >= sched.goal_step)
+        if self.cfg.timing == "stage":
+            p = self.env.privileged(state)
+            at_t, at_g, prog = stage_due(
+                self.cfg,
+                ev.progress,
+                t,
+                p.eef_pos,
+                p.obj_pos[:, self.target],
+                p.goal_pos,
+                sched.target_frac,
+                sched.goal_frac,
+            )
+            ev = ev.replace(progress=prog)
+        else:
+            at_t, at_g = t >= sched.target_step, t >= sched.goal_step
+        due_t = (ev.target == Shift.PENDING) & at_t
+        due_g = (ev.goal == Shift.PENDING) & at_g
 
         def apply(state_ev):
             st, e = state_ev

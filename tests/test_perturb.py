@@ -1,5 +1,7 @@
 """The perturbation protocol: seeded schedules, action noise, target and goal shifts."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -135,3 +137,174 @@ def test_shift_that_cannot_stay_in_the_workspace_is_skipped(object_env):
 def test_unknown_condition_is_a_clear_error():
     with pytest.raises(ValueError, match="choose from clean, action_noise"):
         perturb.condition_index("gaussian")
+
+
+# --- timing="stage" -----------------------------------------------------------------------
+
+# "combined" schedules of seeds 0..7 as the window timing drew them before the stage timing
+# existed (perturb.schedule_keys of PRNGKey(seed)): adding it must leave every draw as it was.
+WINDOW_TARGET_STEPS = [10, 10, 19, 5, 17, 5, 11, 18]
+WINDOW_GOAL_STEPS = [49, 33, 42, 27, 44, 36, 25, 32]
+WINDOW_ANGLE0 = [[4.064185619354248, 2.3696131706237793], [6.121752738952637, 2.330773115158081]]  # seeds 0, 1
+WINDOW_NOISE_KEYS = [[447108661, 967728057], [1024224433, 218615077]]
+
+
+def test_window_schedule_is_unchanged_and_stage_shares_its_draws():
+    cond = jnp.full(8, CONDITIONS.index("combined"))
+    for timing in perturb.TIMINGS:
+        s = perturb.draw_schedule(PerturbConfig(timing=timing), keys(np.arange(8)), cond)
+        np.testing.assert_array_equal(s.target_step, WINDOW_TARGET_STEPS)
+        np.testing.assert_array_equal(s.goal_step, WINDOW_GOAL_STEPS)
+        np.testing.assert_allclose(s.angle0[:2], WINDOW_ANGLE0, rtol=1e-6)
+        np.testing.assert_array_equal(s.key[:2], WINDOW_NOISE_KEYS)
+    # The progress shares: drawn per seed in the configured ranges, the same under either timing.
+    n = 200
+    cfg = PerturbConfig(timing="stage", target_progress=(0.3, 0.6), goal_progress=(0.1, 0.9))
+    s = perturb.draw_schedule(cfg, keys(np.arange(n)), jnp.full(n, 4))
+    ft, fg = np.asarray(s.target_frac), np.asarray(s.goal_frac)
+    assert ft.min() >= 0.3 and ft.max() < 0.6 and fg.min() >= 0.1 and fg.max() < 0.9
+    assert ft.std() > 0.05 and fg.std() > 0.1 and abs(np.corrcoef(ft, fg)[0, 1]) < 0.2
+    again = perturb.draw_schedule(PerturbConfig(target_progress=(0.3, 0.6)), keys(np.arange(n)), jnp.full(n, 0))
+    np.testing.assert_array_equal(again.target_frac, ft)
+
+
+def test_stage_firing_rule_on_hand_made_arrays():
+    # progress_reached: dist <= (1 - frac) * start; a start < 0 (not begun) never fires.
+    start = jnp.array([0.5, 0.5, 0.5, -1.0])
+    frac = jnp.array([0.25, 0.25, 0.25, 0.25])
+    reached = perturb.progress_reached(jnp.array([0.38, 0.375, 0.1, 0.0]), start, frac)
+    np.testing.assert_array_equal(reached, [False, True, True, False])
+
+    cfg = PerturbConfig(timing="stage", target_window=(5, 20), lift=0.02, stage_cap=50)
+    n = 4
+    prog = perturb.Progress(reach0=jnp.full(n, -1.0), rest_z=jnp.zeros(n), carry0=jnp.full(n, -1.0))
+    eef0 = jnp.array([[0.5, 0.0, 0.3]] * n)
+    tgt = jnp.array([[0.0, 0.0, 0.04]] * n)
+    prog = perturb.begin_reach(prog, eef0, tgt)
+    np.testing.assert_allclose(prog.reach0, 0.5)
+    np.testing.assert_allclose(prog.rest_z, 0.04)
+    # Measured once: a later call does not move the reach's start.
+    np.testing.assert_allclose(perturb.begin_reach(prog, eef0 * 2, tgt + 1).reach0, 0.5)
+
+    goal = jnp.array([[0.0, 1.0, 0.0]] * n)
+    frac_t = jnp.full(n, 0.5)  # fires once the grip site is within 0.25 m of the target
+    frac_g = jnp.full(n, 0.25)  # fires once the target is within 0.75 x its lift-off distance of the goal
+    eef = jnp.array([[0.2, 0.0, 0.3], [0.2, 0.0, 0.3], [0.3, 0.0, 0.3], [0.2, 0.0, 0.3]])
+    t = jnp.array([4, 5, 5, 51])  # before target_window[0]; at it; at it but not far enough; past the cap
+    due_t, due_g, prog = perturb.stage_due(cfg, prog, t, eef, tgt, goal, frac_t, frac_g)
+    np.testing.assert_array_equal(due_t, [False, True, False, False])
+    np.testing.assert_array_equal(due_g, False)  # resting: no carry yet
+    np.testing.assert_array_equal(prog.carry0, -1.0)
+
+    # Lift-off (worlds 1 to 3 more than `lift` above rest_z; world 0 only 0.01 m): the carry's
+    # start is recorded, past the cap too, and the goal shift waits for its share of it.
+    held = jnp.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.07], [0.0, 0.0, 0.07], [0.0, 0.0, 0.07]])
+    t = jnp.array([30, 30, 30, 51])
+    due_t, due_g, prog = perturb.stage_due(cfg, prog, t, eef, held, goal, frac_t, frac_g)
+    np.testing.assert_allclose(prog.carry0, [-1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(due_g, False)  # lift-off itself covers none of the carry
+    carried = jnp.array([[0.0, 0.3, 0.05], [0.0, 0.25, 0.07], [0.0, 0.2, 0.03], [0.0, 0.3, 0.07]])
+    due_t, due_g, prog = perturb.stage_due(cfg, prog, jnp.array([31, 31, 31, 52]), eef, carried, goal, frac_t, frac_g)
+    # World 0 never lifted; world 1: 0.75 m to go of 1 m, lifted -> due; world 2 came down (not
+    # lifted); world 3 past the cap.
+    np.testing.assert_array_equal(due_g, [False, True, False, False])
+    np.testing.assert_allclose(prog.carry0, [-1.0, 1.0, 1.0, 1.0])  # the first lift-off's distance stays
+
+
+def test_config_record_and_timing_validation():
+    window = perturb.config_record(PerturbConfig())
+    assert set(window) == {f.name for f in dataclasses.fields(PerturbConfig)} - set(perturb.STAGE_FIELDS)
+    stage = perturb.config_record(PerturbConfig(timing="stage"))
+    assert stage["timing"] == "stage" and stage["target_progress"] == (0.2, 0.8) and stage["lift"] == 0.02
+    assert PerturbConfig(**stage) == PerturbConfig(timing="stage")
+    with pytest.raises(ValueError, match="timing='clock'; choose from window, stage"):
+        PerturbConfig(timing="clock")
+    with pytest.raises(ValueError, match="target_progress"):
+        PerturbConfig(target_progress=(0.8, 0.2))
+
+
+@pytest.fixture(scope="module")
+def stage_pert(object_env):
+    return Perturber(object_env, PerturbConfig(timing="stage"))
+
+
+def _stage_keys(pert, field, seeds=range(32)):
+    """Schedule keys (2, 2) of the seeds with the smallest and the largest drawn `field` share."""
+    ks = keys(np.asarray(seeds))
+    frac = np.asarray(getattr(pert.schedule(ks, jnp.full(len(ks), 4)), field))
+    return ks[np.array([frac.argmin(), frac.argmax()])]
+
+
+def _drive(env, pert, sched, act, n_steps):
+    """Both worlds from the same reset (identical scenes and, until a shift, trajectories), driven by
+    act(priv) -> (N, 7) -> (privileged state before the first step, [after each step], events)."""
+    state = env.reset(jax.vmap(jax.random.PRNGKey)(jnp.zeros(N, jnp.int32)))
+    ev = pert.init_events(sched)
+    first = env.privileged(state)
+    trace = []
+    for _ in range(n_steps):
+        state, ev, _ = pert.step(state, sched, ev, act(env.privileged(state)))
+        trace.append(jax.tree.map(np.asarray, env.privileged(state)))
+    return first, trace, ev
+
+
+def _xy_dist(a, b):
+    return np.linalg.norm(np.asarray(a)[..., :2] - np.asarray(b)[..., :2], axis=-1)
+
+
+def test_stage_timing_fires_the_target_shift_at_the_drawn_share_of_the_reach(object_env, stage_pert):
+    env, pert, k = object_env, stage_pert, stage_pert.target
+    sched = pert.schedule(_stage_keys(pert, "target_frac"), jnp.full(N, CONDITIONS.index("target_shift")))
+
+    def reach(p):  # the grip site toward the target in XY at <= 0.01 m per step, gripper open
+        v = jnp.clip((p.obj_pos[:, k, :2] - p.eef_pos[:, :2]) / 0.05 * 0.5, -0.2, 0.2)
+        return jnp.concatenate([v, jnp.zeros((N, 4)), -jnp.ones((N, 1))], axis=1)
+
+    first, trace, ev = _drive(env, pert, sched, reach, 30)
+    d0 = _xy_dist(first.eef_pos, first.obj_pos[:, k])
+    np.testing.assert_allclose(ev.progress.reach0, d0, rtol=1e-6)
+    np.testing.assert_array_equal(ev.target, Shift.APPLIED)
+    at = np.asarray(ev.target_at)
+    assert at[0] < at[1]  # the smaller share fires earlier: same scene, other key, other step
+    lo = PerturbConfig().target_window[0]
+    for w in range(N):
+        u = float(sched.target_frac[w])
+        limit = (1 - u) * d0[w]
+        # Step s is trace[s - 1]; at the firing step the target was read before it moved.
+        dist = np.array([_xy_dist(p.eef_pos[w], p.obj_pos[w, k]) for p in trace])
+        dist[at[w] - 1] = _xy_dist(trace[at[w] - 1].eef_pos[w], trace[at[w] - 1].obj_pos[w, k, :2] - ev.target_delta[w])
+        assert at[w] > lo and dist[at[w] - 1] <= limit + 1e-6, (w, at[w], dist[at[w] - 1], limit)
+        assert (dist[lo - 1 : at[w] - 1] > limit).all(), (w, dist[: at[w]], limit)  # not reached before
+        rec = ev.record(w)["target_shift"]
+        assert rec["outcome"] == "applied" and rec["step"] == at[w]
+
+
+def test_stage_timing_fires_the_goal_shift_at_the_drawn_share_of_the_carry(object_env, stage_pert):
+    from envs_mjx import expert
+
+    env, pert, k = object_env, stage_pert, stage_pert.target
+    sched = pert.schedule(_stage_keys(pert, "goal_frac"), jnp.full(N, CONDITIONS.index("goal_shift")))
+    act, es = expert.make_policy(env), [expert.init_state(N)]
+
+    def pick_and_place(p):
+        a, es[0] = act(p, es[0])
+        return a
+
+    first, trace, ev = _drive(env, pert, sched, pick_and_place, 60)
+    np.testing.assert_array_equal(ev.goal, Shift.APPLIED)
+    rest = np.asarray(first.obj_pos[:, k, 2])
+    np.testing.assert_allclose(ev.progress.rest_z, rest, rtol=1e-6)
+    lifted = np.array([p.obj_pos[:, k, 2] > rest + PerturbConfig().lift for p in trace])  # (T, N)
+    at = np.asarray(ev.goal_at)
+    assert at[0] < at[1]
+    for w in range(N):
+        off = int(np.argmax(lifted[:, w]))  # trace index of lift-off (step off + 1)
+        assert lifted[off, w] and off + 1 < at[w]
+        carry0 = _xy_dist(trace[off].obj_pos[w, k], trace[off].goal_pos[w])
+        np.testing.assert_allclose(ev.progress.carry0[w], carry0, rtol=1e-5)
+        limit = (1 - float(sched.goal_frac[w])) * carry0
+        dist = np.array([_xy_dist(p.obj_pos[w, k], p.goal_pos[w]) for p in trace])
+        dist[at[w] - 1] = _xy_dist(trace[at[w] - 1].obj_pos[w, k], trace[at[w] - 1].goal_pos[w, :2] - ev.goal_delta[w])
+        assert lifted[at[w] - 1, w] and dist[at[w] - 1] <= limit + 1e-6, (w, at[w], dist[at[w] - 1], limit)
+        assert (dist[off : at[w] - 1] > limit).all(), (w, dist[: at[w]], limit)
+        assert ev.record(w)["goal_shift"]["step"] == at[w]
