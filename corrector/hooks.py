@@ -53,13 +53,29 @@ class Monitor:
 
 
 class Observer:
-    """Watches a batch without acting on it (e.g. `train.collect.Recorder`), one episode per world:
-    `reset(env, state)` on the batch's first state; `on_step(env, state, executed (N, 7),
-    success (N,), active (N,) bool)` after every env step, active: the worlds whose episode ran in
-    it. The loop needs only these two methods (a class with both need not subclass this)."""
+    """Watches a batch without acting on it (e.g. `train.collect.Recorder`,
+    `corrector.teacher.OnsetObserver`). The loop calls
+
+    - `reset(env, state)` once, on the batch's first state;
+    - `on_step(env, state, executed (N, 7), success (N,), active (N,) bool)` after every env step,
+      active: the worlds whose episode ran in it;
+    - `record(world) -> dict` when the episode running in `world` ended, before the world is
+      refilled: `corrector.loop.EpisodeRecord` fields the observer fills for that episode (e.g.
+      {"onsets": [...]}); the default adds none;
+    - `reset_worlds(env, state, mask)`, if the observer defines it, when worlds `mask` (N,) bool
+      start new episodes (refill; `state` is the batch after their reset), as `Monitor.reset_worlds`.
+      It has no default here: an observer that buffers per episode (a dataset recorder, a video
+      strip) would mix two episodes of a world, so the loop refills worlds (more episodes than
+      worlds) only when every observer defines it.
+
+    A class with `reset` and `on_step` need not subclass this (`record` then adds nothing).
+    """
 
     def reset(self, env, state) -> None:
         pass
 
     def on_step(self, env, state, executed, success, active) -> None:
         pass
+
+    def record(self, world: int) -> dict:
+        return {}

@@ -23,7 +23,7 @@ the others. Each control step runs these phases (methods of `_Loop`, driven by `
 The per-world bookkeeping is one `_Worlds` (NumPy arrays (N, ...) and per-world lists), whose
 `reset(worlds, ...)` starts episodes both at the beginning and at a refill. Monitors subclass
 `corrector.hooks.Monitor`, which declares every hook the loop calls (no-op defaults); observers
-(dataset recorders, video strips) have `hooks.Observer`'s two methods.
+(dataset recorders, video strips, `teacher.OnsetObserver`) have `hooks.Observer`'s methods.
 
 An episode ends at success, at the step cap (normal steps only; recovery actions do not count
 against it, and at most `max_interventions` x `recovery_budget` of them run), or with
@@ -75,6 +75,10 @@ class EpisodeRecord:
     triggers: list  # [{"step", "stage"}] interventions
     recovery_actions: int  # actions spent in recovery
     policy_error: str | None = None
+    # Env steps (the episode's own, as `triggers[i]["step"]`) at which the privileged teacher fired
+    # an observable failure event (`teacher.observable_events`), increasing; filled by a
+    # `teacher.OnsetObserver` among the observers ([] without one).
+    onsets: list[int] = dataclasses.field(default_factory=list)
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -105,8 +109,9 @@ def run_episodes(
     hold still meanwhile): a refill costs a full-batch reset (`SETTLE_STEPS` control steps), so it
     pays to do it for many worlds at once. Refilling resets those worlds (a masked
     full-batch reset), their perturbation schedules and events, the loop's per-world state and,
-    through `monitor.reset_worlds(env, state, mask)`, the monitor's; `on_refill(worlds, episodes)`
-    is told which episode indices now run in which worlds (e.g. to re-mask per-world monitors).
+    through `reset_worlds(env, state, mask)`, the monitor's and the observers'; `on_refill(worlds,
+    episodes)` is told which episode indices now run in which worlds (e.g. to re-mask per-world
+    monitors).
     `on_end([(episode index, record), ...])` is called after every env step at which episodes
     ended, with those episodes (e.g. to store them as they are produced).
     An episode's record does not depend on where or when it ran beyond MJX-Warp's batch rounding.
@@ -114,9 +119,10 @@ def run_episodes(
     `monitor`: a `Monitor` (TypeError otherwise). `episode_ids` (K,) int identify episodes to
     stateful policies (default: the episode index); they must be distinct. A policy sees an
     episode's clock start again at step 0.
-    `observers` (one episode per world only) get `reset(env, state)` and, after every env step,
-    `on_step(env, state, executed actions (N, 7), success (N,), active (N,) bool)` (e.g. a dataset
-    recorder; see `corrector.hooks.Observer`).
+    `observers` get `reset(env, state)`, after every env step `on_step(env, state, executed actions
+    (N, 7), success (N,), active (N,) bool)`, when an episode ends `record(world)`, the fields they
+    add to its record (if they define it), and at a refill `reset_worlds(env, state, mask)`, which
+    every observer must define for K > env.nworld (see `corrector.hooks.Observer`).
     `timing`, a dict, gets wall seconds added per phase: "policy" (observations and `infer_batch`),
     "step" (perturbation, physics, goal test, until its result is on the host), "monitor" (with
     `on_step` and observers), "refill", and "steps", the env steps run (a batch runs until its last
@@ -178,8 +184,12 @@ class _Episodes:
             )
         if len(conditions) != k:
             raise ValueError(f"{len(conditions)} conditions for {k} seeds; pass one per episode")
-        if k > nworld and observers:
-            raise ValueError("observers need one episode per world; pass as many seeds as env.nworld")
+        fixed = [type(ob).__name__ for ob in observers if not callable(getattr(ob, "reset_worlds", None))]
+        if k > nworld and fixed:
+            raise ValueError(
+                f"observers need one episode per world unless they restart worlds: {', '.join(fixed)} "
+                "define no reset_worlds(env, state, mask); pass as many seeds as env.nworld"
+            )
         if monitor is not None and not isinstance(monitor, Monitor):
             raise TypeError(
                 f"{type(monitor).__name__} is not a corrector.hooks.Monitor; subclass it (every hook "
@@ -395,6 +405,8 @@ class _Loop:
         )
         if self.mon is not None:
             self.mon.reset_worlds(self.env, self.state, mask)
+        for ob in self.observers:
+            ob.reset_worlds(self.env, self.state, mask)
         if self.on_refill is not None:
             self.on_refill(idle, new)
         return True
@@ -474,6 +486,10 @@ class _Loop:
         out = []
         for i in ended:
             e = int(w.slot[i])
+            added = {}
+            for ob in self.observers:
+                if hasattr(ob, "record"):
+                    added.update(ob.record(int(i)))
             self.records[e] = EpisodeRecord(
                 seed=int(self.episodes.seeds[e]),
                 condition=self.episodes.conditions[e],
@@ -483,6 +499,7 @@ class _Loop:
                 triggers=w.triggers[i],
                 recovery_actions=int(w.spent[i]),
                 policy_error=w.error[i],
+                **added,
             )
             out.append((e, self.records[e]))
             w.slot[i] = -1

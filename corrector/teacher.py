@@ -21,6 +21,11 @@ A failure event fires once per incident: the references it compares against are 
 fires (so a target that keeps moving, pushed or rolling, fires again each `moved_dist`), and its
 stage is where the fix begins (`RECOVERY_STAGE`). Used as a monitor, the teacher
 drives `corrector.gate` with p = 1 on events and one-hot stages (Rule + Prompt).
+
+Observable onsets: every event but TIMEOUT shows in the scene when it fires; a TIMEOUT is raised by
+a timer (`observable_events`). `OnsetObserver` runs the teacher beside any configuration of the
+closed loop and records each episode's onsets (`EpisodeRecord.onsets`), what `eval.stats` judges
+triggers against; `train.dataset` labels its windows with the same rule.
 """
 
 from __future__ import annotations
@@ -34,7 +39,7 @@ import numpy as np
 from flax import struct
 
 from corrector import gate, prompts
-from corrector.hooks import Monitor
+from corrector.hooks import Monitor, Observer
 from corrector.stages import Stage
 from envs_mjx.env import Privileged, select_worlds
 
@@ -47,6 +52,13 @@ class Failure(enum.IntEnum):
     MISPLACED = 4
     GOAL_MOVED = 5
     TIMEOUT = 6
+
+
+def observable_events(failure) -> np.ndarray:
+    """(T,) or (N,) teacher failure events -> bool of the same shape: an observable failure onset
+    (any event but TIMEOUT, which a timer raises)."""
+    f = np.asarray(failure)
+    return (f != Failure.NONE) & (f != Failure.TIMEOUT)
 
 
 # The stage a recovery for each failure re-enters.
@@ -263,3 +275,45 @@ class RuleMonitor(Monitor):
             for i in range(env.nworld)
         ]
         return trig, route, ctx
+
+
+class OnsetObserver(Observer):
+    """Loop observer: the privileged teacher's stage machine on every env step of every world,
+    whatever the configuration, recording the episode's env steps (counted as the loop counts
+    `EpisodeRecord.steps` and trigger steps: 1 after its first step) at which an observable
+    failure event fired (`observable_events`). `record(world)` -> {"onsets": [...]}. Refills
+    restart the refilled worlds' stage machines and lists (`reset_worlds`). One instance can serve
+    every batch of an env (its jitted teacher step is kept while the target is the same)."""
+
+    def __init__(self, cfg: TeacherConfig = TeacherConfig()):
+        self.cfg = cfg
+        self.teacher: Teacher | None = None
+        self.state = None
+        self.steps = np.zeros(0, np.int64)  # (N,) env steps of each world's episode so far
+        self.onsets: list[list[int]] = []  # N lists of env steps
+
+    def reset(self, env, state) -> None:
+        target = env.scene.movable.index(env.scene.target)
+        if self.teacher is None or self.teacher.target != target:
+            self.teacher = Teacher(target, self.cfg)
+        self.state = self.teacher.init(env.privileged(state))
+        self.steps = np.zeros(env.nworld, np.int64)
+        self.onsets = [[] for _ in range(env.nworld)]
+
+    def reset_worlds(self, env, state, mask) -> None:
+        """Worlds `mask` (N,) bool start new episodes: their stage machine, step count and onsets restart."""
+        mask = np.asarray(mask, bool)
+        self.state = select_worlds(mask, self.teacher.init(env.privileged(state)), self.state)
+        self.steps[mask] = 0
+        for i in np.nonzero(mask)[0]:
+            self.onsets[i] = []
+
+    def on_step(self, env, state, executed, success, active) -> None:
+        self.state, out = self.teacher.step(self.state, env.privileged(state), success)
+        active = np.asarray(active, bool)
+        self.steps[active] += 1
+        for i in np.nonzero(observable_events(np.asarray(out.failure)) & active)[0]:
+            self.onsets[i].append(int(self.steps[i]))
+
+    def record(self, world: int) -> dict:
+        return {"onsets": list(self.onsets[world])}

@@ -23,7 +23,11 @@ episodes of every suite.
 
 Gate diagnostics (trigger precision, recovery success, interventions and recovery actions per
 episode, median trigger step, false triggers, rescued / broken), each episode paired with the No
-Assistance episode of the same (suite, task, condition, seed): defined in `eval.stats`.
+Assistance episode of the same (suite, task, condition, seed): defined in `eval.stats`. Trigger
+precision counts a trigger only at or after an observable failure onset of its episode; for a
+store written before onsets were recorded it falls back to the paired rule, and the line under
+each gate table says which rule it used (gate.csv: `precision_rule`, with
+`trigger_precision_paired` and `triggers_before_onset` beside it).
 
 Videos re-simulate the episode from its seed under the folder's protocol (the same episode id, so
 the stand-in policy draws the same), both 112 px views side by side (agent view, wrist), every
@@ -51,7 +55,10 @@ from eval import store as store_mod
 from eval.compare import compare, compare_markdown
 
 TRIGGER_NOTE = (
-    "A trigger is true when the No Assistance episode of the same suite, task, condition and seed failed. "
+    "Trigger precision: a trigger is true when it fires at or after an observable failure onset of its own "
+    "episode (a teacher failure event other than TIMEOUT) and the No Assistance episode of the same suite, "
+    "task, condition and seed failed; where onsets were not recorded, when that No Assistance episode failed "
+    "(the rule each gate table used is named under it). "
     "Recovery success: triggered episodes that succeeded. NA-solved: episodes No Assistance solved."
 )
 

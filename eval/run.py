@@ -28,6 +28,12 @@ condition, seed), so an episode is the same in any batch layout. The stand-in's 
 (`notice_prob`) are keyed by the loop's scenario id (seed, condition) instead, so all configurations
 of a seed draw alike until a trigger parts their courses: the comparison is paired.
 
+Onsets. Every batch also runs the privileged rule teacher as a loop observer
+(`corrector.teacher.OnsetObserver`) in every configuration, No Assistance included: each record
+carries `onsets`, the episode's env steps at which an observable failure event (any teacher event
+but TIMEOUT) fired, counted as trigger steps are; `eval.stats` judges triggers against them. It
+only watches: successes and triggers are those of a run without it.
+
 Devices. `--devices all` (or a count) splits every batch's worlds evenly over the local devices
 (`envs_mjx.env.Env(devices=...)`: a `jax.sharding.Mesh`, each device stepping and rendering its
 own piece under `shard_map`); batches are then a multiple of the device count, `--max-worlds`
@@ -49,8 +55,9 @@ clean ones. The records are those of separate batches up to MJX-Warp's batch rou
 in the tests' short CPU grid; long perturbed episodes part as between any two layouts, see the
 README's Determinism).
 
-`--max-steps` (default: the suite's cap, 280 / 220) and `--recovery-budget` (default 100 actions)
-change the protocol and so belong to the results folder.
+`--max-steps` (default: the suite's cap, 280 / 220), `--recovery-budget` (default 100 actions) and
+`--shift-timing stage` (shifts timed by the reach's / the carry's progress instead of the paper's
+step windows, `envs_mjx.perturb`) change the protocol and so belong to the results folder.
 
 Store and resume. Each batch's records are committed in one transaction to `OUT/results.sqlite`
 (`eval.store`) keyed by (suite, task, config, condition, seed, episode). A rerun skips the keys
@@ -121,8 +128,9 @@ STREAM_ORDER = ("combined", "action_noise", "target_shift", "goal_shift", "clean
 COMMIT_EVERY_S = 5.0  # a refilled stream commits the episodes that ended at most this often
 ENV_CACHE_SIZE = 2  # compiled envs kept per process (a rerun or a test reuses them)
 
-# (suite, task, nworld, devices, scene config) -> (Env, {config: monitor})
+# (suite, task, nworld, devices, scene config) -> (Env, {config: monitor, ONSETS: its OnsetObserver})
 _ENVS: collections.OrderedDict = collections.OrderedDict()
+ONSETS = "onsets"  # the key of an env's `OnsetObserver` among its cached monitors (no configuration's name)
 
 
 class ConfigError(ValueError):
@@ -285,10 +293,11 @@ def protocol(
     what the policy said it is (`identity`), so another server behind the same address, or other
     knobs, cannot mix into a folder."""
     from corrector import gate, teacher
+    from envs_mjx import perturb
 
     out = {
         "loop": dataclasses.asdict(loop_cfg),
-        "perturb": dataclasses.asdict(perturb_cfg),
+        "perturb": perturb.config_record(perturb_cfg),  # the stage timing's keys only under it
         "gate": dataclasses.asdict(gate.GateConfig()),
         "teacher": dataclasses.asdict(teacher.TeacherConfig()),
         "policy": policy,
@@ -450,6 +459,19 @@ def task_monitor(env, config: str, verifier: str | None):
     return monitors.build(config, env, verifier)
 
 
+def task_onsets(env):
+    """The `corrector.teacher.OnsetObserver` of `env`, built once per env (its jitted teacher step is
+    reused by every batch)."""
+    from corrector import teacher
+
+    for e, mons in _ENVS.values():
+        if e is env:
+            if ONSETS not in mons:
+                mons[ONSETS] = teacher.OnsetObserver()
+            return mons[ONSETS]
+    return teacher.OnsetObserver()
+
+
 def batches(todo: list, max_worlds: int, multiple: int = 1) -> tuple[int, list[list]]:
     """(worlds per batch, near-equal batches of at most max_worlds keys). The batch size is a
     multiple of `multiple` (the device count; the last batch is padded), at most max_worlds
@@ -477,7 +499,8 @@ def run_batch(
     """Run (config, condition, seed) `keys` in one loop call: fewer than env.nworld are padded with
     worlds that repeat the first key under no_assist (records dropped); more refill the worlds as
     episodes end (`loop.run_episodes`). -> one `EpisodeRecord.as_dict()` per key, with "config"
-    and "episode" added. `monitors_by_config` overrides the cached monitors (`task_monitor`).
+    and "episode" added; `onsets` come from the env's `task_onsets` observer, which runs beside
+    `observers`. `monitors_by_config` overrides the cached monitors (`task_monitor`).
     `on_records([record dict, ...])`, if given, also gets the keys' records as their episodes end."""
     from corrector import loop
 
@@ -513,7 +536,7 @@ def run_batch(
         episode_ids=ids,
         perturb_cfg=perturb_cfg,
         progress=progress,
-        observers=observers,
+        observers=(*observers, task_onsets(env)),
         timing=timing,
         on_refill=on_refill,
         on_end=on_end,
@@ -577,6 +600,13 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     )
     ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
     ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
+    ap.add_argument(
+        "--shift-timing",
+        choices=("window", "stage"),
+        default="window",
+        help="when target / goal shifts happen: at a step drawn in the paper's windows, or at a drawn share "
+        "of the reach / the carry (envs_mjx.perturb.PerturbConfig.timing); default %(default)s",
+    )
     ap.add_argument(
         "--refill",
         action="store_true",
@@ -653,7 +683,7 @@ def _run(args, after_batch) -> int:
     try:
         proto = protocol(
             loop_cfg,
-            perturb.PerturbConfig(),
+            perturb.PerturbConfig(timing=args.shift_timing),
             args.policy,
             plan.episodes_per_condition,
             verifier,

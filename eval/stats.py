@@ -14,8 +14,18 @@ interval Wilson's on the pooled counts.
 Gate diagnostics, per configuration and condition, each episode paired with the No Assistance
 episode of the same (suite, task, condition, seed) when the store has it:
 
-- trigger precision: true triggers / triggers of paired episodes, where a trigger is *true* when its
-  paired No Assistance episode failed (the episode needed help; which step fired is not judged);
+- trigger precision (`trigger_precision`, `precision_rule` "onset"): true triggers / triggers of
+  paired episodes, where a trigger is *true* when it fires at or after an observable onset of its
+  own episode (its step >= the first of the record's `onsets`: env steps of teacher failure events
+  other than TIMEOUT, `corrector.teacher.OnsetObserver`) and its paired No Assistance episode
+  failed (the episode needed help, and the help came once the failure showed). Where an episode
+  of the group has no recorded onsets (`onsets` None, unknown: a store written before they were
+  recorded) it is the paired precision instead, and `precision_rule` says "paired";
+- paired trigger precision (`trigger_precision_paired`): the same ratio where a trigger is true
+  when its paired No Assistance episode failed, whenever it fired (the earlier definition);
+- triggers before onset (`triggers_before_onset`): share of all triggers (paired or not) that fire
+  before their episode's first onset, a trigger of an episode without onsets counting as before
+  (as `corrector.metrics.pre_onset_share`); None where onsets are unknown or there are no triggers;
 - recovery success: episodes with >= 1 trigger that succeeded / episodes with >= 1 trigger;
 - interventions per episode and recovery actions per episode (means over all episodes);
 - median trigger step: the env step at which triggers fired (early ones, in the window where
@@ -147,14 +157,23 @@ def _diagnose(recs: list[dict], base: dict) -> dict:
     paired = [(r, base[_pair(r)]) for r in recs if _pair(r) in base]
     triggered = [r for r in recs if r["n_triggers"] > 0]
     paired_triggers = sum(r["n_triggers"] for r, _ in paired)
-    true_triggers = sum(r["n_triggers"] for r, solved in paired if not solved)
+    true_paired = sum(r["n_triggers"] for r, solved in paired if not solved)
+    known = all(r.get("onsets") is not None for r in recs)  # None: not recorded (an older store)
+    if known:
+        true = sum(_from_onset(r) for r, solved in paired if not solved)
+        before = _ratio(sum(r["n_triggers"] - _from_onset(r) for r in recs), sum(r["n_triggers"] for r in recs))
+    else:
+        true, before = true_paired, None
     solved = [r for r, ok in paired if ok]
     steps = [t["step"] for r in recs for t in r["triggers"]]
     return {
         "episodes": len(recs),
         "paired": len(paired),
         "triggers": sum(r["n_triggers"] for r in recs),
-        "trigger_precision": _ratio(true_triggers, paired_triggers),
+        "trigger_precision": _ratio(true, paired_triggers),
+        "precision_rule": "onset" if known else "paired",
+        "trigger_precision_paired": _ratio(true_paired, paired_triggers),
+        "triggers_before_onset": before,
         "triggered_episodes": len(triggered),
         "recovery_success": _ratio(sum(r["success"] for r in triggered), len(triggered)),
         "interventions_per_episode": _ratio(sum(r["n_triggers"] for r in recs), len(recs)),
@@ -167,6 +186,14 @@ def _diagnose(recs: list[dict], base: dict) -> dict:
         "rescued": sum(r["success"] and not ok for r, ok in paired),
         "broken": sum(ok and not r["success"] for r, ok in paired),
     }
+
+
+def _from_onset(r: dict) -> int:
+    """Triggers of a record that fire at or after its first observable onset (none without onsets)."""
+    if not r["onsets"]:
+        return 0
+    first = min(r["onsets"])
+    return sum(t["step"] >= first for t in r["triggers"])
 
 
 def _ratio(a: float, b: float) -> float | None:

@@ -10,8 +10,10 @@ Tables:
 
     episodes  one row per episode, PRIMARY KEY (suite, task, config, condition, seed, episode);
               success, steps, policy_error, n_triggers, recovery_actions, perturbation and triggers
-              (JSON text: `EpisodeRecord.perturbation` / `.triggers`), and how it ran: batch_wall_s
-              (seconds of the batch it ran in), batch_worlds, device, finished_at (UTC ISO time)
+              (JSON text: `EpisodeRecord.perturbation` / `.triggers`), onsets (JSON text:
+              `EpisodeRecord.onsets`; NULL, read as None: not recorded, in rows written before the
+              column existed), and how it ran: batch_wall_s (seconds of the batch it ran in),
+              batch_worlds, device, finished_at (UTC ISO time)
     meta      key -> JSON value: the protocol (loop, perturbation, gate and teacher settings, policy,
               verifier checkpoint's hash, episodes per condition, schema version; `INFO_KEYS`
               such as the checkpoint's path are kept for the reader, not compared; `GROW_KEYS`,
@@ -22,6 +24,10 @@ Tables:
         store.done_keys("libero_object", 0)        # {(suite, task, config, condition, seed), ...}
     store.insert(rows)                             # one transaction
     store.records(config="rule_prompt")            # [dict], JSON columns decoded
+
+Stores written before `onsets` existed lack its column: they read as they are (onsets None, which
+`eval.stats` treats as unknown, never as "no onset"), and opening one with a protocol (a resumed
+run, a merge into it) adds the column, so the episodes it then stores carry their onsets.
 
 A store is never overwritten: a file that is not a readable results store (0 bytes, truncated,
 another format) fails with `StoreError` naming it. Episodes whose policy failed are not stored as
@@ -49,8 +55,17 @@ SCHEMA_VERSION = 1
 KEY = ("suite", "task", "config", "condition", "seed", "episode")
 DONE_KEY = KEY[:-1]  # `episode` is a function of the others (eval.run.episode_id)
 JSON_COLUMNS = ("perturbation", "triggers")
+# Columns added after schema version 1 (nullable JSON text; NULL: not recorded when the row was
+# written). Adding one keeps the version: older stores gain it when opened with a protocol.
+LATE_COLUMNS = ("onsets",)
 RUN_COLUMNS = ("batch_wall_s", "batch_worlds", "device", "finished_at")  # how it ran, not what happened
-COLUMNS = KEY + ("success", "steps", "policy_error", "n_triggers", "recovery_actions") + JSON_COLUMNS + RUN_COLUMNS
+COLUMNS = (
+    KEY
+    + ("success", "steps", "policy_error", "n_triggers", "recovery_actions")
+    + JSON_COLUMNS
+    + LATE_COLUMNS
+    + RUN_COLUMNS
+)
 LOCK_TIMEOUT_S = 30.0  # wait this long for another process's write transaction
 # Protocol keys recorded for the reader but not compared on resume (the latest run's value is kept):
 # where the verifier checkpoint lay on the machine that ran (its bytes are pinned by verifier.sha256),
@@ -67,7 +82,7 @@ CREATE TABLE IF NOT EXISTS episodes (
     seed INTEGER NOT NULL, episode INTEGER NOT NULL,
     success INTEGER NOT NULL, steps INTEGER NOT NULL, policy_error TEXT,
     n_triggers INTEGER NOT NULL, recovery_actions INTEGER NOT NULL,
-    perturbation TEXT NOT NULL, triggers TEXT NOT NULL,
+    perturbation TEXT NOT NULL, triggers TEXT NOT NULL, onsets TEXT,
     batch_wall_s REAL, batch_worlds INTEGER, device TEXT, finished_at TEXT,
     PRIMARY KEY (suite, task, config, condition, seed, episode));
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -127,6 +142,7 @@ class Store:
         if protocol is not None:
             try:
                 store._agree(protocol)
+                _add_late_columns(conn, path)
             except BaseException:
                 conn.close()
                 raise
@@ -179,7 +195,7 @@ class Store:
             )
             self.conn.executemany(
                 f"INSERT INTO episodes ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
-                [tuple(r[c] for c in COLUMNS) for r in rows],
+                [tuple(r.get(c) if c in LATE_COLUMNS else r[c] for c in COLUMNS) for r in rows],
             )
 
     def writer(self, shard: str | None = None):
@@ -187,14 +203,17 @@ class Store:
         return writer_lock(self.folder, shard)
 
     def records(self, **filters) -> list[dict]:
-        """Rows as dicts (success as bool, JSON columns decoded), in key order; filters are column=value."""
+        """Rows as dicts (success as bool, JSON columns decoded; a late column's NULL, or a store
+        without it, as None), in key order; filters are column=value."""
         where, args = _where(**filters)
-        cur = self.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes{where} ORDER BY {', '.join(KEY)}", args)
+        cur = self.conn.execute(f"SELECT {_select(self.conn)} FROM episodes{where} ORDER BY {', '.join(KEY)}", args)
         out = []
         for values in cur:
             r = dict(zip(COLUMNS, values))
             r["success"] = bool(r["success"])
-            for c in JSON_COLUMNS:
+            for c in JSON_COLUMNS + LATE_COLUMNS:
+                if r[c] is None and c in LATE_COLUMNS:
+                    continue
                 try:
                     r[c] = json.loads(r[c])
                 except (TypeError, ValueError) as e:
@@ -261,11 +280,33 @@ def row(
         "recovery_actions": int(record["recovery_actions"]),
         "perturbation": json.dumps(record["perturbation"], sort_keys=True),
         "triggers": json.dumps(record["triggers"], sort_keys=True),
+        # a record without onsets (made by code that did not record them) stores NULL: unknown
+        "onsets": json.dumps(record["onsets"]) if record.get("onsets") is not None else None,
         "batch_wall_s": wall_s,
         "batch_worlds": worlds,
         "device": device,
         "finished_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     }
+
+
+def _select(conn: sqlite3.Connection) -> str:
+    """The SELECT list of COLUMNS for this store: a late column it lacks reads as NULL."""
+    have = {info[1] for info in conn.execute("PRAGMA table_info(episodes)")}
+    return ", ".join(c if c in have or c not in LATE_COLUMNS else f"NULL AS {c}" for c in COLUMNS)
+
+
+def _add_late_columns(conn: sqlite3.Connection, path: str) -> None:
+    """Adds the LATE_COLUMNS a store written before them lacks (their rows keep NULL: not recorded)."""
+    have = {info[1] for info in conn.execute("PRAGMA table_info(episodes)")}
+    try:
+        with conn:
+            for c in LATE_COLUMNS:
+                if c not in have:
+                    conn.execute(f"ALTER TABLE episodes ADD COLUMN {c} TEXT")
+    except sqlite3.OperationalError as e:
+        raise StoreError(
+            f"cannot add the {', '.join(LATE_COLUMNS)} column(s) to {path} ({e}); check it is writable"
+        ) from e
 
 
 def _results_folder(folder: str, create: bool) -> None:
@@ -345,14 +386,15 @@ def merge(out: str, folders: list[str]) -> int:
     """Pool the episodes of results folders run under one protocol (e.g. one per host, each with
     other --suites / --conditions / --configs) into `out`, created or extended. Every folder's
     protocol must agree with `out`'s (ProtocolMismatch names what differs); an episode already in
-    `out` is skipped if its record is the same and refused (ValueError) if not. One transaction per
-    folder. -> episodes added."""
+    `out` is skipped if its record is the same and refused (ValueError) if not (a late column
+    one of them did not record is not compared; `out`'s row is kept). One transaction per folder.
+    -> episodes added."""
     added = 0
     for folder in folders:
         with Store.open(folder) as src:
             proto = {k: v for k, v in src.protocol().items() if k != "schema_version"}
             rows = [
-                dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {', '.join(COLUMNS)} FROM episodes")
+                dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {_select(src.conn)} FROM episodes")
             ]
         with Store.open(out, proto) as dst, dst.writer():
             have = {
@@ -364,7 +406,11 @@ def merge(out: str, folders: list[str]) -> int:
                 old = have.get(tuple(r[c] for c in KEY))
                 if old is None:
                     new.append(r)
-                elif any(old[c] != r[c] for c in COLUMNS if c not in RUN_COLUMNS):
+                elif any(
+                    old[c] != r[c] and not (c in LATE_COLUMNS and None in (old[c], r[c]))  # NULL: not recorded
+                    for c in COLUMNS
+                    if c not in RUN_COLUMNS
+                ):
                     raise ValueError(
                         f"{folder} and {out} hold different records of episode "
                         f"{dict((c, r[c]) for c in KEY)}; they were not run the same way"

@@ -2,7 +2,7 @@
 
     robustness_markdown(table, scope)   # the paper's table: success % (change against No Assistance)
     wilson_markdown(table, scope)       # success % [Wilson 95%] (episodes)
-    gate_markdown(rows, scope)          # gate diagnostics
+    gate_markdown(rows, scope)          # gate diagnostics, with the trigger-precision rule it used
     per_task_markdown(cells, suite)     # success % per task
     coverage(records, proto)            # the tasks present, and a grid short of its protocol flagged
     write_csvs(table, rows, out)        # robustness.csv, gate.csv
@@ -74,7 +74,8 @@ def _config_table(t: dict, fmt) -> str:
 
 
 def gate_markdown(rows: list[dict], scope: str) -> str:
-    """The `stats.gate_diagnostics` rows of one scope: a row per (configuration, condition)."""
+    """The `stats.gate_diagnostics` rows of one scope: a row per (configuration, condition), then
+    `precision_note`'s line."""
     lines = [
         "| configuration | condition | " + " | ".join(h for _, h, _ in GATE_COLUMNS) + " |",
         "| --- | --- |" + " ---: |" * len(GATE_COLUMNS),
@@ -85,7 +86,35 @@ def gate_markdown(rows: list[dict], scope: str) -> str:
             lines.append(
                 f"| {config_label(r['config'])} | {condition_label(r['condition'])} | " + " | ".join(vals) + " |"
             )
-    return "\n".join(lines)
+    note = precision_note(rows, scope)
+    return "\n".join(lines + (["", note] if note else []))
+
+
+# What `stats.gate_diagnostics`'s `precision_rule` values mean, for the line under a gate table.
+PRECISION_RULES = {
+    "onset": "onset (a trigger is true when it fires at or after an observable failure onset of its own "
+    "episode and the paired No Assistance episode failed)",
+    "paired": "paired (a trigger is true when the paired No Assistance episode failed, whenever it fired: "
+    "these episodes' onsets were not recorded)",
+}
+
+
+def precision_note(rows: list[dict], scope: str) -> str:
+    """The line under a gate table naming the trigger-precision rule of its rows (both, by
+    configuration and condition, where a scope mixes them); "" without rows."""
+    rules = collections.defaultdict(list)
+    for r in rows:
+        if r["scope"] == scope:
+            rules[r["precision_rule"]].append(f"{config_label(r['config'])} / {condition_label(r['condition'])}")
+    if not rules:
+        return ""
+    if len(rules) == 1:
+        return f"Trigger precision rule: {PRECISION_RULES[next(iter(rules))]}."
+    return (
+        "Trigger precision rules: "
+        + "; ".join(f"{PRECISION_RULES[rule]} for {', '.join(cells)}" for rule, cells in sorted(rules.items()))
+        + "."
+    )
 
 
 def _gate_value(v, kind: str) -> str:

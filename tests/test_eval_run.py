@@ -2,7 +2,7 @@
 uninterrupted run; the same grid over a loopback websocket gives the same records; a no_assist
 world in a mixed batch equals the same episode in a no_assist-only batch; bad inputs exit 2 before
 any env is built; the per-world monitor masks and forwards; eval.video's replay of a stored episode
-reproduces it."""
+reproduces it; every episode records its observable onsets, also through refilled worlds."""
 
 import dataclasses
 import json
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from corrector import monitors
-from eval import run, store
+from eval import run, stats, store
 
 # 1 task x 2 configs x 2 conditions x 2 seeds = 8 episodes in 2 batches of 4 worlds. 20 steps are
 # enough for the target shift (steps 5..20) and a Rule + Prompt trigger; recovery is cut to 10.
@@ -77,6 +77,25 @@ def test_the_grid_is_stored_once_per_key(uninterrupted):
     assert any(r["n_triggers"] > 0 and r["recovery_actions"] > 0 for r in uninterrupted if r["config"] == "rule_prompt")
     assert all(r["n_triggers"] == len(r["triggers"]) for r in uninterrupted)
     assert by[("rule_prompt", "clean", 1)]["episode"] == run.episode_id(0, "rule_prompt", "clean", 1)
+    # Onsets, recorded in every configuration: env steps of the episode, increasing; none in clean
+    # episodes; the target shift shows at the step it was applied; a seed's two configurations see
+    # the same onsets until the first trigger parts their courses.
+    for r in uninterrupted:
+        assert r["onsets"] == sorted(set(r["onsets"])) and all(1 <= s <= r["steps"] for s in r["onsets"])
+    for seed in (0, 1):
+        assert by[("no_assist", "clean", seed)]["onsets"] == by[("rule_prompt", "clean", seed)]["onsets"] == []
+        na, rp = by[("no_assist", "combined", seed)], by[("rule_prompt", "combined", seed)]
+        assert na["onsets"][0] == na["perturbation"]["target_shift"]["step"]
+        first = rp["triggers"][0]["step"] if rp["triggers"] else rp["steps"] + 1
+        assert [s for s in rp["onsets"] if s < first] == [s for s in na["onsets"] if s < first]
+    fired = [r for r in uninterrupted if r["triggers"]]
+    assert fired and all(r["triggers"][0]["step"] >= r["onsets"][0] for r in fired)  # the rule fires after an onset
+    (row,) = [
+        g
+        for g in stats.gate_diagnostics(uninterrupted)
+        if g["scope"] == "libero_object" and g["condition"] == "combined"
+    ]
+    assert row["precision_rule"] == "onset" and row["triggers_before_onset"] == 0.0
 
 
 def test_a_killed_run_resumes_to_the_same_records(tmp_path, uninterrupted, capsys):
@@ -165,14 +184,8 @@ def test_a_no_assist_world_in_a_mixed_batch_equals_it_alone(full_run, uninterrup
     mixed = {(r["config"], r["condition"], r["seed"]): r for r in uninterrupted}
     for k, r in zip(keys, alone):
         m = mixed[k]
-        assert (r["success"], r["steps"], r["perturbation"], r["triggers"], r["recovery_actions"], r["episode"]) == (
-            m["success"],
-            m["steps"],
-            m["perturbation"],
-            m["triggers"],
-            m["recovery_actions"],
-            m["episode"],
-        )
+        fields = ("success", "steps", "perturbation", "triggers", "recovery_actions", "episode", "onsets")
+        assert {f: r[f] for f in fields} == {f: m[f] for f in fields}
 
 
 def test_the_grid_over_a_loopback_websocket_gives_the_same_records(tmp_path, uninterrupted):

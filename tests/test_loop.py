@@ -1,6 +1,7 @@
 """The closed loop with the embedded stand-in VLA: in-process and over a real loopback websocket,
-policy failures that end one episode while the rest of the batch finishes, and the `Monitor`
-base class's contract (a monitor with only `__call__` runs with refill)."""
+policy failures that end one episode while the rest of the batch finishes, and the `Monitor` and
+`Observer` base classes' contracts (a monitor with only `__call__` runs with refill; an observer
+needs `reset_worlds` for it)."""
 
 import numpy as np
 import pytest
@@ -139,8 +140,15 @@ def test_refill_refuses_what_it_cannot_restart():
 
     loop_mod = loop
     env = types.SimpleNamespace(nworld=2)
-    with pytest.raises(ValueError, match="observers need one episode per world"):
-        loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, observers=[object()])
+    with pytest.raises(ValueError, match="observers need one episode per world.*Observer define no reset_worlds"):
+        loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, observers=[hooks.Observer()])
+
+    class Restarts(hooks.Observer):
+        def reset_worlds(self, env, state, mask):
+            pass
+
+    episodes = loop_mod._Episodes.check(2, [0, 1, 2], ["clean"] * 3, None, None, [Restarts()])
+    assert len(episodes) == 3  # an observer that restarts worlds runs with refill
     with pytest.raises(TypeError, match="is not a corrector.hooks.Monitor"):
         loop_mod.run_episodes(env, None, [0, 1, 2], ["clean"] * 3, monitor=lambda env, state, t: None)
     with pytest.raises(ValueError, match=r"expected \(2,\) or more"):
@@ -161,6 +169,12 @@ class _Still:
     def infer_batch(self, obs_list):
         self.prompts += [o["prompt"] for o in obs_list]
         return np.zeros((len(obs_list), 10, 7), np.float32)
+
+
+def test_the_observer_base_class_adds_no_record_fields_and_has_no_refill_default():
+    ob = hooks.Observer()
+    assert ob.record(0) == {} and not hasattr(ob, "reset_worlds")
+    assert loop.EpisodeRecord(0, "clean", True, 5, {}, [], 0).onsets == []  # without an OnsetObserver
 
 
 def test_the_monitor_base_class_defaults_every_hook_but_call():

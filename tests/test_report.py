@@ -87,8 +87,10 @@ def test_gate_diagnostics_of_known_records(hand_store):
         rows = stats.gate_diagnostics(s.records())
     by = {(r["scope"], r["config"], r["condition"]): r for r in rows}
     clean = by[("libero_object", "rule_prompt", "clean")]
-    # triggers 1, 0, 2, 1 on seeds whose No Assistance episode succeeded, succeeded, failed, failed
-    assert clean["trigger_precision"] == 0.75
+    # triggers 1, 0, 2, 1 on seeds whose No Assistance episode succeeded, succeeded, failed, failed;
+    # the hand store has no onsets (as one written before they were recorded): the paired rule
+    assert clean["trigger_precision"] == clean["trigger_precision_paired"] == 0.75
+    assert clean["precision_rule"] == "paired" and clean["triggers_before_onset"] is None
     assert clean["recovery_success"] == pytest.approx(2 / 3)  # seeds 0, 2, 3 triggered; 0 and 2 succeeded
     assert clean["interventions_per_episode"] == 1.0
     assert clean["median_trigger_step"] == 10.0  # triggers at steps 10 | - | 10, 20 | 10
@@ -121,6 +123,67 @@ def test_report_writes_tables_and_the_figure(hand_store, capsys):
         "## All suites" in md
         and "| Rule + Prompt | Clean | 75.0 | 66.7 | 1.00 | 10 | 7.00 | 0.50 | 50.0 | 1 | 0 | 4 |" in md
     )
+    assert md.count(f"Trigger precision rule: {tables.PRECISION_RULES['paired']}.") == 3  # two suites and all
+
+
+# Onsets: (seed, No Assistance success, rule_prompt trigger steps, rule_prompt onsets); seed 4 has
+# no No Assistance episode (unpaired).
+ONSET_CASES = [
+    (0, False, [10, 30], [20]),  # one trigger before the onset, one after: 1 true
+    (1, False, [20], [20, 40]),  # at the onset's own step: true
+    (2, True, [50], [5]),  # after an onset, but No Assistance solved it: not true
+    (3, False, [15], []),  # no observable onset: not true, and before
+    (4, None, [10], []),  # unpaired: counts in triggers before onset only
+]
+
+
+def onset_records(with_onsets=True):
+    out = []
+    for seed, na_ok, steps, onsets in ONSET_CASES:
+        base = {"seed": seed, "condition": "combined", "steps": 60, "perturbation": {}, "policy_error": None}
+        rp = {**base, "success": True, "triggers": [{"step": t, "stage": "GRASP"} for t in steps]}
+        rp["recovery_actions"] = 5 * len(steps)
+        if with_onsets:
+            rp["onsets"] = onsets
+        out.append(store.row("libero_object", 0, "rule_prompt", seed, rp))
+        if na_ok is not None:
+            na = {**base, "success": na_ok, "triggers": [], "recovery_actions": 0}
+            if with_onsets:
+                na["onsets"] = onsets
+            out.append(store.row("libero_object", 0, "no_assist", 100 + seed, na))
+    return out
+
+
+def stored(folder, rows) -> list[dict]:
+    with store.Store.open(folder, {"policy": "scripted"}) as s:
+        s.insert(rows)
+        return s.records()
+
+
+def test_trigger_precision_counts_triggers_at_or_after_their_episodes_onset(tmp_path):
+    recs = stored(str(tmp_path / "onsets"), onset_records())
+    (row,) = [r for r in stats.gate_diagnostics(recs) if r["scope"] == "libero_object"]
+    assert row["precision_rule"] == "onset"
+    assert row["trigger_precision"] == 2 / 5  # paired triggers 2 + 1 + 1 + 1; true: seed 0's second, seed 1's
+    assert row["trigger_precision_paired"] == 4 / 5  # No Assistance failed on seeds 0, 1, 3
+    assert row["triggers_before_onset"] == 3 / 6  # seed 0's first, seed 3's, seed 4's of 6
+    md = tables.gate_markdown(stats.gate_diagnostics(recs), "libero_object")
+    assert "| Rule + Prompt | Combined | 40.0 |" in md
+    assert md.endswith(f"Trigger precision rule: {tables.PRECISION_RULES['onset']}.")
+
+    # Records without onsets (an older store): the paired rule, and no share before onset.
+    old_recs = stored(str(tmp_path / "old"), onset_records(with_onsets=False))
+    (old,) = [r for r in stats.gate_diagnostics(old_recs) if r["scope"] == "libero_object"]
+    assert old["precision_rule"] == "paired" and old["trigger_precision"] == old["trigger_precision_paired"] == 4 / 5
+    assert old["triggers_before_onset"] is None
+    # One episode of the group without onsets (a resumed older store) is enough to fall back.
+    mixed = [{**r, "onsets": None} if (r["config"], r["seed"]) == ("rule_prompt", 4) else r for r in recs]
+    (row,) = [r for r in stats.gate_diagnostics(mixed) if r["scope"] == "libero_object"]
+    assert (row["precision_rule"], row["trigger_precision"]) == ("paired", 4 / 5)
+    both = stats.gate_diagnostics(recs + [{**r, "condition": "clean", "onsets": None} for r in recs])
+    note = tables.precision_note(both, "libero_object")
+    assert note.startswith("Trigger precision rules: onset (") and "for Rule + Prompt / Combined; paired (" in note
+    assert note.endswith("for Rule + Prompt / Clean.")
 
 
 def test_report_of_a_missing_folder_is_a_clear_error(tmp_path, capsys):

@@ -1,5 +1,6 @@
 """The results store refuses what it cannot use and never overwrites it; policy failures are not
-outcomes; one writer per folder (or shard)."""
+outcomes; one writer per folder (or shard); stores written before `onsets` existed read (onsets
+unknown) and resume."""
 
 from __future__ import annotations
 
@@ -110,3 +111,65 @@ def test_one_writer_per_folder_and_per_shard(tmp_path):
                     pass
         with b.writer():  # released
             pass
+
+
+# The episodes table as stores were written before `onsets` existed.
+V1_SCHEMA = """
+CREATE TABLE episodes (
+    suite TEXT NOT NULL, task INTEGER NOT NULL, config TEXT NOT NULL, condition TEXT NOT NULL,
+    seed INTEGER NOT NULL, episode INTEGER NOT NULL,
+    success INTEGER NOT NULL, steps INTEGER NOT NULL, policy_error TEXT,
+    n_triggers INTEGER NOT NULL, recovery_actions INTEGER NOT NULL,
+    perturbation TEXT NOT NULL, triggers TEXT NOT NULL,
+    batch_wall_s REAL, batch_worlds INTEGER, device TEXT, finished_at TEXT,
+    PRIMARY KEY (suite, task, config, condition, seed, episode));
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+
+
+def old_store(folder) -> str:
+    """A store of the layout before `onsets`, holding seed 0 (written as that code wrote it)."""
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, store_mod.FILENAME)
+    old = [c for c in store_mod.COLUMNS if c not in store_mod.LATE_COLUMNS]
+    with sqlite3.connect(path) as conn:
+        conn.executescript(V1_SCHEMA)
+        conn.executemany(
+            "INSERT INTO meta (key, value) VALUES (?, ?)",
+            [(k, store_mod._canonical(v)) for k, v in {"schema_version": 1, **PROTOCOL}.items()],
+        )
+        (r,) = rows(record(0))
+        conn.execute(
+            f"INSERT INTO episodes ({', '.join(old)}) VALUES ({', '.join('?' * len(old))})", [r[c] for c in old]
+        )
+    conn.close()
+    return path
+
+
+def test_onsets_are_stored_and_a_record_without_them_reads_as_unknown(tmp_path):
+    """[] (no onset) and a list are stored as they are; a record without onsets reads back None."""
+    make_store(tmp_path, {**record(0), "onsets": [12, 40]}, {**record(1), "onsets": []}, record(2))
+    with Store.open(str(tmp_path)) as s:
+        assert [r["onsets"] for r in s.records()] == [[12, 40], [], None]
+
+
+def test_a_store_written_before_onsets_reads_and_resumes(tmp_path):
+    path = old_store(tmp_path)
+    before = open(path, "rb").read()
+    with Store.open(str(tmp_path)) as s:  # reading leaves the file as it is
+        (r,) = s.records()
+        assert r["seed"] == 0 and r["onsets"] is None and r["triggers"] == []
+    assert open(path, "rb").read() == before
+    with Store.open(str(tmp_path), PROTOCOL) as s:  # a resumed run adds the column
+        s.insert(rows({**record(1), "onsets": [7]}))
+        assert [(r["seed"], r["onsets"]) for r in s.records()] == [(0, None), (1, [7])]
+    merged = str(tmp_path / "merged")  # merging it elsewhere keeps the unknown unknown
+    assert store_mod.merge(merged, [str(tmp_path)]) == 2
+    with Store.open(merged) as s:
+        assert [r["onsets"] for r in s.records()] == [None, [7]]
+    assert store_mod.merge(merged, [str(tmp_path)]) == 0  # the same records again: nothing added
+    known = str(tmp_path / "known")  # a folder that recorded seed 0's onsets: the unknown ones agree
+    make_store(known, {**record(0), "onsets": [3]})
+    assert store_mod.merge(known, [str(tmp_path)]) == 1
+    with Store.open(known) as s:
+        assert [r["onsets"] for r in s.records()] == [[3], [7]]

@@ -1,11 +1,13 @@
 """The privileged rule teacher on hand-built privileged states (no physics): each stage change
-and each failure rule, the alarm that drives the gate, and firing once per incident."""
+and each failure rule, the alarm that drives the gate, firing once per incident, and the loop
+observer that records observable onsets."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from corrector.stages import Stage
-from corrector.teacher import Failure, Teacher, TeacherConfig
+from corrector.teacher import Failure, OnsetObserver, Teacher, TeacherConfig, observable_events
 from envs_mjx.env import Privileged
 
 TARGET = np.array([0.0, 0.0, 0.03])
@@ -118,3 +120,38 @@ def test_timeout_reenters_the_stalled_stage():
 def test_no_failure_after_success():
     out = run([priv([0.3, 0.3, 0.10], target=[0.3, 0.3, 0.03])] * 3, TeacherConfig(timeouts=(1, 1, 1, 1, 1)), success=0)
     assert all(o[0] == Stage.SUCCESS and o[1] == Failure.NONE for o in out)
+
+
+def test_observable_events_leave_out_timeouts():
+    f = np.array([Failure.NONE, Failure.TARGET_MOVED, Failure.TIMEOUT, Failure.DROPPED, Failure.GOAL_MOVED])
+    assert observable_events(f).tolist() == [False, True, False, True, True]
+
+
+def test_onset_observer_records_episode_steps_of_observable_events_and_restarts_refilled_worlds():
+    """Two worlds: world 0's target moves at its step 2 (TARGET_MOVED, an onset); world 1 stalls
+    into a TIMEOUT at its step 4 (no onset) and sits out step 3 (not its step). A refill of world 0
+    restarts its stage machine, step count and onsets."""
+    import types
+
+    def batch(*worlds):  # per-world `priv` states -> one (2, ...) Privileged
+        return jax.tree.map(lambda *a: jnp.concatenate(a), *worlds)
+
+    env = types.SimpleNamespace(nworld=2, scene=types.SimpleNamespace(movable=["soup"], target="soup"))
+    env.privileged = lambda state: state  # the "state" here is the Privileged itself
+    far, moved = priv([0.0, -0.2, 0.30]), priv([0.0, -0.1, 0.25], target=[0.1, 0.0, 0.03])
+    obs = OnsetObserver(TeacherConfig(timeouts=(3, 60, 40, 100, 60)))
+    obs.reset(env, batch(far, far))
+    no = np.zeros(2, bool)
+    active = [np.array([True, True]), np.array([True, True]), np.array([True, False]), np.array([True, True])]
+    for state, act in zip([batch(far, far), batch(moved, far), batch(moved, far), batch(moved, far)], active):
+        obs.on_step(env, state, None, jnp.asarray(no), act)
+    assert obs.record(0) == {"onsets": [2]}  # fired at the batch's step 2, world 0's step 2
+    assert obs.record(1) == {"onsets": []}  # its TIMEOUT (3 steps in APPROACH) is no onset
+    assert int(obs.state.timer[1]) == 0 and int(obs.state.stage[1]) == Stage.APPROACH  # the timeout fired
+    assert obs.steps.tolist() == [4, 3]
+    obs.reset_worlds(env, batch(far, far), np.array([True, False]))
+    assert obs.record(0) == {"onsets": []} and obs.steps.tolist() == [0, 3]
+    obs.on_step(env, batch(far, far), None, jnp.asarray(no), np.ones(2, bool))
+    obs.on_step(env, batch(moved, far), None, jnp.asarray(no), np.ones(2, bool))
+    assert obs.record(0) == {"onsets": [2]}  # its reference restarted with the new episode
+    assert obs.record(1) == {"onsets": []}

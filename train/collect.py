@@ -3,6 +3,7 @@
     python -m train.collect --suite libero_object --episodes 120 \\
         --conditions clean,action_noise,target_shift,goal_shift,combined --out data/verifier/object
     [--tasks 0,3] [--policy ws://host:port] [--mix-recovery 0.5] [--shard-size 64] [--devices all]
+    [--shift-timing stage]
 
 `--episodes` in all, spread evenly over the selected tasks (120 over LIBERO-Object's 10 tasks = 12
 per task, the paper's dataset size); a task's episode e runs under condition
@@ -199,6 +200,13 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--seeds", choices=("shared", "distinct"), default="shared", help="seed e per task, or one seed per episode"
     )
+    ap.add_argument(
+        "--shift-timing",
+        choices=("window", "stage"),
+        default="window",
+        help="when target / goal shifts happen: at a step drawn in the paper's windows, or at a drawn share "
+        "of the reach / the carry (envs_mjx.perturb.PerturbConfig.timing)",
+    )
     ap.add_argument("--devices", default="1", help="local devices to split each shard's worlds over: a count or all")
     add_scene_arguments(ap)
     args = ap.parse_args(argv)
@@ -215,6 +223,7 @@ def main(argv=None) -> int:
     with cli.bad_input(ValueError, FileNotFoundError, PolicyError):
         tasks = suites.task_list(args.scenes, args.suite, args.tasks)
         cfg = loop.LoopConfig(max_steps=suites.step_cap(args.suite, args.max_steps))
+        perturb_cfg = perturb.PerturbConfig(timing=args.shift_timing)
         conditions = perturb.parse_conditions(args.conditions)
         if args.scenes == "libero":
             from envs_mjx import libero_env
@@ -246,6 +255,8 @@ def main(argv=None) -> int:
     }
     if args.seeds != "shared":  # collections made before --seeds existed share them
         run_args["seeds"] = args.seeds
+    if args.shift_timing != "window":  # collections made before --shift-timing existed are window-timed
+        run_args["shift_timing"] = args.shift_timing
     if args.scenes != "primitive":  # collections made before LIBERO's scenes ran are primitive ones
         run_args["scenes"], run_args["init_states"] = args.scenes, args.init_states
     manifest = open_manifest(args.out, run_args)
@@ -291,6 +302,7 @@ def main(argv=None) -> int:
             cfg,
             monitor=masked,
             observers=[rec],
+            perturb_cfg=perturb_cfg,
         )[:n]
         failed = [r.policy_error for r in records if r.policy_error is not None]
         if failed:  # a shard is all or nothing: a policy-failed episode is no training data

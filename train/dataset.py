@@ -106,6 +106,8 @@ class Episode:
 
     def onsets(self) -> np.ndarray:
         """Env steps of its observable failure onsets: teacher events other than TIMEOUT."""
+        from corrector.teacher import observable_events
+
         return self.t[observable_events(self.failure)].astype(np.int64)
 
 
@@ -280,19 +282,11 @@ def risk_labels(t: np.ndarray, failure: np.ndarray, horizon: int, exclusion: int
     return np.where(gap <= horizon, 1, np.where(gap > exclusion, 0, -1)).astype(np.int8)
 
 
-def observable_events(failure: np.ndarray) -> np.ndarray:
-    """(T,) teacher failure events -> (T,) bool: an observable failure onset at this sample (any
-    event but TIMEOUT, which a timer raises)."""
-    from corrector.teacher import Failure
-
-    f = np.asarray(failure)
-    return (f != Failure.NONE) & (f != Failure.TIMEOUT)
-
-
 def onset_labels(failure: np.ndarray, stage: np.ndarray) -> np.ndarray:
     """(T,) failure events, (T,) stages -> (T,) int8 risk labels of the "onset" rule: 1 from an
     observable onset until the stage moves forward (or reaches SUCCESS), else 0."""
     from corrector.stages import Stage
+    from corrector.teacher import observable_events
 
     onset = observable_events(failure)
     stage = np.asarray(stage, np.int64)
