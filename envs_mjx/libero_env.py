@@ -81,11 +81,12 @@ from envs_mjx import (
     osc,
     perturb,
     reference,
+    rotations,
     suites,
 )
 from envs_mjx.replay import NACONMAX, NJMAX, check_assets
 
-__all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables"]
+__all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables", "place_static_geoms"]
 
 #: openpi's LIBERO_DUMMY_ACTION: no motion, gripper open.
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
@@ -108,6 +109,27 @@ class LiberoConfig:
     njmax: int = NJMAX  # constraint rows per world
     osc: osc.OSCConfig = osc.OSCConfig()
     obs: libero_obs.ObsConfig = libero_obs.ObsConfig()
+
+
+def place_static_geoms(m: mujoco.MjModel, d: mjx.Data) -> mjx.Data:
+    """Each world's static geoms placed on its own bodies: d (N, ...) after a forward -> d.
+
+    MJX-Warp treats geoms welded to the world (fixtures, table, walls; not under a mocap body) as
+    static: it computes their `geom_xpos` / `geom_xmat` once, in `make_data`, from the model it is
+    given, and kinematics never touches them again. With each world's fixture poses in a batched
+    `body_pos` / `body_quat` (`LiberoEnv._model`), a world's fixtures would keep the compiled
+    model's poses (openpi's first episode) for contacts and renders while its bodies, and LIBERO's
+    initial state placed against them, are elsewhere. Their poses are recomputed here from the
+    worlds' body frames (`xpos`, `xmat`, which forward computes for every body) and then persist."""
+    body = m.geom_bodyid
+    static = np.flatnonzero((m.body_weldid[body] == 0) & (m.body_mocapid[m.body_rootid[body]] == -1))
+    if not len(static):
+        return d
+    b = body[static]
+    xmat = d.xmat[:, b]  # (N, G, 3, 3)
+    pos = d.xpos[:, b] + jnp.einsum("ngij,gj->ngi", xmat, jnp.asarray(m.geom_pos[static], d.xpos.dtype))
+    rot = xmat @ rotations.quat_to_mat(jnp.asarray(m.geom_quat[static], d.xpos.dtype))
+    return d.replace(geom_xpos=d.geom_xpos.at[:, static].set(pos), geom_xmat=d.geom_xmat.at[:, static].set(rot))
 
 
 @struct.dataclass
@@ -306,7 +328,9 @@ class LiberoEnv:
         d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=cfg.naconmax * n, njmax=cfg.njmax))(jnp.arange(n))
         s = jnp.asarray(self._init_states)[episodes % self.episodes].astype(d.qpos.dtype)
         d = d.replace(time=s[:, 0], qpos=s[:, 1 : 1 + m.nq], qvel=s[:, 1 + m.nq : 1 + m.nq + m.nv])
-        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)  # set_init_state's sim.forward()
+        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)  # each world's body poses, its fixtures' included
+        d = place_static_geoms(m, d)
+        d = jax.vmap(lambda d: mjx.forward(mx, d))(d)  # set_init_state's sim.forward(), with them in place
         ctl = jax.vmap(lambda d: osc.libero_reset(cfg.osc, self.consts, mx, d))(d)
         state = LiberoState(
             data=d,

@@ -7,6 +7,7 @@ of LIBERO-Spatial task 0 (fixtures) for the per-world poses."""
 
 from __future__ import annotations
 
+import copy
 import functools
 
 import mujoco
@@ -114,8 +115,10 @@ def test_each_world_has_its_episodes_fixture_poses():
         return jax.vmap(lambda d: mjx.forward(mx, d))(d.replace(qpos=qpos))
 
     d = forward(jnp.asarray(init[:, 1 : 1 + m.nq], jnp.float32))
+    placed = libero_env.place_static_geoms(m, d)
     cabinet = m.body("wooden_cabinet_1_main").id
     assert np.abs(np.asarray(d.xpos[0, cabinet] - d.xpos[1, cabinet])).max() > 1e-3  # the episodes differ
+    static = m.body_weldid[m.geom_bodyid] == 0
     for e in (0, 1):
         theirs = libero_scene.build(suite, 0, episode=e).model
         ref = mujoco.MjData(theirs)
@@ -123,6 +126,35 @@ def test_each_world_has_its_episodes_fixture_poses():
         mujoco.mj_kinematics(theirs, ref)
         assert np.abs(np.asarray(d.xpos[e]) - ref.xpos).max() < 1e-5
         assert np.abs(np.asarray(d.site_xpos[e]) - ref.site_xpos).max() < 1e-5  # the goal regions
+        # static geoms (the fixtures' collision and visual geoms) only once placed per world
+        assert np.abs(np.asarray(placed.geom_xpos[e]) - ref.geom_xpos).max() < 1e-5
+        assert np.abs(np.asarray(placed.geom_xmat[e]).reshape(-1, 9) - ref.geom_xmat).max() < 1e-4
+    # MJX-Warp's own forward leaves world 1's static geoms where make_data put them (episode 0)
+    assert np.abs(np.asarray(d.geom_xpos[1, static]) - np.asarray(d.geom_xpos[0, static])).max() < 1e-6
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_episodes_with_other_fixture_poses_start_at_rest():
+    """LIBERO-Goal episode 4 (cabinet, stove and rack 1.3 cm from episode 0's): after reset and the
+    wait steps every object rests where LIBERO's initial state put it (MuJoCo settles the same
+    state within 1 cm), none launched off or dropped through a fixture left at episode 0's pose."""
+    import jax.numpy as jnp
+
+    env = libero_env.LiberoEnv("libero_goal", 0, nworld=2)
+    m = env.scene.model
+    init = np.asarray(env._init_states)
+    q = np.asarray(env.reset(jnp.asarray([0, 4], jnp.int32)).data.qpos)
+    m = copy.deepcopy(m)  # the env's own model stays as compiled
+    for w, e in enumerate((0, 4)):
+        m.body_pos[:], m.body_quat[:] = np.asarray(env._body_pos)[e], np.asarray(env._body_quat)[e]
+        ref = mujoco.MjData(m)
+        ref.qpos[:] = init[e, 1 : 1 + m.nq]
+        for _ in range(250):  # the wait steps' substeps, the arm holding still under no control
+            mujoco.mj_step(m, ref)
+        for j in np.flatnonzero(m.jnt_type == mujoco.mjtJoint.mjJNT_FREE):
+            a = m.jnt_qposadr[j]
+            assert np.abs(q[w, a : a + 3] - ref.qpos[a : a + 3]).max() < 0.01, (e, m.joint(j).name)
 
 
 @pytest.mark.needs_assets
