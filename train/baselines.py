@@ -51,6 +51,7 @@ from corrector.gate import SAMPLE_EVERY
 from corrector.verifier import FIELDS, INPUT_DIM, VISUAL_DIM
 from envs_mjx import cli
 from train.dataset import STD_FLOOR, Part, Splits, WindowConfig, make_splits, read_collection
+from train.verifier import COLUMNS, HEADER, table_row
 
 STATE_ACTION = slice(VISUAL_DIM, INPUT_DIM)  # columns of `Part.table`: state (8) then action (7)
 ACTION = slice(INPUT_DIM - FIELDS["action"], INPUT_DIM)  # the executed action u_t (7)
@@ -526,17 +527,6 @@ def evaluate(baseline: Baseline, splits: Splits) -> dict:
 
 
 # ---- tables --------------------------------------------------------------------------------------
-
-COLUMNS = ("accuracy", "precision", "recall", "f1", "auroc", "auprc")
-HEADER = "| {} | Accuracy | Precision | Recall | F1 | AUROC | AUPRC |\n| --- | --- | --- | --- | --- | --- | --- |\n"
-
-
-def table_row(title: str, m: dict, bold_f1: bool = False) -> str:
-    """Percentages for the thresholded metrics, fractions for AUROC / AUPRC (train.verifier's layout)."""
-    cells = [f"{100 * m[c]:.1f}" for c in COLUMNS[:4]] + [f"{m[c]:.3f}" for c in COLUMNS[4:]]
-    if bold_f1:
-        cells[3] = f"**{cells[3]}**"
-    return f"| {title} | " + " | ".join(cells) + " |\n"
 
 
 def baselines_markdown(report: dict) -> str:

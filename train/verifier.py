@@ -680,7 +680,7 @@ COLUMNS = ("accuracy", "precision", "recall", "f1", "auroc", "auprc")
 HEADER = "| {} | Accuracy | Precision | Recall | F1 | AUROC | AUPRC |\n| --- | --- | --- | --- | --- | --- | --- |\n"
 
 
-def _row(title: str, m: dict, bold_f1: bool = False) -> str:
+def table_row(title: str, m: dict, bold_f1: bool = False) -> str:
     """Percentages for the thresholded metrics, fractions for AUROC / AUPRC (the paper's layout)."""
     cells = [f"{100 * m[c]:.1f}" for c in COLUMNS[:4]] + [f"{m[c]:.3f}" for c in COLUMNS[4:]]
     if bold_f1:
@@ -698,8 +698,8 @@ def metrics_markdown(r: dict) -> str:
         f"best epoch {r['best_epoch']} by validation {SELECT_TITLES[r['config']['select']]}. Threshold {r['threshold']:.3f} (best F1 on "
         f"validation windows).\n\n"
         + HEADER.format("Test")
-        + _row("Windows (paper protocol)", t)
-        + _row("Streamed online", r["test_streaming"])
+        + table_row("Windows (paper protocol)", t)
+        + table_row("Streamed online", r["test_streaming"])
         + f"\nStage accuracy {100 * t['stage_accuracy']:.1f}% (streamed {100 * r['test_streaming']['stage_accuracy']:.1f}%). "
         f"Latency of one online step, one environment on {lat['device']}: p50 {lat['p50_ms']:.3f} ms, "
         f"p95 {lat['p95_ms']:.3f} ms ({lat['calls']} calls).\n\n"
@@ -759,7 +759,7 @@ def ablation_markdown(rows: dict) -> str:
     return (
         f"# Ablation: verifier `{model}` inputs (test windows; best F1 in bold)\n\n"
         + HEADER.format("Configuration")
-        + "".join(_row(MASK_TITLES[k], r["test"], bold_f1=r["test"]["f1"] == best) for k, r in rows.items())
+        + "".join(table_row(MASK_TITLES[k], r["test"], bold_f1=r["test"]["f1"] == best) for k, r in rows.items())
     )
 
 
