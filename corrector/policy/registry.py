@@ -6,6 +6,7 @@ can build in-process.
 
     policy = make("noop", horizon=10)
     policy = from_spec("scripted:notice_prob=0.6,check_grasp=true")   # a command line's --policy
+    policy = from_spec("bc:runs/policy_object")    # a factory with `positional = "path"` takes it bare
 
 A spec selects a registered name and never imports a module: a policy in your own code is available
 once your code (which calls `register`) is imported.
@@ -20,7 +21,7 @@ from collections.abc import Callable
 from corrector.policy import Policy
 
 # Modules whose import registers the policies that ship with the package.
-_BUILTIN_MODULES = ("corrector.policy.noop", "corrector.policy.scripted")
+_BUILTIN_MODULES = ("corrector.policy.noop", "corrector.policy.scripted", "corrector.policy.bc")
 
 _FACTORIES: dict[str, Callable[..., Policy]] = {}
 
@@ -86,9 +87,27 @@ def parse_arg(item: str) -> tuple[str, int | float | bool | str]:
 
 
 def parse_spec(spec: str) -> tuple[str, dict]:
-    """ "scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True})."""
+    """ "scripted:notice_prob=0.6,retry=true" -> ("scripted", {"notice_prob": 0.6, "retry": True}).
+
+    A factory that declares `positional = "path"` also takes its first argument bare, as text:
+    "bc:runs/policy_object,replan=5" -> ("bc", {"path": "runs/policy_object", "replan": 5}) (such a
+    value cannot hold "," or "=")."""
     name, _, args = spec.partition(":")
-    return name, dict(parse_arg(a) for a in args.split(",") if a.strip())
+    items = [a for a in args.split(",") if a.strip()]
+    kwargs = {}
+    positional = _positional(name)
+    if positional and items and "=" not in items[0]:
+        kwargs[positional] = items.pop(0).strip()
+    named = dict(parse_arg(a) for a in items)
+    if set(kwargs) & set(named):
+        raise ValueError(f"policy {name!r} got {positional!r} both bare and as {positional}=... in {spec!r}")
+    return name, {**kwargs, **named}
+
+
+def _positional(name: str) -> str | None:
+    """The keyword a registered factory takes bare in a spec (its `positional` attribute), if any."""
+    _load_builtins()
+    return getattr(_FACTORIES.get(name), "positional", None)
 
 
 def from_spec(spec: str) -> Policy:
