@@ -29,6 +29,10 @@ step. This module gives it LIBERO's ground truth and geometry:
 - Body grasps close where the open hand has room (:func:`grasp_shift`): a flat box beside a tall
   bottle is taken off its centre, along its long side. A carried object that swings in the hand
   is not given up while both fingers touch it (:func:`make_policy`).
+- A rim that leans (LIBERO-Spatial's bowl settles half off its ramekin, ~50 deg) is pinched where
+  its wall stands upright, at the side of the tilt (:func:`rim_direction`, :func:`rim_shift`), and
+  turned level in the hand before it is set down (:func:`level_rotation`). A lift starts slow and
+  goes on at carrying speed once the object has left its support (:data:`LIFT_SLOW`).
 
 The hand's frame is robosuite's grip site: pointing down at yaw 0 its x axis is the world's y,
 and the fingers close along its x axis (``expert.TaskConsts.down`` / ``finger_axis``).
@@ -106,6 +110,7 @@ class Tables(NamedTuple):
     box_centre: np.ndarray  # (K, 3) collision box centre in the body frame [m]
     box_axes: np.ndarray  # (K, 3) body axes (indices) along the grasp frame's x, y, z (z: up)
     box_half: np.ndarray  # (K, 3) half extents along those axes [m]
+    box_up_sign: np.ndarray  # (K,) +1 or -1: the sign of body axis box_axes[:, 2] that pointed up
     fixtures: tuple[str, ...]
     fixture_bodies: np.ndarray  # (F,)
     grip_site: int
@@ -154,7 +159,7 @@ def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
     body = lambda name: m.body(name).id  # noqa: E731
     objects, fixtures = tuple(scene.objects), tuple(scene.fixtures)
     obj_bodies = np.array([body(f"{o}_main") for o in objects], np.int32)
-    centres, halves, axes, dofs = [], [], [], []
+    centres, halves, axes, signs, dofs = [], [], [], [], []
     for b in obj_bodies:
         if m.body_jntnum[b] < 1 or m.jnt_type[m.body_jntadr[b]] != mujoco.mjtJoint.mjJNT_FREE:
             raise ValueError(f"object body {m.body(b).name!r} has no free joint")
@@ -164,6 +169,7 @@ def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
         centres.append(centre)
         axes.append([*rest, up])
         halves.append(half[[*rest, up]])
+        signs.append(1.0 if d.xmat[b].reshape(3, 3)[2, up] >= 0 else -1.0)
         dofs.append(m.jnt_dofadr[m.body_jntadr[b]])
     fix_bodies = np.array([body(f"{f}_main") for f in fixtures], np.int32)
     tracked = [*obj_bodies, *fix_bodies, body(FINGER_BODIES[0]), body(FINGER_BODIES[1])]
@@ -181,6 +187,7 @@ def tables(scene: libero_scene.LiberoScene, init_state: np.ndarray) -> Tables:
         box_centre=np.array(centres),
         box_axes=np.array(axes, np.int32),
         box_half=np.array(halves),
+        box_up_sign=np.array(signs),
         fixtures=fixtures,
         fixture_bodies=fix_bodies,
         grip_site=m.site(GRIP_SITE).id,
@@ -382,6 +389,11 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
     else:
         goal_kind, goal_index = "site", m.site(where).id
         goal_half_z = float(m.site_size[goal_index, 2])
+        if goal[0].name == "in":
+            # In: LIBERO's in_box, whose box has the half extents |R_site @ size| in the world (a
+            # drawer's region is turned: its z size, 10 cm, lies along the world's x; its height is 6 cm).
+            rot = d.site_xmat[goal_index].reshape(3, 3)
+            goal_half_z = float(np.abs(rot @ m.site_size[goal_index])[2])
         holder = m.site_bodyid[goal_index]
         joints = range(m.body_jntadr[holder], m.body_jntadr[holder] + m.body_jntnum[holder])
         if any(m.jnt_type[j] != mujoco.mjtJoint.mjJNT_FREE for j in joints):
@@ -417,6 +429,8 @@ PULL_ABOVE = 0.10  # m above that point: the level hand comes over it at this he
 PULL_OVER_TOL = 0.02  # m: the hand comes down once over the standoff point (xy) within this
 PULL_RETREAT = 0.10  # m back along the pull after the release
 SKILL_WORK_SPEED = 0.5  # max |action| on translation while pulling or turning
+RETREAT_TURN_SPEED = 0.5  # max |action| on rotation while a pull's hand turns down over the drawer: at
+# full speed the grip site drifted ~6 cm, and the retreat spent ~15 steps taking it back
 APPROACH_RADIUS = 0.12  # m: fixture geoms this near the grasp (xy) the hand comes over (twist)
 APPROACH_ABOVE = 0.06  # m above their top
 
@@ -628,8 +642,9 @@ def act_skill(
     nxt = jnp.where((phase == SkillPhase.WORK) & ~reached & timeout, SkillPhase.APPROACH, nxt)  # slipped: again
     nxt = jnp.where((phase == SkillPhase.RELEASE) & (timer >= cfg.release_steps), SkillPhase.RETREAT, nxt)
     left = jnp.linalg.norm(err) < 0.02
-    if sk.kind == "pull":
-        left = left & (rot_err < grow * cfg.rot_tol)  # and turned down, for what comes next
+    if sk.kind == "pull" and leave is None:
+        left = left & (rot_err < grow * cfg.rot_tol)  # and turned down
+    # (before a pick-and-place, its approach goes on turning the hand on the way to the object)
     nxt = jnp.where((phase == SkillPhase.RETREAT) & (left | timeout), SkillPhase.DONE, nxt)
     closing = (phase == SkillPhase.CLOSE) & (nxt == SkillPhase.WORK)
     offset = jnp.where(closing, jnp.array([hand_yaw, 0.0, 0.0]), s.offset)
@@ -637,7 +652,8 @@ def act_skill(
         phase == SkillPhase.WORK, SKILL_WORK_SPEED, jnp.where(phase == SkillPhase.DESCEND, cfg.descend_speed, 1.0)
     )
     dpos = jnp.clip(cfg.pos_gain * err / OSC_POS_SCALE, -limit, limit)
-    drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / OSC_ROT_SCALE, -1.0, 1.0)
+    turn = jnp.where(phase == SkillPhase.RETREAT, RETREAT_TURN_SPEED, 1.0) if sk.kind == "pull" else 1.0
+    drot = jnp.clip(cfg.rot_gain * rotations.rot_error(rot_goal, rot) / OSC_ROT_SCALE, -turn, turn)
     grip = jnp.where((phase == SkillPhase.CLOSE) | (phase == SkillPhase.WORK), 1.0, -1.0)
     action = jnp.concatenate([dpos, drot, grip[None]])
     new = expert.ExpertState(
@@ -656,6 +672,16 @@ RIM_FINGER_OUT = 0.045  # m beyond the grasp point: the open outer finger (4 cm 
 RIM_FINGER_SIDE = (-0.01, 0.0, 0.01)  # m across the finger (it is ~2 cm wide)
 RIM_FINGER_HEIGHTS = (0.0, 0.03, 0.06)  # m above the grasp point: the finger and the hand above it
 RIM_TURN_COST = 0.002  # m of clearance per radian away from the robot: prefer the near wall
+#: A rim whose axis leans more than this from the vertical is tilted [rad] (LIBERO-Spatial's bowl
+#: on the ramekin slides half off it as it settles and leans ~50 deg on the ramekin's edge).
+RIM_TILT_MIN = np.radians(10.0)
+#: m of clearance per radian that a tilted rim's wall leans at the pinch: level fingers slip off a
+#: leaning wall (pinched toward the robot, the tilted bowl was pushed off the ramekin, then taken
+#: again), so the pinch goes where the wall stands upright, at the tilt's side, unless it is blocked.
+RIM_LEAN_COST = 0.05
+#: rad: a hand leaning this far from pointing down while it holds a rim target has turned it level
+#: (level_rotation), and goes on holding it so.
+LEVEL_HAND_TILT = np.radians(5.0)
 
 
 def _box_distance(points, centre, mat, box):
@@ -677,25 +703,59 @@ def _obstacle_distance(t: Tables, d, points):
     return dist, geom_mat
 
 
-def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG):
+def _rim_up(t: Tables, k: expert.TaskConsts, d):
+    """(N, 3) unit: the target's rim axis, the body axis that pointed up at the initial state
+    (:attr:`Tables.box_up_sign`), as it points now."""
+    n = d.qpos.shape[0]
+    rot = jnp.reshape(d.xmat, (n, -1, 3, 3))[:, t.object_bodies[k.target]]
+    return rot[:, :, t.box_axes[k.target, 2]] * t.box_up_sign[k.target]
+
+
+def rim_axis(t: Tables, k: expert.TaskConsts, d, level=False):
+    """((N, 3) unit, (N,) bool): the target's rim axis (:func:`_rim_up`) and whether it leans more
+    than :data:`RIM_TILT_MIN` from the vertical; world z where it does not, or where ``level``
+    (N,) bool says to read it level (the rim is then read as it always was)."""
+    up = _rim_up(t, k, d)
+    tilted = (up[:, 2] < np.cos(RIM_TILT_MIN)) & ~jnp.asarray(level)
+    return jnp.where(tilted[:, None], up, jnp.array([0.0, 0.0, 1.0])), tilted
+
+
+def _rim_pads(k: expert.TaskConsts, centre, axis, u, cfg: expert.ExpertConfig):
+    """(pads (N, A, 3), lean (N, A) rad): where the pads pinch the rim of the target (centre (N, 3),
+    rim axis (N, 3)) at the wall whose outward normal lies along the horizontal directions u (N, A,
+    2): ``rim_inset`` inside the rim's outer edge and ``rim_below_top`` below its top, along the
+    tilted rim; and how far the wall leans from the vertical there (0 all round a level rim)."""
+    nxy, nz = axis[:, None, :2], axis[:, None, 2:]
+    along = jnp.sum(u * nxy, axis=-1, keepdims=True)  # the rim's radial direction rises by -along / nz
+    radial = jnp.concatenate([u, -along / nz], axis=-1)
+    radial = radial / jnp.linalg.norm(radial, axis=-1, keepdims=True)
+    pads = centre[:, None] + (k.half[0] - cfg.rim_inset) * radial + (k.half[2] - cfg.rim_below_top) * axis[:, None]
+    return pads, jnp.arctan2(jnp.abs(along[..., 0]), nz[..., 0])
+
+
+def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG, level=False):
     """(N, 2): of :data:`RIM_DIRECTIONS` directions around the target's rim (centre (N, 3)), the one
     whose outer finger and hand have the most room from every other collision geom (up to
     :data:`RIM_CLEARANCE`), nearest the robot among equals. A bowl against the stove, in a drawer
-    or on a ramekin is pinched where the fingers fit."""
+    or on a ramekin is pinched where the fingers fit. A tilted rim (:func:`rim_axis`) is pinched
+    where its wall stands upright (:data:`RIM_LEAN_COST`): the directions then start at the side
+    of the tilt, which the fingers, closing level, grip as they grip a level bowl's wall; where
+    ``level`` (N,) bool, the rim is read level all the same (:func:`rim_axis`)."""
     n = centre.shape[0]
-    angle = jnp.arange(RIM_DIRECTIONS) * (2 * jnp.pi / RIM_DIRECTIONS)
-    u = jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)  # (A, 2)
-    r = k.half[0] - cfg.rim_inset + RIM_FINGER_OUT
-    z = centre[:, 2] + k.half[2] - cfg.rim_below_top
-    side = jnp.stack([-u[:, 1], u[:, 0]], axis=-1)  # (A, 2) across the finger
+    axis, tilted = rim_axis(t, k, d, level)
+    start = jnp.where(tilted, jnp.arctan2(axis[:, 0], -axis[:, 1]), 0.0)  # (-n_y, n_x): level wall
+    angle = start[:, None] + jnp.arange(RIM_DIRECTIONS) * (2 * jnp.pi / RIM_DIRECTIONS)  # (N, A)
+    u = jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)  # (N, A, 2)
+    pads, lean = _rim_pads(k, centre, axis, u, cfg)
+    side = jnp.stack([-u[..., 1], u[..., 0]], axis=-1)  # (N, A, 2) across the finger
     across = jnp.asarray(RIM_FINGER_SIDE)
-    xy = centre[:, None, None, :2] + r * u[:, None] + across[:, None] * side[:, None]  # (N, A, S, 2)
+    xy = pads[:, :, None, :2] + RIM_FINGER_OUT * u[:, :, None] + across[:, None] * side[:, :, None]  # (N, A, S, 2)
     heights = jnp.asarray(RIM_FINGER_HEIGHTS)
     shape = (n, RIM_DIRECTIONS, len(RIM_FINGER_SIDE), len(RIM_FINGER_HEIGHTS))
     points = jnp.concatenate(
         [
             jnp.broadcast_to(xy[:, :, :, None], (*shape, 2)),
-            jnp.broadcast_to((z[:, None, None, None] + heights)[..., None], (*shape, 1)),
+            jnp.broadcast_to((pads[:, :, None, None, 2] + heights)[..., None], (*shape, 1)),
         ],
         axis=-1,
     ).reshape(n, -1, 3)
@@ -704,8 +764,42 @@ def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.Expert
     dist = jnp.where(own, jnp.inf, dist).reshape(n, RIM_DIRECTIONS, -1).min(axis=-1)  # (N, A)
     to_robot = jnp.asarray(k.robot_xy) - centre[:, :2]
     turn = jnp.abs(jnp.angle(jnp.exp(1j * (angle - jnp.arctan2(to_robot[:, 1], to_robot[:, 0])[:, None]))))
-    score = jnp.minimum(dist, RIM_CLEARANCE) - RIM_TURN_COST * turn
-    return u[jnp.argmax(score, axis=-1)]
+    score = jnp.minimum(dist, RIM_CLEARANCE) - RIM_TURN_COST * turn - RIM_LEAN_COST * lean
+    return jnp.take_along_axis(u, jnp.argmax(score, axis=-1)[:, None, None], axis=1)[:, 0]
+
+
+def level_rotation(
+    t: Tables, k: expert.TaskConsts, d, priv: Privileged, state: expert.ExpertState, cfg: expert.ExpertConfig = CONFIG
+):
+    """((N, 3) rotation action, (N,) bool where it replaces ``expert.act_one``'s): from the carry on
+    (``state``: this step's; MOVE to RETREAT), the hand turns a rim target level (the rotation
+    taking its rim axis to world z, at act_one's carrying half gain) where it leans more than
+    :data:`RIM_TILT_MIN` in the hand, or where the hand already leans more than
+    :data:`LEVEL_HAND_TILT` (it turned such a target level: it holds that pose to the end). A bowl
+    taken at its tilted wall is set down level, where it stays (set down leaning, it fell flat 3 cm
+    off the plate's centre, past LIBERO's On). Not while it is lifted: turned on its support it was
+    pried out of the fingers, and the hand turning drifted ~9 cm, which the lift (it holds the
+    hand's xy where it is) does not take back."""
+    up = _rim_up(t, k, d)
+    hand_tilt = jnp.arccos(jnp.clip(-priv.eef_mat[:, 2, 2], -1.0, 1.0))  # the hand points down at 0
+    leans = (up[:, 2] < np.cos(RIM_TILT_MIN)) | (hand_tilt > LEVEL_HAND_TILT)
+    on = (state.phase >= expert.Phase.MOVE) & (state.phase <= expert.Phase.RETREAT) & leans
+    turn = jnp.cross(up, jnp.array([0.0, 0.0, 1.0]))  # about up x z, by the angle between them
+    sin = jnp.linalg.norm(turn, axis=-1, keepdims=True)
+    rotvec = turn * jnp.arctan2(sin, up[:, 2:]) / jnp.maximum(sin, 1e-9)
+    return 0.5 * jnp.clip(cfg.rot_gain * rotvec / OSC_ROT_SCALE, -1.0, 1.0), on
+
+
+def rim_shift(t: Tables, k: expert.TaskConsts, d, centre, u, cfg: expert.ExpertConfig = CONFIG):
+    """(N, 3): what moves ``expert.act_one``'s rim grasp point (``rim_inset`` in from the target's
+    box edge along u (N, 2), ``rim_below_top`` below its top: a level rim's) onto a tilted rim's
+    (:func:`_rim_pads`); zero where the rim is level."""
+    axis, tilted = rim_axis(t, k, d)
+    pads, _ = _rim_pads(k, centre, axis, u[:, None], cfg)
+    level = centre + jnp.concatenate(
+        [(k.half[0] - cfg.rim_inset) * u, jnp.full_like(u[:, :1], k.half[2] - cfg.rim_below_top)], -1
+    )
+    return jnp.where(tilted[:, None], pads[:, 0] - level, 0.0)
 
 
 #: Body grasps: where along the target's long side the fingers may close, and how that is chosen.
@@ -800,13 +894,18 @@ def _grasp_axis(task: Task, priv: Privileged):
 
 
 DRAWER_PLACE_MARGIN = 0.01  # m: between an object placed in a drawer and the cabinet's frame
+#: m above the grasp: the lift goes at ``lift_speed`` (slow: a fast start makes rim grasps slip)
+#: up to here, where the object has left its support and the grasp holds its weight, then at
+#: ``carry_speed``, as the carry does (LIBERO-Goal's bowl rises 21 cm over the opened drawer).
+LIFT_SLOW = 0.03
 
 
 def goal_position(
-    task: Task, d, priv: Privileged, t: Tables | None = None, cfg: expert.ExpertConfig = CONFIG
+    task: Task, d, priv: Privileged, t: Tables | None = None, cfg: expert.ExpertConfig = CONFIG, held=False
 ) -> Privileged:
     """``priv`` with ``goal_pos`` (N, 3) (the goal site's position or the goal object's centre)
-    and, for a rim grasp when ``t`` is given, ``rim_dir`` (:func:`rim_direction`)."""
+    and, for a rim grasp when ``t`` is given, ``rim_dir`` (:func:`rim_direction`; read level
+    where ``held`` (N,) bool: the expert carries the target, make_policy)."""
     if task.chained and task.skill.kind == "pull":
         # Into a drawer: past the frame's front by the object's half, inside the region (a drawer
         # the hand pushed back a little while it went for the object still takes it).
@@ -821,7 +920,8 @@ def goal_position(
     else:
         priv = priv.replace(goal_pos=priv.obj_pos[:, task.goal_index])
     if t is not None and task.consts.grasp == "rim":
-        priv = priv.replace(rim_dir=rim_direction(t, task.consts, d, priv.obj_pos[:, task.consts.target], cfg))
+        centre = priv.obj_pos[:, task.consts.target]
+        priv = priv.replace(rim_dir=rim_direction(t, task.consts, d, centre, cfg, held))
     return priv
 
 
@@ -847,33 +947,56 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     phase runs through :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`."""
     k = task.consts
     place = jax.vmap(lambda p, s: expert.act_one(p, s, k, cfg))
+    # The same, lifting at carrying speed: once the lifted object has left its support (LIFT_SLOW).
+    fast = dataclasses.replace(cfg, lift_speed=cfg.carry_speed)
+    place_fast = jax.vmap(lambda p, s: expert.act_one(p, s, k, fast)[0])
+
+    def carrying(phase):
+        """(N,) bool: from the lift on (``phase``: expert.Phase), where act_one's hand follows the
+        rim direction's yaw but no longer aims at it: the rim is read level then, as it always was
+        (read tilted, a bowl sagging 10 deg in the hand made the direction jump about, and the hand
+        turning after it wrenched the bowl out of the fingers)."""
+        return phase >= expert.Phase.LIFT
 
     def pick_and_place(d, priv, state: expert.ExpertState):
         """``priv``: with the goal (:func:`goal_position`)."""
+        # Up to the close the expert aims at a grasp point of ours as if it were the target's centre
+        # (a body grasp's grasp_shift, a tilted rim's rim_shift); from the grasp on, the object's
+        # offset in the hand is its centre's again.
+        aiming = (state.phase <= expert.Phase.CLOSE)[:, None]
+        centre = priv.obj_pos[:, k.target]
+
+        def aim():
+            if k.grasp == "rim":
+                return rim_shift(t, k, d, centre, priv.rim_dir, cfg)
+            return grasp_shift(t, k, d, centre, rotations.quat_yaw(priv.obj_quat[:, k.target]))
+
+        # Skipped once no world aims any more: the search over grasp points is the costly part.
+        shift = jnp.where(aiming, jax.lax.cond(jnp.any(aiming), aim, lambda: jnp.zeros_like(centre)), 0.0)
+        aimed = priv.replace(obj_pos=priv.obj_pos.at[:, k.target].add(shift))
         if k.grasp == "rim":
-            action, new = place(priv, state)
-        else:
-            # A body grasp aims at the grasp point (grasp_shift) as if it were the target's centre, up
-            # to the close; from the grasp on, the object's offset in the hand is its centre's again.
-            aiming = (state.phase <= expert.Phase.CLOSE)[:, None]
-
-            def aim():
-                yaw = rotations.quat_yaw(priv.obj_quat[:, k.target])
-                return grasp_shift(t, k, d, priv.obj_pos[:, k.target], yaw)
-
-            # Skipped once no world aims any more: the search over grasp points is the costly part.
-            zero = jnp.zeros_like(priv.obj_pos[:, k.target])
-            shift = jnp.where(aiming, jax.lax.cond(jnp.any(aiming), aim, lambda: zero), 0.0)
-            action, new = place(priv.replace(obj_pos=priv.obj_pos.at[:, k.target].add(shift)), state)
-            grasped = ((state.phase == expert.Phase.CLOSE) & (new.phase == expert.Phase.LIFT))[:, None]
-            new = new.replace(offset=jnp.where(grasped, new.offset - shift, new.offset))
+            # A held rim target that leans (taken at its tilted wall): the hand keeps its yaw (the
+            # rim read level points elsewhere, and turning to it wrenched the bowl off its ramekin).
+            finger = jnp.einsum("nij,j->ni", priv.eef_mat, jnp.asarray(k.finger_axis))[:, :2]
+            finger = finger / jnp.maximum(jnp.linalg.norm(finger, axis=-1, keepdims=True), 1e-9)
+            hold = carrying(state.phase) & rim_axis(t, k, d)[1]
+            aimed = aimed.replace(rim_dir=jnp.where(hold[:, None], finger, aimed.rim_dir))
+        action, new = place(aimed, state)
+        risen = (state.phase == expert.Phase.LIFT) & (priv.eef_pos[:, 2] > state.grasp_z + LIFT_SLOW)
+        action = jnp.where(risen[:, None], place_fast(aimed, state), action)
+        grasped = ((state.phase == expert.Phase.CLOSE) & (new.phase == expert.Phase.LIFT))[:, None]
+        new = new.replace(offset=jnp.where(grasped, new.offset - shift, new.offset))
+        if k.grasp == "rim":
+            drot, level = level_rotation(t, k, d, priv, state, cfg)
+            action = action.at[:, 3:6].set(jnp.where(level[:, None], drot, action[:, 3:6]))
         return action, _still_held(t, k, priv, state, new)
 
     if task.skill is None:
 
         @jax.jit
         def act(d, contacts, state: expert.ExpertState):
-            return pick_and_place(d, goal_position(task, d, privileged(t, d, contacts), t, cfg), state)
+            priv = goal_position(task, d, privileged(t, d, contacts), t, cfg, carrying(state.phase))
+            return pick_and_place(d, priv, state)
 
         return act
     sk = task.skill
@@ -895,7 +1018,7 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
 
     @jax.jit
     def act(d, contacts, state: expert.ExpertState):
-        priv = goal_position(task, d, privileged(t, d, contacts), t, cfg)
+        priv = goal_position(task, d, privileged(t, d, contacts), t, cfg, carrying(state.phase - CHAIN_PHASE))
         # The hand leaves the opened drawer turned for the grasp that comes next.
         axis = _grasp_axis(task, priv)
         yaw = jax.vmap(lambda u: expert._yaw_for_axis(u, 0.0, k))(axis)

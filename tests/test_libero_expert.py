@@ -207,3 +207,58 @@ def test_a_carried_object_is_given_up_only_when_it_left_the_fingers():
     one_finger[0, k.target, left + 1] = one_finger[0, left + 1, k.target] = False
     gone = libero_expert._still_held(t, k, p.replace(touching=one_finger), state, lost)
     assert int(gone.phase[0]) == expert.Phase.APPROACH
+
+
+def _tilted_bowl(angle_deg: float):
+    """LIBERO-Spatial task 5 (the bowl on the ramekin) from initial state 0, the bowl turned by
+    ``angle_deg`` about the world's x axis (as it leans once it slid half off the ramekin)."""
+    scene, t, task = libero_expert.setup("libero_spatial", 5)
+    m, k = scene.model, task.consts
+    d = mujoco.MjData(m)
+    d.qpos[:] = libero_data.init_states("libero_spatial", scene.stem)[0][1 : 1 + m.nq]
+    adr = m.jnt_qposadr[m.body_jntadr[t.object_bodies[k.target]]]
+    turn = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(turn, np.array([1.0, 0.0, 0.0]), np.radians(angle_deg))
+    quat = np.zeros(4)
+    mujoco.mju_mulQuat(quat, turn, d.qpos[adr + 3 : adr + 7].copy())
+    d.qpos[adr + 3 : adr + 7] = quat
+    mujoco.mj_forward(m, d)
+    return t, task, d
+
+
+def test_a_tilted_rim_is_pinched_where_its_wall_stands_upright():
+    """A bowl leaning 50 deg about x: its rim axis is read tilted, the pinch goes to a wall along the
+    tilt's hinge (x), where the wall stands upright, the grasp point moves onto the tilted rim, and
+    the carry's level turn rotates the axis back toward world z. Level, nothing of this applies."""
+    t, task, d = _tilted_bowl(50.0)
+    k = task.consts
+    b = libero_expert._batched(d)
+    axis, tilted = libero_expert.rim_axis(t, k, b)
+    axis = np.asarray(axis[0])
+    assert bool(tilted[0]) and abs(np.degrees(np.arccos(axis[2])) - 50.0) < 1.0 and abs(axis[0]) < 1e-3
+    p = _priv(t, task, d)
+    centre = p.obj_pos[:, k.target]
+    u = np.asarray(libero_expert.rim_direction(t, k, b, centre))
+    assert abs(u[0, 1]) < np.sin(np.radians(30.0))  # along x (the hinge), not up or down the tilt
+    shift = np.asarray(libero_expert.rim_shift(t, k, b, centre, u))
+    assert np.linalg.norm(shift) > 5e-3
+    state = expert.ExpertState(
+        phase=np.array([expert.Phase.MOVE]), timer=np.zeros(1, int), offset=np.zeros((1, 3)), grasp_z=np.zeros(1)
+    )
+    drot, on = libero_expert.level_rotation(t, k, b, p, state)
+    assert bool(on[0])
+    # The turn is about up x z: it takes the axis toward z (a small rotation along it raises up_z).
+    step = np.asarray(drot[0]) * libero_expert.OSC_ROT_SCALE
+    w = np.linalg.norm(step)
+    turned = axis * np.cos(w) + np.cross(step / w, axis) * np.sin(w)
+    assert turned[2] > axis[2] + 1e-3
+    reach = state.replace(phase=np.array([expert.Phase.APPROACH]))
+    assert not bool(libero_expert.level_rotation(t, k, b, p, reach)[1][0])  # not before the carry
+
+    t, task, d = _tilted_bowl(0.0)
+    b = libero_expert._batched(d)
+    p = _priv(t, task, d)
+    centre = p.obj_pos[:, k.target]
+    assert not bool(libero_expert.rim_axis(t, k, b)[1][0])
+    u = libero_expert.rim_direction(t, k, b, centre)
+    assert np.abs(np.asarray(libero_expert.rim_shift(t, k, b, centre, u))).max() == 0
