@@ -73,7 +73,12 @@ def parse(prompt: str) -> tuple[str, Stage | None]:
 
 
 def context_names(scene) -> tuple[str, str]:
-    """(object, goal) words for a scene's recovery records: "alphabet soup", "basket"."""
+    """(object, goal) words for a scene's recovery records: "alphabet soup", "basket". A goal that is
+    no pick-and-place (LIBERO's Open of a drawer, TurnOn of the stove) names its argument for both:
+    "wooden cabinet middle region", "flat stove" (the directives are worded for pick-and-place)."""
+    if scene.target is None:
+        (what, *_) = scene.spec.goal[0].args
+        return (entity_name(what),) * 2
     return object_name(scene.target), object_name(scene.goal_owner or scene.goal)
 
 
@@ -81,3 +86,9 @@ def object_name(instance: str) -> str:
     """BDDL instance name -> words: "alphabet_soup_1" -> "alphabet soup"."""
     base = re.sub(r"_\d+$", "", instance)
     return base.replace("_", " ")
+
+
+def entity_name(name: str) -> str:
+    """BDDL object or region name -> words without instance numbers: "wooden_cabinet_1_middle_region"
+    -> "wooden cabinet middle region"."""
+    return re.sub(r"_\d+(?=_|$)", "", name).replace("_", " ")

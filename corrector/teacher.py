@@ -22,6 +22,26 @@ fires (so a target that keeps moving, pushed or rolling, fires again each `moved
 stage is where the fix begins (`RECOVERY_STAGE`). Used as a monitor, the teacher
 drives `corrector.gate` with p = 1 on events and one-hot stages (Rule + Prompt).
 
+Articulation goals (LIBERO-Goal's "open the middle drawer", "turn on the stove": `SkillTeacher`,
+reading `Privileged.handle_pos`, `skill_progress` and `handle_touch`):
+
+    APPROACH -> ALIGN -> GRASP -> MOVE -> SUCCESS
+
+APPROACH while the hand heads for the handle (a drawer's bar, a knob's lever), ALIGN within
+`handle_dist` of it, GRASP as the jaws close at it (not jaws already shut), MOVE once both fingers
+hold the moving part and the joint has been driven `drawer_moved` / `knob_turned` toward the goal
+since the reach began, SUCCESS the goal predicate. TARGET_MOVED (APPROACH / ALIGN: the handle
+`moved_dist` from where the reach began), EMPTY_GRASP (GRASP: the jaws shut with neither finger on
+the moving part), DROPPED (MOVE: both fingers off it for `lost_steps` steps with the joint short of
+LIBERO's threshold) and TIMEOUT (`timeouts` of APPROACH..MOVE), with the same `RECOVERY_STAGE`;
+the alarm holds until forward progress reaches the stage the recovery re-enters (the hand is
+still at the handle when an event fires, so the next forward step comes at once). A chained task
+("open the top drawer and put the bowl inside") runs the articulation's stages, then, once the
+drawer is open past LIBERO's threshold and let go of, the pick-and-place's from APPROACH (a
+`Teacher` of the object; `TeacherOutput.subtask` says which runs); the drawer pushed back
+`moved_dist` behind the threshold before the goal holds is TARGET_MOVED, and the articulation's
+stages begin again.
+
 Observable onsets: every event but TIMEOUT shows in the scene when it fires; a TIMEOUT is raised by
 a timer (`observable_events`). `OnsetObserver` runs the teacher beside any configuration of the
 closed loop and records each episode's onsets (`EpisodeRecord.onsets`), what `eval.stats` judges
@@ -85,6 +105,11 @@ class TeacherConfig:
     rest_speed: float = 0.02  # m/s: a target slower than this is at rest
     # Steps without a stage change before TIMEOUT, per stage APPROACH..PLACE (20 Hz control steps).
     timeouts: tuple[int, int, int, int, int] = (80, 60, 40, 100, 60)
+    # Articulation goals (SkillTeacher); the rules above with the handle for the target.
+    handle_dist: float = 0.10  # m: grip site this close to the handle -> ALIGN (the expert comes down
+    # 6 cm in front of a drawer's bar and 9 cm above the stove's lever)
+    drawer_moved: float = 0.01  # m a drawer slid toward open since the reach began, held -> MOVE
+    knob_turned: float = 0.1  # rad a knob turned toward on since the reach began, held -> MOVE
 
 
 @struct.dataclass
@@ -106,6 +131,8 @@ class TeacherOutput:
     recovery_stage: jax.Array  # (N,) int32 Stage a recovery would re-enter (valid where failure != NONE)
     risk: jax.Array  # (N,) float32 in {0, 1}: the alarm, what the teacher feeds the gate
     route_stage: jax.Array  # (N,) int32 the alarm's recovery stage
+    subtask: jax.Array | None = None  # (N,) int32 a chained task's active sub-task (SUBTASK_SKILL,
+    # SUBTASK_PLACE); None for a single one
 
 
 _RECOVERY = np.full(len(Failure), int(Stage.UNKNOWN_FAILURE), np.int32)
@@ -113,16 +140,36 @@ for _f, _s in RECOVERY_STAGE.items():
     _RECOVERY[_f] = int(_s)
 
 
+def task_spec(env) -> tuple[str, int | None]:
+    """(kind, target) of an env's task, what its teacher is built from: ("place", target object
+    index) for a pick-and-place; ("pull" | "twist", None) for an articulation goal, with the
+    target of the pick-and-place after it for a chained one (LIBERO's scenes: ``env.expert_view``)."""
+    view = getattr(env, "expert_view", None)  # LiberoEnv; the primitive scenes are pick-and-place
+    task = view[1] if view is not None else None
+    if task is not None and task.skill is not None:
+        return task.skill.kind, (task.consts.target if task.chained else None)
+    return "place", env.scene.movable.index(env.scene.target)
+
+
+def teacher_for(spec: tuple[str, int | None], cfg: TeacherConfig = TeacherConfig()) -> Teacher | SkillTeacher:
+    """The teacher of a `task_spec`."""
+    kind, target = spec
+    return Teacher(target, cfg) if kind == "place" else SkillTeacher(kind, target, cfg)
+
+
 class Teacher:
     """The stage machine for one task: `init(priv)` then `step(state, priv, success)` per env step."""
 
     def __init__(self, target: int, cfg: TeacherConfig = TeacherConfig()):
         self.target, self.cfg = target, cfg
+        self.spec = ("place", target)
         self.step = jax.jit(self._step)
 
     @classmethod
-    def for_env(cls, env, cfg: TeacherConfig = TeacherConfig()) -> Teacher:
-        return cls(env.scene.movable.index(env.scene.target), cfg)
+    def for_env(cls, env, cfg: TeacherConfig = TeacherConfig()) -> Teacher | SkillTeacher:
+        """The teacher of ``env``'s task: this one for a pick-and-place, a `SkillTeacher` for an
+        articulation goal (`task_spec`)."""
+        return teacher_for(task_spec(env), cfg)
 
     def init(self, priv: Privileged) -> TeacherState:
         n = priv.eef_pos.shape[0]
@@ -234,6 +281,171 @@ class Teacher:
         return new, out
 
 
+# A chained task's sub-tasks (`TeacherOutput.subtask`, `SkillState.subtask`).
+SUBTASK_SKILL, SUBTASK_PLACE = 0, 1
+
+
+@struct.dataclass
+class SkillState:
+    """`SkillTeacher`'s state: the articulation's stage machine and a chained task's pick-and-place."""
+
+    stage: jax.Array  # (N,) int32 Stage of the articulation (APPROACH..MOVE, SUCCESS)
+    timer: jax.Array  # (N,) int32 steps in the stage
+    handle_ref: jax.Array  # (N, 3) the handle's position the reach heads for [m]
+    rest: jax.Array  # (N,) the joint's progress when the reach began (`Privileged.skill_progress`)
+    lost: jax.Array  # (N,) int32 steps the held part has been out of the hand
+    alarm: jax.Array  # (N,) bool: a failure of the articulation fired, its recovery stage not reached since
+    alarm_stage: jax.Array  # (N,) int32 Stage the latest failure's recovery re-enters
+    subtask: jax.Array  # (N,) int32 SUBTASK_SKILL, or SUBTASK_PLACE once a chained task's drawer is open
+    place: TeacherState | None = None  # a chained task's pick-and-place (`Teacher`'s state)
+
+
+class SkillTeacher:
+    """The stage machine of an articulation goal (module docstring): ``kind`` "pull" (a drawer's
+    slide) or "twist" (a knob's hinge); ``target``: None, or the object a chained task picks and
+    places once the drawer is open (a `Teacher` of it runs then). `init(priv)`, then
+    `step(state, priv, success)` per env step, as `Teacher`'s; ``priv`` with the articulation's
+    fields (`Privileged.handle_pos`, `skill_progress`, `handle_touch`)."""
+
+    def __init__(self, kind: str, target: int | None = None, cfg: TeacherConfig = TeacherConfig()):
+        if kind not in ("pull", "twist"):
+            raise ValueError(f"skill kind {kind!r}; expected 'pull' (a drawer) or 'twist' (a knob)")
+        self.kind, self.target, self.cfg = kind, target, cfg
+        self.spec = (kind, target)
+        self.driven = cfg.drawer_moved if kind == "pull" else cfg.knob_turned  # m or rad, as the progress
+        self.place = None if target is None else Teacher(target, cfg)
+        self.step = jax.jit(self._step)
+
+    def init(self, priv: Privileged) -> SkillState:
+        if priv.skill_progress is None:
+            raise ValueError(
+                "privileged state without an articulation's fields (handle_pos, skill_progress, handle_touch); "
+                "an articulation goal's env fills them (libero_env.skill_privileged)"
+            )
+        n = priv.eef_pos.shape[0]
+        opened = priv.skill_progress > 0 if self.place is not None else jnp.zeros(n, bool)
+        return SkillState(
+            stage=jnp.zeros(n, jnp.int32),
+            timer=jnp.zeros(n, jnp.int32),
+            handle_ref=priv.handle_pos,
+            rest=priv.skill_progress,
+            lost=jnp.zeros(n, jnp.int32),
+            alarm=jnp.zeros(n, bool),
+            alarm_stage=jnp.full(n, int(Stage.UNKNOWN_FAILURE), jnp.int32),
+            subtask=jnp.where(opened, SUBTASK_PLACE, SUBTASK_SKILL).astype(jnp.int32),
+            place=None if self.place is None else self.place.init(priv),
+        )
+
+    def _skill_step(self, s: SkillState, p: Privileged, success: jax.Array):
+        """The articulation's machine: (new state, failure (N,), recovery stage (N,))."""
+        c = self.cfg
+        handle, eef, progress = p.handle_pos, p.eef_pos, p.skill_progress
+        gap = p.fingers[:, 0] - p.fingers[:, 1]
+        both = p.handle_touch[:, 0] & p.handle_touch[:, 1]
+        touched = p.handle_touch[:, 0] | p.handle_touch[:, 1]
+        d = jnp.linalg.norm(eef - handle, axis=-1)
+        closing = gap < c.closing_gap
+        driven = progress - s.rest > self.driven
+        st = s.stage
+
+        # Failure rules, on the stage before this step's transition.
+        target_moved = (st <= Stage.ALIGN) & (jnp.linalg.norm(handle - s.handle_ref, axis=-1) > c.moved_dist)
+        # Neither finger, not "both": a knob's lever is thin, and the jaws closed to 1 mm on it with one
+        # finger on it for 6 steps before the knob turned (LIBERO-Goal's stove, the expert).
+        empty = (st == Stage.GRASP) & (gap < c.empty_gap) & ~touched
+        lost = jnp.where((st == Stage.MOVE) & ~both, s.lost + 1, 0)
+        dropped = (st == Stage.MOVE) & (lost >= c.lost_steps) & (progress <= 0)
+        timeout = (s.timer >= jnp.asarray(c.timeouts)[jnp.clip(st, 0, Stage.MOVE)]) & (st <= Stage.MOVE)
+        failure = jnp.full_like(st, Failure.NONE)
+        for cond, f in (
+            (timeout, Failure.TIMEOUT),
+            (dropped, Failure.DROPPED),
+            (empty, Failure.EMPTY_GRASP),
+            (target_moved, Failure.TARGET_MOVED),
+        ):
+            failure = jnp.where(cond, f, failure)  # later rules take precedence
+        failure = jnp.where(success, Failure.NONE, failure)
+
+        nxt = st
+        nxt = jnp.where((st == Stage.APPROACH) & (d < c.handle_dist), Stage.ALIGN, nxt)
+        # Jaws already shut do not start a grasp: after an empty one, the next begins once they open.
+        shut = gap < c.empty_gap
+        nxt = jnp.where((st <= Stage.ALIGN) & closing & ~shut & (d < c.grasp_dist), Stage.GRASP, nxt)
+        nxt = jnp.where((st <= Stage.GRASP) & both & driven, Stage.MOVE, nxt)
+        back = ((st == Stage.MOVE) & dropped) | ((st == Stage.GRASP) & empty) | ((st <= Stage.ALIGN) & target_moved)
+        nxt = jnp.where(back & ~both, Stage.APPROACH, nxt)
+        nxt = jnp.where(success, Stage.SUCCESS, nxt)
+        nxt = jnp.where(st == Stage.SUCCESS, Stage.SUCCESS, nxt)
+
+        changed = nxt != st
+        fired = failure != Failure.NONE
+        new_reach = (changed & (nxt == Stage.APPROACH)) | target_moved | (fired & (nxt == Stage.APPROACH))
+        rec = jnp.where(failure == Failure.TIMEOUT, jnp.clip(st, 0, Stage.MOVE), jnp.asarray(_RECOVERY)[failure])
+        # The alarm holds until forward progress reaches the stage its recovery re-enters (a slipped
+        # handle: until it is held and driven again). At a handle the hand has not left, the first
+        # forward step (APPROACH -> ALIGN) comes at once, which `Teacher`'s rule would take for the fix.
+        redone = changed & (nxt > st) & (nxt >= jnp.where(s.alarm, s.alarm_stage, 0))
+        alarm = (s.alarm | fired) & ~(redone & ~fired) & ~success
+        new = s.replace(
+            stage=nxt.astype(jnp.int32),
+            timer=jnp.where(changed | fired, 0, s.timer + 1).astype(jnp.int32),
+            handle_ref=jnp.where(new_reach[:, None], handle, s.handle_ref),
+            rest=jnp.where(new_reach & ~both, progress, s.rest),
+            lost=jnp.where(dropped, 0, lost).astype(jnp.int32),
+            alarm=alarm,
+            alarm_stage=jnp.where(fired, rec, s.alarm_stage).astype(jnp.int32),
+        )
+        return new, failure.astype(jnp.int32), rec.astype(jnp.int32)
+
+    def _step(self, s: SkillState, p: Privileged, success: jax.Array):
+        new, failure, rec = self._skill_step(s, p, success)
+        if self.place is None:
+            out = TeacherOutput(
+                stage=new.stage,
+                failure=failure,
+                recovery_stage=rec,
+                risk=new.alarm.astype(jnp.float32),
+                route_stage=new.alarm_stage,
+            )
+            return new, out
+        # A chained task: the drawer open past LIBERO's threshold and let go of starts the
+        # pick-and-place (a fresh stage machine); pushed back `moved_dist` past it before the goal
+        # holds, the drawer is the target again (TARGET_MOVED: the articulation's stages from
+        # APPROACH). The hand going for the bowl pushed the expert's drawer back 2.6 cm, past the
+        # threshold: hence the margin.
+        progress = p.skill_progress
+        skill = s.subtask == SUBTASK_SKILL
+        done = jnp.where(skill, s.stage, s.place.stage) == Stage.SUCCESS  # as final as a single task's
+        let_go = ~(p.handle_touch[:, 0] | p.handle_touch[:, 1])
+        opened = skill & (progress > 0) & let_go & ~done
+        reclosed = ~skill & (progress < -self.cfg.moved_dist) & ~success & ~done
+        placed, place_out = self.place._step(s.place, p, success)
+        fresh_place, fresh_skill = self.place.init(p), self.init(p)
+        place = select_worlds(opened, fresh_place, select_worlds(skill, s.place, placed))
+        fresh_skill = fresh_skill.replace(
+            alarm=jnp.ones_like(new.alarm), alarm_stage=jnp.full_like(new.alarm_stage, int(Stage.APPROACH))
+        )
+        new = select_worlds(reclosed, fresh_skill, new)
+        subtask = jnp.where(opened, SUBTASK_PLACE, jnp.where(reclosed, SUBTASK_SKILL, s.subtask)).astype(jnp.int32)
+        on_place = subtask == SUBTASK_PLACE
+        stage = jnp.where(on_place, place.stage, new.stage)
+        stage = jnp.where(success | done, Stage.SUCCESS, stage)
+        failure = jnp.where(~skill, place_out.failure, jnp.where(opened, Failure.NONE, failure))
+        rec = jnp.where(~skill, place_out.recovery_stage, rec)
+        failure = jnp.where(reclosed, Failure.TARGET_MOVED, failure)
+        rec = jnp.where(reclosed, int(Stage.APPROACH), rec)
+        alarm = jnp.where(on_place, place.alarm, new.alarm)
+        out = TeacherOutput(
+            stage=stage.astype(jnp.int32),
+            failure=failure.astype(jnp.int32),
+            recovery_stage=rec.astype(jnp.int32),
+            risk=alarm.astype(jnp.float32),
+            route_stage=jnp.where(on_place, place.alarm_stage, new.alarm_stage).astype(jnp.int32),
+            subtask=subtask,
+        )
+        return new.replace(subtask=subtask, place=place), out
+
+
 class RuleMonitor(Monitor):
     """Rule + Prompt: the teacher drives the gate (p in {0, 1}, certain stages). A loop monitor:
     `on_step` every env step (the stage machine), `__call__` every `gate_cfg.interval` steps."""
@@ -283,19 +495,20 @@ class OnsetObserver(Observer):
     `EpisodeRecord.steps` and trigger steps: 1 after its first step) at which an observable
     failure event fired (`observable_events`). `record(world)` -> {"onsets": [...]}. Refills
     restart the refilled worlds' stage machines and lists (`reset_worlds`). One instance can serve
-    every batch of an env (its jitted teacher step is kept while the target is the same)."""
+    every batch of an env (its jitted teacher step is kept while the task is the same: `task_spec`);
+    an articulation goal's env gets a `SkillTeacher`."""
 
     def __init__(self, cfg: TeacherConfig = TeacherConfig()):
         self.cfg = cfg
-        self.teacher: Teacher | None = None
+        self.teacher: Teacher | SkillTeacher | None = None
         self.state = None
         self.steps = np.zeros(0, np.int64)  # (N,) env steps of each world's episode so far
         self.onsets: list[list[int]] = []  # N lists of env steps
 
     def reset(self, env, state) -> None:
-        target = env.scene.movable.index(env.scene.target)
-        if self.teacher is None or self.teacher.target != target:
-            self.teacher = Teacher(target, self.cfg)
+        spec = task_spec(env)
+        if self.teacher is None or self.teacher.spec != spec:
+            self.teacher = teacher_for(spec, self.cfg)
         self.state = self.teacher.init(env.privileged(state))
         self.steps = np.zeros(env.nworld, np.int64)
         self.onsets = [[] for _ in range(env.nworld)]

@@ -84,6 +84,13 @@ class Privileged:
     # tracked body order: movable objects, fixtures, left finger, right finger
     rim_dir: jax.Array | None = None  # (N, 2) unit: where a rim grasp pinches the target's wall
     # (from its centre), where the scene chooses it per world; None: the expert's own choice
+    # An articulation goal (open a drawer, turn a knob; `libero_env.skill_privileged`), None else:
+    handle_pos: jax.Array | None = None  # (N, 3) the handle geom's centre: a drawer's bar, a knob's lever [m]
+    skill_progress: jax.Array | None = None  # (N,) the driven joint past the goal's threshold, signed so
+    # that larger is toward the goal: 0 at the threshold, positive where the test holds [m for a slide,
+    # rad for a hinge]
+    handle_touch: jax.Array | None = None  # (N, 2) bool: left, right finger touching the moving part
+    # the handle is on (the drawer, the knob)
 
 
 class Env:

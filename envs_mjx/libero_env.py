@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -86,7 +87,17 @@ from envs_mjx import (
 )
 from envs_mjx.replay import NACONMAX, NJMAX, check_assets
 
-__all__ = ["LiberoConfig", "LiberoEnv", "LiberoState", "View", "fixture_tables", "place_static_geoms"]
+__all__ = [
+    "LiberoConfig",
+    "LiberoEnv",
+    "LiberoState",
+    "SkillTables",
+    "View",
+    "fixture_tables",
+    "place_static_geoms",
+    "skill_privileged",
+    "skill_tables",
+]
 
 #: openpi's LIBERO_DUMMY_ACTION: no motion, gripper open.
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
@@ -435,31 +446,42 @@ class LiberoEnv:
     def expert_view(self):
         """(``libero_expert.Tables``, ``libero_expert.Task``) of this scene, read from initial
         state 0: the privileged view the rule teacher, the perturbations and the scripted policies
-        share. ValueError for a goal that is not a single pick-and-place (In / On)."""
+        share. A pick-and-place, an articulation (``Task.skill``: open a drawer, turn the stove's
+        knob) or both (``Task.chained``); UnsupportedGoal for goals the expert does not solve."""
         t = libero_expert.tables(self.scene, self._init_states[0])
-        task = libero_expert.task_consts(self.scene, t, self._init_states[0])
-        if task.skill is not None:
-            raise libero_expert.UnsupportedGoal(
-                f"{self.stem}: the closed loop (teacher, perturbations, scripted policies) runs pick-and-place "
-                f"tasks; this goal is a {task.skill.kind} skill"
-            )
-        return t, task
+        return t, libero_expert.task_consts(self.scene, t, self._init_states[0])
+
+    @functools.cached_property
+    def skill_view(self) -> SkillTables | None:
+        """:class:`SkillTables` of an articulation goal (``expert_view``'s ``Task.skill``); None else."""
+        t, task = self.expert_view
+        return None if task.skill is None else skill_tables(self.scene, t, task)
 
     def privileged(self, state: LiberoState):
         """``envs_mjx.env.Privileged`` of every world (``libero_expert.privileged``): object box
-        centres, fixtures, the grip site, fingers, contacts, the goal's position and, for rim
-        grasps, where the rim is pinched."""
+        centres, fixtures, the grip site, fingers, contacts, the goal's position, for rim grasps
+        where the rim is pinched and, for an articulation goal, its handle, the joint's progress
+        and which fingers touch the moving part (:func:`skill_privileged`)."""
         return self._privileged(state)
 
     def _privileged_of(self, state: LiberoState):
         t, task = self.expert_view
         d = state.data
-        priv = libero_expert.privileged(t, d, libero_expert.mjx_contacts(d))
-        return libero_expert.goal_position(task, d, priv, t)
+        contacts = libero_expert.mjx_contacts(d)
+        priv = libero_expert.privileged(t, d, contacts)
+        if task.skill is None or task.chained:  # a pure articulation has no goal position (the expert's zeros)
+            priv = libero_expert.goal_position(task, d, priv, t)
+        if task.skill is not None:
+            priv = skill_privileged(self.skill_view, d, contacts, priv)
+        return priv
 
     def task_consts(self):
-        """The scripted expert's constants of this task (``envs_mjx.expert.TaskConsts``)."""
-        return self.expert_view[1].consts
+        """The scripted expert's constants of this task (``envs_mjx.expert.TaskConsts``): what the
+        scripted pick-and-place policies read. UnsupportedGoal for an articulation goal, which they
+        do not solve."""
+        task = self.expert_view[1]
+        _refuse_skill(self.stem, task, "the scripted pick-and-place policies")
+        return task.consts
 
     def set_data(self, state: LiberoState, d: mjx.Data) -> LiberoState:
         """``state`` with data ``d`` edited in place (objects moved): positions, contacts and what
@@ -473,8 +495,10 @@ class LiberoEnv:
 
     def shift_geometry(self, cfg):
         """What ``envs_mjx.perturb`` needs to move this task's target and goal. LIBERO's fixtures
-        are static bodies, so a goal on a fixture (stove, cabinet) cannot be shifted."""
+        are static bodies, so a goal on a fixture (stove, cabinet) cannot be shifted.
+        UnsupportedGoal for an articulation goal (no target object to shift, a drawer to open)."""
         t, task = self.expert_view
+        _refuse_skill(self.stem, task, "the perturbations")
         sc, m = self.scene, self.scene.model
         owner = sc.goal_owner
         d = mujoco.MjData(m)
@@ -498,12 +522,84 @@ class LiberoEnv:
         )
 
 
+class SkillTables(NamedTuple):
+    """What :func:`skill_privileged` reads of an articulation goal (NumPy; static: close over it
+    in jit): the handle, the driven joint and LIBERO's test of it, the moving part's geoms."""
+
+    handle: int  # the handle geom (``Skill.geom``): a drawer's bar, a knob's lever
+    qpos: int  # the driven joint's qpos address
+    sign: float  # +1: LIBERO's test is q > threshold (or >=), -1: q < threshold
+    threshold: float  # LIBERO's threshold [m or rad]
+    part: np.ndarray  # (ngeom,) bool: geoms of the moving part (the subtree of the handle's body)
+    finger: np.ndarray  # (ngeom,) int32: 0 for the left finger's geoms, 1 the right's, -1 others
+
+
+def skill_tables(scene: libero_scene.LiberoScene, t: libero_expert.Tables, task: libero_expert.Task) -> SkillTables:
+    """:class:`SkillTables` of ``task.skill``. The threshold is LIBERO's: the goal's own test for an
+    Open / TurnOn goal, the drawer's Open test of its fixture's category before a place into it
+    (``Task.chained``), as ``libero_expert`` drives them."""
+    m, sk = scene.model, task.skill
+    if task.chained:
+        j = int(np.flatnonzero(m.jnt_qposadr == sk.qpos)[0])
+        root = int(m.body_rootid[m.jnt_bodyid[j]])
+        category = scene.spec.fixtures.get(m.body(root).name.removesuffix("_main"), "")
+        op, threshold = libero_predicates.ARTICULATION[category]["open"]
+    else:
+        (term,) = libero_predicates.build(m, scene.spec).terms
+        op, threshold = term.op, term.threshold
+    n_tracked = len(t.objects) + len(t.fixtures)  # the fingers' rows of ``Tables.geom_track``
+    finger = np.where(t.geom_track >= n_tracked, t.geom_track - n_tracked, -1).astype(np.int32)
+    body = m.geom_bodyid[sk.geom]
+    inside = np.zeros(m.nbody, bool)
+    inside[body] = True
+    for b in range(body + 1, m.nbody):  # parents come first in MuJoCo's body order
+        inside[b] = inside[m.body_parentid[b]]
+    return SkillTables(
+        handle=int(sk.geom),
+        qpos=int(sk.qpos),
+        sign=1.0 if op.startswith(">") else -1.0,
+        threshold=float(threshold),
+        part=inside[m.geom_bodyid],
+        finger=finger,
+    )
+
+
+def skill_privileged(st: SkillTables, d, contacts, priv):
+    """``priv`` (``envs_mjx.env.Privileged``) with an articulation goal's fields from MuJoCo data
+    ``d`` of N worlds (geom_xpos (N, ngeom, 3), qpos; MJX or NumPy, as ``libero_expert.privileged``
+    reads) and ``contacts`` = (geoms (C, 2), world (C,), valid (C,)) (``libero_expert.mjx_contacts``
+    or ``mujoco_contacts``): ``handle_pos`` (N, 3), ``skill_progress`` (N,) = sign * (q - threshold),
+    ``handle_touch`` (N, 2): which fingers touch the moving part."""
+    geoms, world, valid = contacts
+    n = d.qpos.shape[0]
+    part, finger = jnp.asarray(st.part), jnp.asarray(st.finger)
+    a, b = geoms[:, 0], geoms[:, 1]
+    f = jnp.where(part[a], finger[b], jnp.where(part[b], finger[a], -1))  # the finger on the part, or -1
+    keep = valid & (f >= 0)
+    w = jnp.where(keep, world, n)  # dropped rows go past the end
+    touch = jnp.zeros((n, 2), bool).at[w, jnp.maximum(f, 0)].set(True, mode="drop")
+    return priv.replace(
+        handle_pos=d.geom_xpos[:, st.handle],
+        skill_progress=st.sign * (d.qpos[:, st.qpos] - st.threshold),
+        handle_touch=touch,
+    )
+
+
+def _refuse_skill(stem: str, task: libero_expert.Task, who: str) -> None:
+    if task.skill is not None:
+        raise libero_expert.UnsupportedGoal(
+            f"{stem}: {who} run pick-and-place tasks; this goal is a {task.skill.kind} skill"
+            + (" before a pick-and-place" if task.chained else "")
+        )
+
+
 def check_closed_loop(suite: str, tasks, conditions=()) -> None:
-    """ValueError unless the closed loop (``corrector.loop`` with ``perturb``, the rule teacher and
-    the scripted policies) runs these tasks of LIBERO's scenes under these conditions: a single
-    pick-and-place goal each, and, where a condition shifts the goal, a receptacle that can move
-    (LIBERO's fixtures and table regions are static). Builds each scene and reads its goal as the
-    expert does (C MuJoCo, no compile)."""
+    """ValueError unless the closed loop (``corrector.loop`` with ``perturb``, the recovery
+    directives and the scripted policies, all worded or built for pick-and-place; the rule teacher
+    also reads articulation goals) runs these tasks of LIBERO's scenes under these conditions: a
+    single pick-and-place goal each, and, where a condition shifts the goal, a receptacle that can
+    move (LIBERO's fixtures and table regions are static). Builds each scene and reads its goal as
+    the expert does (C MuJoCo, no compile)."""
     bad, static = [], []
     for task in tasks:
         sc = libero_scene.build(suite, task)

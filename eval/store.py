@@ -75,6 +75,11 @@ INFO_KEYS = ("verifier_path",)
 # one, so `--episodes-per-condition 1000` on a folder of 500 adds seeds 50..99 per task (and 500 on
 # a folder of 1000 reads what is there). The largest value asked for is kept.
 GROW_KEYS = ("episodes_per_condition",)
+# Settings added to a protocol entry after stores were written, with the value every earlier store
+# ran under: a stored entry lacking one reads as that value, so those stores still resume. The rule
+# teacher's articulation thresholds (pick-and-place tasks never read them; equal to
+# `corrector.teacher.TeacherConfig`'s defaults, which a test checks).
+LATE_SETTINGS = {"teacher": {"handle_dist": 0.10, "drawer_moved": 0.01, "knob_turned": 0.1}}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS episodes (
@@ -151,6 +156,9 @@ class Store:
     def _agree(self, protocol: dict) -> None:
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
+        for key, late in LATE_SETTINGS.items():
+            if isinstance(have.get(key), dict) and isinstance(want.get(key), dict):
+                have[key] = {**{k: v for k, v in late.items() if k in want[key]}, **have[key]}
         diff = [
             k
             for k in want

@@ -173,3 +173,19 @@ def test_a_store_written_before_onsets_reads_and_resumes(tmp_path):
     assert store_mod.merge(known, [str(tmp_path)]) == 1
     with Store.open(known) as s:
         assert [r["onsets"] for r in s.records()] == [[3], [7]]
+
+
+def test_a_protocol_entry_written_before_a_late_setting_resumes(tmp_path):
+    """A stored teacher entry without the articulation thresholds reads as their defaults: the same
+    protocol resumes; another value of one of them is refused by name."""
+    import dataclasses
+
+    from corrector.teacher import TeacherConfig
+
+    current = dataclasses.asdict(TeacherConfig())
+    assert store_mod.LATE_SETTINGS["teacher"] == {k: current[k] for k in store_mod.LATE_SETTINGS["teacher"]}
+    old = {k: v for k, v in current.items() if k not in store_mod.LATE_SETTINGS["teacher"]}
+    Store.open(str(tmp_path / "r"), {"teacher": old}).close()
+    Store.open(str(tmp_path / "r"), {"teacher": current}).close()
+    with pytest.raises(store_mod.ProtocolMismatch, match="handle_dist"):
+        Store.open(str(tmp_path / "r"), {"teacher": {**current, "handle_dist": 0.2}})
