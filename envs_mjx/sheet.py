@@ -19,7 +19,9 @@ first step). Under each port tile: the RMSE of the port's frame against the orig
 both at 256 px]. The figures also go to ``--json`` (default: ``libero_sheets.json`` beside
 ``--out``), one entry per suite, other suites' entries kept. ``--cache DIR`` keeps each task's
 frames (``DIR/<suite>_<task>_init<I>_port.npz`` and ``_original.npz``) and reuses them, so a
-sheet can be redrawn without rendering again. The sheet is saved as a palette PNG with as many
+sheet can be redrawn without rendering again. ``--samples K`` renders the port's frames with K x K
+samples per pixel (LIBERO's 4x MSAA is 2 x 2; 1 renders ~4x faster) and files the figures under
+``<suite>_sK`` in the JSON. The sheet is saved as a palette PNG with as many
 colours (256 down to 32) as keep it under 590 KB (the figure is for looking at; the RMSE is
 measured on the 256 px frames before any of this).
 
@@ -231,11 +233,14 @@ def update_json(path: pathlib.Path, suite: str, entry: dict) -> dict:
 # --------------------------------------------------------------------------
 
 
-def port_frames(suite: str, task: int, init: int = 0) -> tuple[object, dict[str, np.ndarray]]:
+def port_frames(
+    suite: str, task: int, init: int = 0, samples: int | None = None
+) -> tuple[object, dict[str, np.ndarray]]:
     """(LiberoScene, {view: (256, 256, 3) uint8 raw}): the port's LIBERO scene in initial state
-    ``init``, as ``set_init_state`` leaves it, rendered with one world. FileNotFoundError when
-    LIBERO's assets or robosuite's models are not cached; ValueError for a bad init."""
-    from envs_mjx import libero_data, libero_scene, replay
+    ``init``, as ``set_init_state`` leaves it, rendered with one world (``samples`` per pixel and
+    axis; default ``libero_obs.ObsConfig``'s, LIBERO's 2 x 2). FileNotFoundError when LIBERO's
+    assets or robosuite's models are not cached; ValueError for a bad init."""
+    from envs_mjx import libero_data, libero_obs, libero_scene, replay
 
     replay.check_assets(suite, task)
     # episode 0: the original's fixtures after env.seed + one env.reset(), whatever the init.
@@ -243,7 +248,8 @@ def port_frames(suite: str, task: int, init: int = 0) -> tuple[object, dict[str,
     states = libero_data.init_states(suite, scene.stem)
     if not 0 <= init < len(states):
         raise ValueError(f"{suite} task {task} has initial states 0..{len(states) - 1}; got {init}")
-    rp = replay.Replay(scene.model, scene.objects, nworld=1)
+    obs_cfg = libero_obs.ObsConfig() if samples is None else libero_obs.ObsConfig(samples_per_pixel=samples)
+    rp = replay.Replay(scene.model, scene.objects, nworld=1, obs_cfg=obs_cfg)
     d, _, _ = rp.reset(states[init : init + 1])
     return scene, {v: np.asarray(f[0]) for v, f in rp.render(d).items()}
 
@@ -261,6 +267,12 @@ def original_frames(suite: str, task: int, init: int = 0) -> dict[str, np.ndarra
             return {v: np.asarray(z[f"init_{v}_image"]) for v in VIEWS}
 
 
+def _default_samples() -> int:
+    from envs_mjx import libero_obs
+
+    return libero_obs.ObsConfig().samples_per_pixel
+
+
 def _cached(path: pathlib.Path | None, make) -> dict:
     """``make()`` -> {name: array or str}, kept in ``path`` (.npz) and read back from it if there."""
     if path is not None and path.exists():
@@ -275,29 +287,32 @@ def _cached(path: pathlib.Path | None, make) -> dict:
     return out
 
 
-def task_frames(suite: str, task: int, init: int, cache: pathlib.Path | None) -> dict:
+def task_frames(suite: str, task: int, init: int, cache: pathlib.Path | None, samples: int | None = None) -> dict:
     """{"language", "stem", "port": {view: frame}, "original": {view: frame}} of one task, from
-    ``cache`` where it holds them (the port's and the original's kept apart), else rendered and
-    stored there."""
+    ``cache`` where it holds them (the port's and the original's kept apart; the port's per
+    ``samples``), else rendered and stored there."""
     key = f"{suite}_{task}_init{init}"
 
     def port():
-        scene, frames = port_frames(suite, task, init)
+        scene, frames = port_frames(suite, task, init, samples)
         return {"language": scene.language, "stem": scene.stem, **frames}
 
-    p = _cached(cache / f"{key}_port.npz" if cache else None, port)
+    port_key = key if samples is None else f"{key}_s{samples}"
+    p = _cached(cache / f"{port_key}_port.npz" if cache else None, port)
     o = _cached(cache / f"{key}_original.npz" if cache else None, lambda: original_frames(suite, task, init))
     return {"language": p["language"], "stem": p["stem"], "port": {v: p[v] for v in VIEWS}, "original": o}
 
 
-def libero_sheet(suite: str, tasks: Sequence[int], init: int, size: int, cache: pathlib.Path | None):
+def libero_sheet(
+    suite: str, tasks: Sequence[int], init: int, size: int, cache: pathlib.Path | None, samples: int | None = None
+):
     """(sheet image, {task: {"stem", "language", view: RMSE}}), printing one line per task."""
     import time
 
     rows, figures = [], {}
     for t in tasks:
         t0 = time.time()
-        f = task_frames(suite, t, init, cache)
+        f = task_frames(suite, t, init, cache, samples)
         row, errors = libero_row(t, f["language"], f["port"], f["original"], size)
         rows.append(row)
         figures[t] = {"stem": f["stem"], "language": f["language"], **errors}
@@ -369,15 +384,20 @@ def _libero(args) -> int:
         tasks = _tasks(args.suite, args.tasks, args.init)
         if not 32 <= args.tile <= RAW_PX:
             raise ValueError(f"--tile is a tile's side in px, 32..{RAW_PX}; got {args.tile}")
+        if args.samples is not None and not 1 <= args.samples <= 4:
+            raise ValueError(f"--samples is samples per pixel and axis, 1..4 (LIBERO's: 2); got {args.samples}")
         if out.suffix.lower() != ".png":
             raise ValueError(f"--out is the sheet's .png; got {args.out}")
         json_path = pathlib.Path(args.json) if args.json else out.parent / "libero_sheets.json"
         read_json(json_path)  # a bad file is refused before the work, not after it
         cache = pathlib.Path(args.cache) if args.cache else None
-        if cache is None or any(not (cache / f"{args.suite}_{t}_init{args.init}_port.npz").exists() for t in tasks):
+        tag = "" if args.samples is None else f"_s{args.samples}"
+        if cache is None or any(
+            not (cache / f"{args.suite}_{t}_init{args.init}{tag}_port.npz").exists() for t in tasks
+        ):
             replay.check_assets(args.suite, tasks[0])
     with cli.bad_input(reference.ReferenceEnvError):  # no venv and none can be built: says how
-        img, figures = libero_sheet(args.suite, tasks, args.init, args.tile, cache)
+        img, figures = libero_sheet(args.suite, tasks, args.init, args.tile, cache, args.samples)
     png, colours = encode_png(img)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.stem + ".tmp.png")
@@ -386,13 +406,14 @@ def _libero(args) -> int:
     entry = {
         "init": args.init,
         "tile_px": args.tile,
+        "samples_per_pixel": args.samples or _default_samples(),
         "rmse_of": f"255, {RAW_PX} px frames, raw orientation",
         "sheet": out.name,
         "palette_colours": colours,
         "tasks": {str(t): f for t, f in figures.items()},
         "summary": summary(figures),
     }
-    update_json(json_path, args.suite, entry)
+    update_json(json_path, args.suite if args.samples is None else f"{args.suite}_s{args.samples}", entry)
     cli.emit(
         {
             "suite": args.suite,
@@ -419,6 +440,9 @@ def main(argv=None) -> int:
     ap.add_argument("--init", type=int, default=0, help="--libero: LIBERO's initial state")
     ap.add_argument("--tile", type=int, default=TILE, help="--libero: tile side [px]")
     ap.add_argument("--json", default=None, help="--libero: RMSE figures (default: libero_sheets.json beside --out)")
+    ap.add_argument(
+        "--samples", type=int, default=None, help="--libero: the port's samples per pixel and axis (LIBERO's: 2)"
+    )
     ap.add_argument("--cache", default=None, help="--libero: folder keeping each task's frames for a redraw")
     args = ap.parse_args(argv)
     return _libero(args) if args.libero else _primitive(args)

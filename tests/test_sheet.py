@@ -154,6 +154,22 @@ def test_libero_command_from_cached_frames(tmp_path, capsys):
     assert last["bytes"] == out.stat().st_size and last["tasks"] == [0, 3]
 
 
+def test_libero_samples_read_their_own_frames_and_file_their_own_entry(tmp_path):
+    """--samples K reads the port's frames cached under <key>_sK and files the figures under
+    <suite>_sK, leaving the default entry alone."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    _fill_cache(cache, "libero_goal", [0, 3])
+    for t in (0, 3):  # the 1-sample frames: the default's, renamed
+        (cache / f"libero_goal_{t}_init0_port.npz").rename(cache / f"libero_goal_{t}_init0_s1_port.npz")
+    out = tmp_path / "img" / "goal.png"
+    argv = ["--libero", "--suite", "libero_goal", "--tasks", "0,3", "--out", str(out), "--cache", str(cache)]
+    assert sheet.main([*argv, "--samples", "1"]) == 0
+    doc = json.loads((out.parent / "libero_sheets.json").read_text())
+    assert set(doc) == {"libero_goal_s1"} and doc["libero_goal_s1"]["samples_per_pixel"] == 1
+    assert doc["libero_goal_s1"]["tasks"]["3"]["agentview"] == 3.0
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -164,6 +180,7 @@ def test_libero_command_from_cached_frames(tmp_path, capsys):
         (["--suite", "libero_goal", "--init", "50"], "has initial states 0..49"),
         (["--suite", "libero_goal", "--tasks", ","], "names no task"),
         (["--suite", "libero_goal", "--json", "BAD_JSON"], "is not JSON"),
+        (["--suite", "libero_goal", "--samples", "0"], "--samples"),
     ],
 )
 def test_libero_bad_input(tmp_path, capsys, argv, message):
