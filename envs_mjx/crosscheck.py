@@ -498,8 +498,9 @@ def _parser():
         "--init-states",
         "--inits",
         dest="inits",
-        default="0:4",
-        help="--replay: LIBERO initial states, A:B or 0,3,7 (first: free space; second: grasp; all: frames)",
+        default=None,
+        help="LIBERO initial states, A:B or 0,3,7. --replay (default 0:4): first free space, second grasp, "
+        "all frames; --expert-actions (default: every saved file): the episodes to replay",
     )
     ap.add_argument("--steps", type=int, default=40, help="control steps of the controller check (default 40)")
     ap.add_argument("--suite", required=True, choices=libero_data.SUITES)
@@ -523,7 +524,11 @@ def main(argv=None) -> int:
             raise ValueError(f"--steps must be in 1..{reference.MAX_ACTIONS}, got {args.steps}")
         if not 1 <= args.substeps <= 10_000:
             raise ValueError(f"--substeps must be in 1..10000, got {args.substeps}")
-        inits = libero_data.parse_inits(args.inits) if args.replay else ()
+        inits = ()
+        if args.replay:
+            inits = libero_data.parse_inits(args.inits or "0:4")
+        elif args.expert_actions is not None and args.inits is not None:
+            inits = libero_data.parse_inits(args.inits)
         if args.expert_actions is not None:
             folder = pathlib.Path(args.expert_actions)
             if not folder.is_dir():
@@ -549,7 +554,7 @@ def main(argv=None) -> int:
             workdir.mkdir(parents=True, exist_ok=True)
             if args.expert_actions is not None:
                 with cli.bad_input(ValueError):
-                    r = expert_actions_check(args.suite, t, pathlib.Path(args.expert_actions))
+                    r = expert_actions_check(args.suite, t, pathlib.Path(args.expert_actions), inits or None)
                 rows.append(r)
                 print(
                     f"{args.suite} task {t}: {r['success_in_original']:.0%} of {r['episodes']} episodes succeed in the "

@@ -26,6 +26,26 @@ def test_bad_input_exits_2_before_the_reference_runs(argv, says, capsys, monkeyp
     assert says in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("given, replayed", [(None, None), ("1:3", (1, 2))])
+def test_expert_actions_replay_the_init_states_asked_for(given, replayed, tmp_path, monkeypatch, capsys):
+    """--expert-actions replays every saved episode by default, only --init-states where given."""
+    import numpy as np
+
+    for i in range(4):
+        np.save(tmp_path / f"libero_object_0_{i}.npy", np.zeros((3, 7)))
+    seen = []
+
+    def check(suite, task, folder, inits=None):
+        seen.append(inits)
+        return {"task": task, "episodes": 1, "success_in_original": 1.0, "failed_inits": []}
+
+    monkeypatch.setattr(reference, "ensure_venv", lambda: None)
+    monkeypatch.setattr(crosscheck, "expert_actions_check", check)
+    argv = ["--suite", "libero_object", "--expert-actions", str(tmp_path)]
+    crosscheck.main(argv + (["--init-states", given] if given else []))
+    assert seen == [replayed]
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(
     not reference.venv_ready(), reason="the reference venv is not built (python -m envs_mjx.reference --create)"
