@@ -140,6 +140,15 @@ for _f, _s in RECOVERY_STAGE.items():
     _RECOVERY[_f] = int(_s)
 
 
+def _failure(success: jax.Array, *rules: tuple[jax.Array, Failure]) -> jax.Array:
+    """(N,) int32 Failure: of the ``(condition (N,) bool, failure)`` rules, the last that holds
+    (later rules take precedence); NONE where none holds or the goal holds (``success``)."""
+    failure = jnp.zeros(jnp.shape(rules[0][0]), jnp.int32)
+    for cond, f in rules:
+        failure = jnp.where(cond, int(f), failure)
+    return jnp.where(success, int(Failure.NONE), failure)
+
+
 def task_spec(env) -> tuple[str, int | None]:
     """(kind, target) of an env's task, what its teacher is built from: ("place", target object
     index) for a pick-and-place; ("pull" | "twist", None) for an articulation goal, with the
@@ -213,17 +222,15 @@ class Teacher:
         )
         timeout = s.timer >= jnp.asarray(c.timeouts)[jnp.clip(st, 0, 4)]
         timeout = timeout & (st <= Stage.PLACE)
-        failure = jnp.full_like(st, Failure.NONE)
-        for cond, f in (
+        failure = _failure(
+            success,
             (timeout, Failure.TIMEOUT),
             (goal_moved, Failure.GOAL_MOVED),
             (misplaced, Failure.MISPLACED),
             (dropped, Failure.DROPPED),
             (empty, Failure.EMPTY_GRASP),
             (target_moved, Failure.TARGET_MOVED),
-        ):
-            failure = jnp.where(cond, f, failure)  # later rules take precedence
-        failure = jnp.where(success, Failure.NONE, failure)
+        )
 
         # Stage transitions: forward by evidence, back to where the evidence says the robot is.
         nxt = st
@@ -356,15 +363,13 @@ class SkillTeacher:
         lost = jnp.where((st == Stage.MOVE) & ~both, s.lost + 1, 0)
         dropped = (st == Stage.MOVE) & (lost >= c.lost_steps) & (progress <= 0)
         timeout = (s.timer >= jnp.asarray(c.timeouts)[jnp.clip(st, 0, Stage.MOVE)]) & (st <= Stage.MOVE)
-        failure = jnp.full_like(st, Failure.NONE)
-        for cond, f in (
+        failure = _failure(
+            success,
             (timeout, Failure.TIMEOUT),
             (dropped, Failure.DROPPED),
             (empty, Failure.EMPTY_GRASP),
             (target_moved, Failure.TARGET_MOVED),
-        ):
-            failure = jnp.where(cond, f, failure)  # later rules take precedence
-        failure = jnp.where(success, Failure.NONE, failure)
+        )
 
         nxt = st
         nxt = jnp.where((st == Stage.APPROACH) & (d < c.handle_dist), Stage.ALIGN, nxt)
