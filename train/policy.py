@@ -9,7 +9,7 @@ then `--policy bc:runs/policy_object` (eval.run, train.collect, the server). One
 conditioned on the instruction; the suite's vocabulary (`Tokenizer.for_suite`) plus every word of
 the data's prompts is stored in the checkpoint.
 
-Demonstrations (`write_demos` writes them; the data generator calls it), robomimic / LIBERO-like:
+Demonstrations (`write_demos` writes them; `python -m train.demos` generates them), robomimic / LIBERO-like:
 
     <data>/manifest.json   {"format": "bc-demos/1", "suite": S,
                             "shards": {"shard_00000.hdf5": {"demos": ["demo_0", ...], "steps": [T, ...]}}}
@@ -19,6 +19,11 @@ Demonstrations (`write_demos` writes them; the data generator calls it), robomim
                          directive), and whatever the writer adds (task, seed, success, ...)
           obs/agentview_rgb (T, 224, 224, 3) uint8   obs/eye_in_hand_rgb (T, 224, 224, 3) uint8
           obs/state (T, 8) float32                    actions (T, 7) float32
+          [more datasets of T rows the writer adds (`Demo.extra`), e.g. executed_actions]
+
+The manifest and a shard's entry may hold more keys than these (what made the data: `train.demos`
+records its settings and per-shard counts there); the reader needs only the ones shown, and ignores
+extra datasets.
 
 The views are stored as the policy receives them (`env.observe(state, images="policy")`: rotated and
 padded to 224 as openpi's LIBERO client does); nothing flips them again. Action t is the one taken
@@ -92,12 +97,16 @@ class Demo:
     actions: np.ndarray  # (T, 7) float32
     prompt: str
     attrs: dict = dataclasses.field(default_factory=dict)  # stored as the demo's HDF5 attributes
+    extra: dict = dataclasses.field(default_factory=dict)  # more datasets of the demo: path -> (T, ...) array
 
 
-def write_demos(folder: str, demos: Iterable[Demo], suite: str, shard: str | None = None) -> str:
-    """Adds one shard holding `demos` to `folder` (created) and lists it in the manifest; both are
-    written to a temporary name and renamed, so a killed writer leaves no half-written file. Demos
-    are numbered on from the folder's last. -> the shard's path."""
+def write_demos(
+    folder: str, demos: Iterable[Demo], suite: str, shard: str | None = None, info: dict | None = None
+) -> str:
+    """Adds one shard holding `demos` to `folder` (created) and lists it in the manifest, with the
+    keys of `info` in its entry (what made the shard); both are written to a temporary name and
+    renamed, so a killed writer leaves no half-written file. Demos are numbered on from the
+    folder's last. -> the shard's path."""
     import h5py
 
     demos = list(demos)
@@ -134,10 +143,12 @@ def write_demos(folder: str, demos: Iterable[Demo], suite: str, shard: str | Non
                 )
             obs.create_dataset("state", data=np.asarray(d.state, np.float32))
             g.create_dataset("actions", data=np.asarray(d.actions, np.float32))
+            for key, value in d.extra.items():
+                g.create_dataset(key, data=np.asarray(value))
             names.append(name)
             steps.append(int(len(d.actions)))
     os.replace(tmp, os.path.join(folder, shard))
-    manifest["shards"][shard] = {"demos": names, "steps": steps}
+    manifest["shards"][shard] = {**(info or {}), "demos": names, "steps": steps}
     _write_json(path, manifest)
     return os.path.join(folder, shard)
 

@@ -1,0 +1,266 @@
+"""train.demos: the expert's demonstrations for train.policy. Fast: the prompt segments from the
+teacher's outputs, the per-episode draws and noise, bad input. Slow (one generation on LIBERO-Object
+task 0, 2 worlds, 40 steps, one target-shift episode and one nominal): the files train.policy
+reads, labels that are the expert's clean actions on the executed (noised) trajectory, recovery
+segments with the teacher's directive, a rerun that adds nothing, and train.policy on the result."""
+
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from corrector import prompts
+from corrector.stages import Stage
+from corrector.teacher import RECOVERY_STAGE, Failure
+from train import demos
+from train import policy as train_policy
+
+SUITE = "libero_object"
+INSTRUCTION = "pick up the alphabet soup and place it in the basket"  # LIBERO-Object task 0
+# train.policy's model at 16 px working resolution, 8 channels (tests/test_bc_policy.py's): seconds to train.
+TINY = {"pool": 14, "channels": [8, 8], "strides": [2, 2], "groups": 4, "keypoints": 4, "embed": 16, "text_layers": 1,
+        "text_heads": 2, "state_hidden": 8, "hidden": 32}  # fmt: skip
+STEPS = 40  # the expert's reach on task 0 takes ~20 steps: a shift and the re-approach fit
+ARGS = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:2", "--worlds", "2", "--max-steps", str(STEPS),
+        "--kinds", "target_shift", "--recovery-fraction", "0.5", "--keep-failed"]  # fmt: skip
+
+
+# ---- labels, draws, noise (no simulation) ---------------------------------------------------------
+
+
+def test_a_segment_runs_from_the_step_after_an_event_until_the_stage_passes_its_recovery():
+    n = 40
+    failure, stage, rec = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
+    stage[4:] = Stage.ALIGN
+    failure[6], rec[6], stage[6:10] = Failure.TARGET_MOVED, Stage.APPROACH, Stage.APPROACH  # back to the reach
+    stage[10:20] = Stage.GRASP
+    failure[14] = Failure.TIMEOUT  # raised by a timer: no recovery behaviour to label
+    failure[20], rec[20], stage[20:30] = Failure.EMPTY_GRASP, Stage.GRASP, Stage.APPROACH
+    failure[24], rec[24] = Failure.TARGET_MOVED, Stage.APPROACH  # a new event takes over with its stage
+    stage[30:] = Stage.ALIGN
+    segs = demos.segments(failure, stage, rec, horizon=100)
+    # Row t is after action t: the event of row 6 labels observations 7 on; stage ALIGN at row 10
+    # (observation 11) has passed APPROACH.
+    assert segs == [
+        demos.Segment(0, 7, -1, 0),
+        demos.Segment(7, 11, Stage.APPROACH, Failure.TARGET_MOVED),
+        demos.Segment(11, 21, -1, 0),
+        demos.Segment(21, 25, Stage.GRASP, Failure.EMPTY_GRASP),
+        demos.Segment(25, 31, Stage.APPROACH, Failure.TARGET_MOVED),
+        demos.Segment(31, 40, -1, 0),
+    ]
+    # At most `horizon` steps after the event; SUCCESS closes any.
+    assert demos.segments(failure, stage, rec, horizon=2)[1] == demos.Segment(7, 9, Stage.APPROACH, 1)
+    stage[8:] = Stage.SUCCESS
+    assert demos.segments(failure[:12], stage[:12], rec[:12], 100)[1:] == [
+        demos.Segment(7, 9, Stage.APPROACH, 1),
+        demos.Segment(9, 12, -1, 0),
+    ]
+
+
+def test_draws_are_a_function_of_the_episode_and_spread_the_fraction():
+    cfg = demos.DemoConfig(recovery_fraction=0.3, seed=1)
+    allowed = ("target_shift", "drop")
+    d = demos.draw(cfg, 2, range(50), range(50), allowed)
+    picked = d.kind != demos.NOMINAL
+    assert picked.sum() == 15  # 30% of 50, spread by the golden-ratio sequence
+    assert set(d.kind[picked]) == {demos.TARGET_SHIFT, demos.DROP}
+    assert (d.share >= 0.2).all() and (d.share < 0.8).all() and set(d.close_at) <= {1, 2}
+    assert (d.height >= 0.03).all() and (d.height < 0.10).all()
+    # The same episode at another place of a batch draws the same kind, moment and close step.
+    again = demos.draw(cfg, 2, [7, 3], [7, 3], allowed)
+    for field in ("kind", "share", "close_at", "height"):
+        np.testing.assert_array_equal(getattr(again, field), getattr(d, field)[[7, 3]])
+    assert (demos.draw(cfg, 2, range(50), range(50), ()).kind == demos.NOMINAL).all()  # a task without any
+    assert (demos.draw(demos.DemoConfig(recovery_fraction=0.0), 2, range(9), range(9), allowed).kind == 0).all()
+
+
+def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
+    keys = demos.episode_keys(0, 1, np.arange(400))
+    t = np.full(400, 5)
+    eps = np.asarray(demos.dart_noise(keys, t, 0.1))
+    assert eps.shape == (400, 7) and (eps[:, 6] == 0).all()
+    assert abs(eps[:, :6].std() - 0.1) < 0.01 and abs(eps[:, :6].mean()) < 0.01
+    np.testing.assert_array_equal(eps, np.asarray(demos.dart_noise(keys, t, 0.1)))
+    assert not np.allclose(eps, np.asarray(demos.dart_noise(keys, t + 1, 0.1)))  # another step, other noise
+    assert not np.allclose(eps, np.asarray(demos.dart_noise(demos.episode_keys(1, 1, np.arange(400)), t, 0.1)))
+
+
+# ---- bad input -----------------------------------------------------------------------------------
+
+
+@pytest.mark.needs_assets
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (["--suite", "libero_90"], "the port builds libero_object, libero_spatial, libero_goal"),
+        (["--tasks", "10"], "libero_object has tasks 0..9; got 10"),
+        (["--init-states", "5:3"], "expected A:B"),
+        (["--init-states", "0:60"], "initial states 0..49"),
+        (["--recovery-fraction", "1.5"], "not a fraction"),
+        (["--dart", "-0.1"], "noise sigma >= 0"),
+        (["--kinds", "target_shift,teleport"], "pass some of target_shift"),
+        (["--worlds", "0"], "must be >= 1"),
+    ],
+)
+def test_bad_input_exits_2_with_a_message(tmp_path, capsys, change, message):
+    argv = list(ARGS) + change  # a flag given twice: argparse takes the last
+    assert demos.main(argv + ["--out", str(tmp_path / "d")], progress=False) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.needs_assets
+def test_a_folder_of_other_settings_or_another_writer_is_refused_untouched(tmp_path, capsys):
+    out = tmp_path / "d"
+    cfg, _ = demos.parse_args(ARGS + ["--out", str(out)])
+    demos.open_folder(str(out), cfg)  # a new folder: its manifest records the settings
+    before = (out / "manifest.json").read_bytes()
+    assert demos.main(ARGS + ["--dart", "0.3", "--out", str(out)], progress=False) == 2
+    assert "other settings (dart differ)" in capsys.readouterr().err
+    assert (out / "manifest.json").read_bytes() == before
+    other = tmp_path / "o"
+    train_policy.write_demos(str(other), [], SUITE)  # a folder train.demos did not make
+    assert demos.main(ARGS + ["--out", str(other)], progress=False) == 2
+    assert "not made by train.demos" in capsys.readouterr().err
+    (tmp_path / "f").write_text("x")
+    assert demos.main(ARGS + ["--out", str(tmp_path / "f")], progress=False) == 2
+    assert "is a file" in capsys.readouterr().err
+
+
+# ---- one generation on LIBERO's scene ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "object"
+    argv = ARGS + ["--out", str(out)]
+    assert demos.main(argv, progress=False) == 0
+    return out, argv
+
+
+def _episodes(out):
+    """{episode: [demo groups' (attrs, datasets) in segment order]} of the folder's one shard."""
+    eps: dict[int, list] = {}
+    with h5py.File(out / "task00_batch0000.hdf5") as f:
+        for name in f["data"]:
+            g = f["data"][name]
+            keys = ("obs/state", "actions", "executed_actions", "labels/stage", "labels/failure", "labels/t")
+            rows = {k.removeprefix("obs/"): g[k][()] for k in keys}
+            eps.setdefault(int(g.attrs["episode"]), []).append((dict(g.attrs), rows))
+    return {e: sorted(v, key=lambda x: x[0]["segment"]) for e, v in eps.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_generated_demos_are_what_train_policy_reads(generated):
+    out, _ = generated
+    d = train_policy.read_demos(str(out), SUITE)
+    assert d.agent.shape[1:] == (224, 224, 3) and d.agent.std() > 5 and d.wrist.std() > 5  # rendered views
+    assert len(d.state) == 2 * STEPS  # --keep-failed: both 40-step episodes, every step once
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["generator"]["by"] == "train.demos" and man["generator"]["dart"] == 0.1
+    entry = man["shards"]["task00_batch0000.hdf5"]
+    assert entry["episodes"] == [0, 1] and entry["kinds"] == ["target_shift", "nominal"]
+    for e, segs in _episodes(out).items():
+        t = np.concatenate([rows["labels/t"] for _, rows in segs])
+        np.testing.assert_array_equal(t, np.arange(STEPS))  # the demos tile the episode in order
+        assert [a["t0"] for a, _ in segs] == [rows["labels/t"][0] for _, rows in segs]
+        assert all(a["task_name"] == "pick_up_the_alphabet_soup_and_place_it_in_the_basket" for a, _ in segs)
+        assert all(a["init_state"] == e and a["episode_steps"] == STEPS and not a["success"] for a, _ in segs)
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_labels_are_the_experts_clean_actions_and_the_env_executed_them_plus_the_noise(generated):
+    import jax.numpy as jnp
+
+    from envs_mjx import expert, libero_expert
+
+    out, argv = generated
+    eps = _episodes(out)
+    label = np.stack([np.concatenate([r["actions"] for _, r in eps[e]]) for e in (0, 1)], 1)  # (T, 2, 7)
+    executed = np.stack([np.concatenate([r["executed_actions"] for _, r in eps[e]]) for e in (0, 1)], 1)
+    keys = demos.episode_keys(0, 0, [0, 1])  # --seed 0, task 0
+    for t in range(STEPS):
+        noise = np.asarray(demos.dart_noise(keys, np.full(2, t), 0.1))
+        np.testing.assert_allclose(executed[t], np.clip(label[t] + noise, -1, 1), atol=1e-6)
+    assert np.abs(executed[:, :, :6] - label[:, :, :6]).mean() > 0.05 and (executed[..., 6] == label[..., 6]).all()
+    # The expert, run beside a replay of what was executed, asks for the stored labels: world 1
+    # throughout, world 0 up to its target shift (the replay does not shift it). The replay is
+    # another program, whose float32 rounding lets it drift from the recording (0.1 mm by step
+    # 13): labels are compared where the replayed state is still the recorded one.
+    cfg, _ = demos.parse_args(argv)
+    gen = demos.generator(cfg, 0)
+    assert eps[0][0][0]["outcome"] == "applied"
+    events = np.concatenate([r["labels/failure"] for _, r in eps[0]])
+    fired = events.tolist().index(Failure.TARGET_MOVED)  # the step the shift came after
+    recorded = np.stack([np.concatenate([r["state"] for _, r in eps[e]]) for e in (0, 1)], 1)  # (T, 2, 8)
+    state, es = gen.env.reset(np.array([0, 1])), expert.init_state(2)
+    compared = np.zeros(2, int)
+    for t in range(STEPS):
+        a, es = gen.act(state.data, libero_expert.mjx_contacts(state.data), es)
+        a, s = np.asarray(a), np.asarray(gen.env.observe(state)["state"])
+        for w in (0, 1):
+            if (w == 1 or t <= fired) and np.abs(s[w] - recorded[t, w]).max() < 1e-4:  # 0.1 mm, 1e-4 rad
+                np.testing.assert_allclose(a[w], label[t, w], atol=2e-3, err_msg=f"world {w}, step {t}")
+                compared[w] += 1
+        state = gen.env.step(state, jnp.asarray(executed[t]))
+    assert (compared >= 10).all(), compared
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(generated):
+    out, _ = generated
+    eps = _episodes(out)
+    with h5py.File(out / "task00_batch0000.hdf5") as f:
+        prompt = {(int(g.attrs["episode"]), int(g.attrs["segment"])): g.attrs["prompt"] for g in f["data"].values()}
+    assert all(prompt[(1, a["segment"])] == INSTRUCTION for a, _ in eps[1] if not a["failure"])
+    recovering = [(e, k) for e, segs in eps.items() for k, (a, _) in enumerate(segs) if a["failure"]]
+    assert (0, 1) in recovering  # the shifted episode: nominal, then the re-approach
+    for e, k in recovering:
+        attrs, rows = eps[e][k]
+        before = eps[e][k - 1][1]
+        event = Failure(int(before["labels/failure"][-1]))  # the teacher's event after the step before
+        stage = RECOVERY_STAGE[event]
+        assert attrs["failure"] == event.name.lower() and attrs["recovery_stage"] == stage.name.lower()
+        record = prompts.RecoveryRecord(stage, "alphabet soup", "basket")
+        assert prompt[(e, k)] == prompts.recovery_prompt(INSTRUCTION, record)
+        # It lasts while the teacher's stage has not passed the recovery stage (rows before its last).
+        assert (rows["labels/stage"][:-1] <= stage).all()
+        if k + 1 < len(eps[e]) and not eps[e][k + 1][0]["failure"]:
+            assert rows["labels/stage"][-1] > stage  # closed by progress, not by the horizon
+    assert eps[0][1][0]["failure"] == "target_moved" and eps[0][1][0]["recovery_stage"] == "approach"
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_a_rerun_adds_nothing(generated, capsys):
+    out, argv = generated
+    shard = out / "task00_batch0000.hdf5"
+    manifest, mtime = (out / "manifest.json").read_bytes(), os.path.getmtime(shard)
+    capsys.readouterr()
+    assert demos.main(argv, progress=False) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["written"] == 0 and summary["skipped"] == 1 and summary["episodes"] == 2
+    assert summary["steps"] == 2 * STEPS and summary["recovery_segments"].get("approach", 0) >= 1
+    assert summary["bytes_per_step"] > 0
+    assert (out / "manifest.json").read_bytes() == manifest and os.path.getmtime(shard) == mtime
+    assert sorted(os.listdir(out)) == ["manifest.json", "task00_batch0000.hdf5"]
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_train_policy_trains_on_them(generated, tmp_path, capsys):
+    out, _ = generated
+    run = ["--suite", SUITE, "--data", str(out), "--out", str(tmp_path / "run"), "--model-config", json.dumps(TINY),
+           "--steps", "2", "--batch", "4", "--eval-every", "2", "--save-every", "2", "--val-fraction", "0.25"]  # fmt: skip
+    capsys.readouterr()
+    assert train_policy.main(run, progress=False) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["complete"] and result["steps"] == 2 and np.isfinite(result["final"]["val_loss"])
+    assert (tmp_path / "run" / "checkpoint").is_dir()

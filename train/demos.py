@@ -1,0 +1,725 @@
+"""Demonstrations for the learned prompt-following policy (`train.policy`): the privileged expert on
+LIBERO's scenes, batched over worlds, with DART noise and recovery segments.
+
+    python -m train.demos --suite libero_object --out data/demos/object
+        [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
+        [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
+        [--seed 0] [--max-steps N] [--keep-failed]
+
+then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
+
+Episodes. Episode e of task T starts from LIBERO's initial state e mod 50 as `LiberoEnv.reset` sets
+it (its fixture poses, openpi's 10 wait steps); `--init-states A:B` picks the states, `--repeats R`
+runs each R times (episode i + 50 r: the same state, other noise and perturbation draws);
+`--placements sampled` starts from seeded placements as LIBERO's samplers draw them instead
+(`LiberoEnv(init_states="sampled")`: --init-states indexes those, 0..999, and repeats add 1000).
+One device: `LiberoEnv` renders on one (run several processes on disjoint --tasks, one --out each,
+for several GPUs). The expert
+(`libero_expert.make_policy`) acts on ground truth every step; an episode ends at the step LIBERO's
+goal first holds, or at the step cap (openpi's, `LiberoEnv.max_steps`; a recovery episode gets
+`DemoConfig.horizon` more for its detour; `--max-steps` sets one cap for all). Only episodes that
+succeed are written (`--keep-failed` writes the others too, marked `success` False: for
+inspection); the summary counts the rest.
+
+DART noise (Laskey et al. 2017). The env executes clip(expert action + eps, -1, 1), eps ~ N(0,
+sigma^2) on the six arm dimensions (`--dart` sigma in action units: x 0.05 m, x 0.5 rad per step),
+drawn from a key per episode (`episode_keys`: seed, task, episode) folded with the step
+(`dart_noise`), so the policy sees the off-nominal states the noise leads to. The gripper is not
+noised: a flipped gripper command is a drop, which the `drop` perturbation makes on purpose and
+labels. The label stored as the demo's `actions` is the expert's clean action at that state; what
+the env executed is stored beside it (`executed_actions`).
+
+Recovery episodes. A fraction `--recovery-fraction` of each task's episodes (the j-th of the
+task's list when ((j + T) x golden ratio) mod 1 < F: evenly spread, the same for a rerun) get one
+perturbation, of a kind drawn per episode from `--kinds` that the task allows, at a moment drawn
+per episode (a shift: a share of the reach or the carry, `DemoConfig.share`, as perturb's "stage"
+timing measures them; a drop: a height):
+
+- `target_shift`: perturb's target shift (0.1 m, a clear direction, not while held) while the
+  expert's hand reaches for the target -> TARGET_MOVED, re-approach.
+- `grasp_shift`: the same shift as the jaws begin to close on it (`DemoConfig.close_at` steps into
+  the expert's CLOSE) -> EMPTY_GRASP (or TARGET_MOVED before the teacher saw the grasp), re-grasp.
+- `drop`: the gripper forced open for `DemoConfig.drop_steps` steps once the lifted target is a
+  drawn height above where it rested (`DemoConfig.drop_height`; the label stays the expert's:
+  close) -> DROPPED, re-grasp and carry.
+- `goal_shift`: perturb's goal shift of the receptacle during the carry -> GOAL_MOVED, re-place.
+
+The shifts need a pick-and-place the perturbations run on (`LiberoEnv.shift_geometry`; the goal
+shift a receptacle that can move); a chained task (a drawer opened first) takes `drop` only; an
+articulation goal none (its episodes are all nominal).
+
+Labels. The privileged rule teacher (`corrector.teacher.Teacher.for_env`) runs beside every step.
+From the step after an observable failure event (any but TIMEOUT, which a timer raises: the expert
+does nothing different after it) the observations are labelled with prompt
+`prompts.recovery_prompt(instruction, RecoveryRecord(RECOVERY_STAGE[event], object, goal))` until
+the teacher's stage passes that recovery stage (re-approach: ALIGN reached; re-grasp: MOVE; re-carry
+after a drop: PLACE; re-place: SUCCESS), or for at most `DemoConfig.horizon` steps (100:
+`corrector.loop`'s recovery budget, the span a directive is sent for); every other step carries the
+bare instruction. Events in nominal episodes (a grasp missed under the noise) are labelled the same
+way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
+with one prompt (attrs `episode`, `segment`, `t0` tie them together).
+
+Layout (`train.policy.write_demos`: one HDF5 shard per batch of `--worlds` episodes of one task,
+written atomically, then the manifest):
+
+    <out>/manifest.json  {"format", "suite", "generator": {settings}, "shards": {"task03_batch0000.hdf5":
+                          {"demos", "steps", "task", "episodes", "success", "kept", "episode_steps", "kinds",
+                           "outcomes", "events", "recovery_segments", "recovery_steps", "seconds"}}}
+      data/demo_<i>/ attrs: prompt, task, task_name, episode, init_state, seed, dart, kind, outcome,
+                            success, episode_steps, segment, t0, failure, recovery_stage
+        obs/agentview_rgb, obs/eye_in_hand_rgb (T, 224, 224, 3) uint8 (as env.observe(images="policy"))
+        obs/state (T, 8) float32   actions (T, 7) float32: the expert's clean labels
+        executed_actions (T, 7) float32   labels/stage (T,) int8, labels/failure (T,) int8: the
+        teacher's stage and event after each step's action   labels/t (T,) int32: step in the episode
+
+Images are gzip-compressed one frame per chunk (write_demos): ~171 KB per step for both views
+(of 301 KB raw; LIBERO-Object task 0: the floor's wood texture leaves gzip little to take). A rerun of the same command skips the
+shards in the manifest and never writes one twice; a folder made with other settings is refused.
+Prints one JSON line last: episodes, kept, failed, steps, recovery segments per stage, bytes and
+bytes per step over the folder, seconds of this run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from tqdm import tqdm
+
+from corrector import prompts, teacher
+from corrector.stages import Stage
+from corrector.teacher import Failure, observable_events
+from envs_mjx import cli, expert, libero_data, libero_env, libero_expert, perturb, replay, suites, warp_graphs
+from train.policy import FORMAT, MANIFEST, Demo, write_demos
+
+KINDS = ("nominal", "target_shift", "grasp_shift", "drop", "goal_shift")
+NOMINAL, TARGET_SHIFT, GRASP_SHIFT, DROP, GOAL_SHIFT = range(len(KINDS))
+GOLDEN = 0.6180339887  # low-discrepancy sequence: which of a task's episodes get a perturbation
+NEVER = 2**30  # a perturb schedule step that never comes
+GENERATOR = "train.demos"
+_GENERATORS: dict = {}  # the compiled task being generated, reused across its batches and reruns
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """What the demonstrations depend on (all of it recorded in the manifest)."""
+
+    suite: str = "libero_object"
+    tasks: tuple[int, ...] = ()
+    inits: tuple[int, ...] = tuple(range(50))  # LIBERO's initial states (or sampled placements)
+    repeats: int = 1  # episodes per initial state (other noise and perturbation draws)
+    placements: str = "libero"  # "libero": LIBERO's initial states; "sampled": seeded placements
+    worlds: int = 64  # episodes per batch and shard
+    dart: float = 0.1  # sigma of the arm noise [action units]; the protocol's action noise is 0.1
+    recovery_fraction: float = 0.3
+    kinds: tuple[str, ...] = KINDS[1:]  # perturbations a recovery episode draws from
+    seed: int = 0
+    max_steps: int | None = None  # None: openpi's cap (+ horizon for recovery episodes)
+    keep_failed: bool = False
+    horizon: int = 100  # steps at most labelled after an event: corrector.loop.LoopConfig.recovery_budget
+    drop_steps: int = 8  # gripper forced open [steps]: the gripper's full swing takes 8
+    share: tuple[float, float] = (0.2, 0.8)  # share of the reach / carry covered when a shift fires
+    # drop: the target this high above its resting height in the hand [m]; low drops land upright and
+    # are taken again, high ones may tip over (the expert re-grasps what it can; the rest is not kept)
+    drop_height: tuple[float, float] = (0.03, 0.10)
+    close_at: tuple[int, int] = (1, 3)  # grasp_shift: steps into the expert's CLOSE, [lo, hi)
+
+    def record(self) -> dict:
+        """The settings as the manifest stores them (JSON types)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+# ---- per-episode draws ---------------------------------------------------------------------------
+
+
+def episode_keys(seed: int, task: int, episodes) -> np.ndarray:
+    """(N, 2) uint32 PRNG keys, one per episode: fold_in(fold_in(PRNGKey(seed), task), episode)."""
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), task)
+    return np.asarray(jax.vmap(lambda e: jax.random.fold_in(base, e))(jnp.asarray(episodes, jnp.uint32)))
+
+
+def dart_noise(keys, t, sigma):
+    """keys (N, 2) (`episode_keys`), t (N,) int step, sigma [action units] -> (N, 7) float32:
+    N(0, sigma^2) on the six arm dimensions, 0 on the gripper."""
+    eps = jax.vmap(lambda k, s: jax.random.normal(jax.random.fold_in(k, s), (6,)))(keys, t)
+    return jnp.pad(eps * sigma, ((0, 0), (0, 1))).astype(jnp.float32)
+
+
+class Draws(NamedTuple):
+    """One batch's per-episode draws (host arrays, N episodes)."""
+
+    kind: np.ndarray  # (N,) int32 index into KINDS
+    share: np.ndarray  # (N,) float32
+    close_at: np.ndarray  # (N,) int32
+    height: np.ndarray  # (N,) float32 [m]
+
+
+@struct.dataclass
+class Triggers:
+    """Each world's perturbation and where it stands (shapes for N worlds)."""
+
+    kind: jax.Array  # (N,) int32 index into KINDS
+    share: jax.Array  # (N,) float32 share of the reach / carry at which it fires
+    close_at: jax.Array  # (N,) int32 grasp_shift: steps into the expert's CLOSE
+    height: jax.Array  # (N,) drop: the target's height above rest_z at which the gripper opens [m]
+    rest_z: jax.Array  # (N,) the target's height at the episode's start [m]
+    reach0: jax.Array  # (N,) grip site's XY distance to the target at the episode's start [m]
+    carry0: jax.Array  # (N,) the target's XY distance to the goal when the carry began [m] (-1: not yet)
+    fired_at: jax.Array  # (N,) int32 step the perturbation fired (-1: not yet)
+    open_left: jax.Array  # (N,) int32 steps the gripper stays forced open
+
+
+def draw(cfg: DemoConfig, task: int, positions, episodes, allowed: tuple[str, ...]) -> Draws:
+    """Which episodes get a perturbation (by their position j in the task's list: ((j + task) x
+    GOLDEN) mod 1 < recovery_fraction), of which kind (uniform over `allowed`) and when, from a
+    generator seeded (seed, task, episode): the same episode draws the same in any batch."""
+    kind, share, close_at, height = [], [], [], []
+    for j, e in zip(positions, episodes):
+        rng = np.random.default_rng([cfg.seed, task, int(e)])
+        k = rng.integers(len(allowed)) if allowed else 0
+        pick = bool(allowed) and ((j + task) * GOLDEN) % 1.0 < cfg.recovery_fraction
+        kind.append(KINDS.index(allowed[k]) if pick else NOMINAL)
+        share.append(rng.uniform(*cfg.share))
+        close_at.append(rng.integers(*cfg.close_at))
+        height.append(rng.uniform(*cfg.drop_height))
+    return Draws(
+        np.asarray(kind, np.int32),
+        np.asarray(share, np.float32),
+        np.asarray(close_at, np.int32),
+        np.asarray(height, np.float32),
+    )
+
+
+# ---- labels --------------------------------------------------------------------------------------
+
+
+class Segment(NamedTuple):
+    """Steps [start, stop) of an episode with one prompt."""
+
+    start: int
+    stop: int
+    stage: int  # corrector.stages.Stage of the directive; -1: the bare instruction
+    failure: int  # corrector.teacher.Failure of the event that opened it; 0: none
+
+
+def segments(failure, stage, recovery, horizon: int) -> list[Segment]:
+    """An episode's prompt runs from the teacher's outputs (T,) after each step's action (row t:
+    after action t, so an event there labels observations t + 1 on): a segment opens at an
+    observable event (`teacher.observable_events`) with its recovery stage and closes once the
+    teacher's stage passes it (or reaches SUCCESS), or after `horizon` steps; a new event reopens it
+    with its own stage. Consecutive steps with the same prompt form one segment."""
+    failure, stage, recovery = (np.asarray(x) for x in (failure, stage, recovery))
+    seen = observable_events(failure)
+    n = len(failure)
+    label = np.full(n, -1, np.int64)
+    cause = np.zeros(n, np.int64)
+    cur, why, since = -1, 0, 0
+    for t in range(1, n):
+        k = t - 1
+        if seen[k]:
+            cur, why, since = int(recovery[k]), int(failure[k]), t
+        elif cur >= 0 and (stage[k] > cur or stage[k] == Stage.SUCCESS or t - since >= horizon):
+            cur, why = -1, 0
+        label[t], cause[t] = cur, why
+    out: list[Segment] = []
+    start = 0
+    for t in range(1, n + 1):
+        if t == n or label[t] != label[start]:
+            out.append(Segment(start, t, int(label[start]), int(cause[start])))
+            start = t
+    return out
+
+
+# ---- the generator -------------------------------------------------------------------------------
+
+
+class Generator:
+    """One task's compiled env (`nworld` worlds), expert, rule teacher and perturbations, and the
+    jitted step of all of them (`tick`)."""
+
+    def __init__(self, suite: str, task: int, nworld: int, placements: str, cfg: DemoConfig):
+        self.cfg = cfg
+        self.env = env = libero_env.LiberoEnv(suite, task, nworld, init_states=placements)
+        tables, self.task = env.expert_view
+        self.act = libero_expert.make_policy(tables, self.task)
+        self.teacher = teacher.Teacher.for_env(env)
+        self.target = self.task.consts.target
+        skill = self.task.skill
+        # The expert's pick-and-place phase is its phase less this (a chained task's skill comes first).
+        self.place_offset = libero_expert.CHAIN_PHASE if self.task.chained else 0
+        self.pert = perturb.Perturber(env) if skill is None else None
+        if skill is None:
+            allowed = ["target_shift", "grasp_shift", "drop"] + (["goal_shift"] if self.pert.can_shift_goal else [])
+        else:
+            allowed = ["drop"] if self.task.chained else []
+        self.allowed = tuple(k for k in KINDS if k in allowed)
+        self.object, self.goal = prompts.context_names(env.scene)
+        # The env and expert states are donated, as libero_expert.rollout's: on a GPU, MJX-Warp replays
+        # its captured graphs only on reused buffers. (The teacher's state shares buffers with the
+        # privileged view it was made from, so neither is.)
+        self.tick = jax.jit(self._tick, donate_argnums=(0, 1))
+
+    def kinds(self, wanted: tuple[str, ...]) -> tuple[str, ...]:
+        """The perturbation kinds of `wanted` this task allows."""
+        return tuple(k for k in self.allowed if k in wanted)
+
+    def start(self, episodes: np.ndarray, draws: Draws, keys: np.ndarray):
+        """The worlds' first states -> ((env state, expert state, teacher state, perturb events,
+        triggers, privileged): what `tick` carries, perturb's schedule or None)."""
+        env, n = self.env, self.env.nworld
+        state = env.reset(np.asarray(episodes))
+        priv = env.privileged(state)
+        tgt = priv.obj_pos[:, self.target]
+        trig = Triggers(
+            kind=jnp.asarray(draws.kind),
+            share=jnp.asarray(draws.share),
+            close_at=jnp.asarray(draws.close_at),
+            height=jnp.asarray(draws.height),
+            rest_z=tgt[:, 2].astype(jnp.float32),
+            reach0=jnp.linalg.norm(priv.eef_pos[:, :2] - tgt[:, :2], axis=-1),
+            carry0=jnp.full(n, -1.0, jnp.float32),
+            fired_at=jnp.full(n, -1, jnp.int32),
+            open_left=jnp.zeros(n, jnp.int32),
+        )
+        sched = ev = None
+        if self.pert is not None:
+            shifts = np.isin(draws.kind, (TARGET_SHIFT, GRASP_SHIFT))
+            names = np.where(shifts, "target_shift", np.where(draws.kind == GOAL_SHIFT, "goal_shift", "clean"))
+            cond = jnp.asarray([perturb.condition_index(c) for c in names])
+            sched_keys = perturb.schedule_keys(jnp.asarray(keys))
+            sched = self.pert.schedule(sched_keys, cond)
+            ev = self.pert.init_events(sched)
+        return (state, expert.init_state(n), self.teacher.init(priv), ev, trig, priv), sched
+
+    def _due(self, trig: Triggers, es, priv, t):
+        """(triggers, target shift due (N,), goal shift due (N,)) at the start of step t."""
+        place = es.phase - self.place_offset
+        tgt = priv.obj_pos[:, self.target]
+        reach = jnp.linalg.norm(priv.eef_pos[:, :2] - tgt[:, :2], axis=-1)
+        carry = jnp.linalg.norm(tgt[:, :2] - priv.goal_pos[:, :2], axis=-1)
+        moving = place == expert.Phase.MOVE
+        held = (place == expert.Phase.LIFT) | moving
+        risen = tgt[:, 2] - trig.rest_z >= trig.height
+        carry0 = jnp.where(moving & (trig.carry0 < 0), carry, trig.carry0).astype(jnp.float32)
+        free, kind = trig.fired_at < 0, trig.kind
+        reached = (place == expert.Phase.APPROACH) & perturb.progress_reached(reach, trig.reach0, trig.share)
+        carried = moving & perturb.progress_reached(carry, carry0, trig.share)
+        closing = (place == expert.Phase.CLOSE) & (es.timer == trig.close_at)
+        target = free & (((kind == TARGET_SHIFT) & reached) | ((kind == GRASP_SHIFT) & closing))
+        goal = free & (kind == GOAL_SHIFT) & carried
+        drop = free & (kind == DROP) & held & risen
+        fired = target | goal | drop
+        trig = trig.replace(
+            carry0=carry0,
+            fired_at=jnp.where(fired, t, trig.fired_at).astype(jnp.int32),
+            open_left=jnp.where(drop, self.cfg.drop_steps, trig.open_left).astype(jnp.int32),
+        )
+        return trig, target, goal
+
+    def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma):
+        """One step of every world: the expert's clean action (the label), DART noise, the
+        perturbations due, the env step, the goal test and the teacher. -> (state, es, ts, ev,
+        trig, priv, outputs: label, executed (N, 7), success, stage, failure, recovery (N,))."""
+        env, t = self.env, state.t
+        label, es_next = self.act(state.data, libero_expert.mjx_contacts(state.data), es)
+        label = label.astype(jnp.float32)
+        executed = jnp.clip(label + dart_noise(keys, t, sigma), -1.0, 1.0)
+        if self.allowed:
+            trig, due_target, due_goal = self._due(trig, es, priv, t)
+            executed = executed.at[:, 6].set(jnp.where(trig.open_left > 0, -1.0, executed[:, 6]))
+            trig = trig.replace(open_left=jnp.maximum(trig.open_left - 1, 0))
+        if self.pert is not None:
+            # Window timing with each world's step set when its trigger is due: perturb applies the
+            # shift after this step's physics, so the next observation shows it.
+            sched = sched.replace(
+                target_step=jnp.where(due_target, 0, NEVER).astype(jnp.int32),
+                goal_step=jnp.where(due_goal, 0, NEVER).astype(jnp.int32),
+            )
+            state, ev, _ = self.pert.step(state, sched, ev, executed)
+        else:
+            state = env.step(state, executed)
+        ok = env.success(state)
+        priv = env.privileged(state)
+        ts, out = self.teacher.step(ts, priv, ok)
+        outputs = {
+            "label": label,
+            "executed": executed,
+            "success": ok,
+            "stage": out.stage,
+            "failure": out.failure,
+            "recovery": out.recovery_stage,
+        }
+        return state, es_next, ts, ev, trig, priv, outputs
+
+
+class Episode(NamedTuple):
+    """One world's recorded episode (host arrays, T steps)."""
+
+    agentview: np.ndarray  # (T, 224, 224, 3) uint8
+    wrist: np.ndarray  # (T, 224, 224, 3) uint8
+    state: np.ndarray  # (T, 8) float32
+    label: np.ndarray  # (T, 7) float32
+    executed: np.ndarray  # (T, 7) float32
+    stage: np.ndarray  # (T,) int8
+    failure: np.ndarray  # (T,) int8
+    recovery: np.ndarray  # (T,) int8
+    success: bool
+    outcome: str  # what the perturbation did ("" for none)
+
+
+def run_batch(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: np.ndarray, bar=None) -> list[Episode]:
+    """Runs every world from its episode until success or its cap (N,) [steps]; -> N Episodes."""
+    env, n = gen.env, gen.env.nworld
+    carry, sched = gen.start(np.asarray(episodes), draws, keys)
+    keys_d, sigma = jnp.asarray(keys), jnp.float32(gen.cfg.dart)
+    names = ("agentview", "wrist", "state", "label", "executed", "stage", "failure", "recovery")
+    buf = {k: [[] for _ in range(n)] for k in names}
+    done, success = np.zeros(n, bool), np.zeros(n, bool)
+    steps = np.zeros(n, np.int64)
+    for t in range(int(caps.max())):
+        active = np.flatnonzero(~done)
+        if not len(active):
+            break
+        obs = env.observe(carry[0], images="policy")
+        views = {
+            "agentview": np.asarray(obs["agentview"]),
+            "wrist": np.asarray(obs["wrist"]),
+            "state": np.asarray(obs["state"], np.float32),
+        }
+        *carry, out = gen.tick(*carry, sched, keys_d, sigma)
+        carry = tuple(carry)
+        if t == 0:
+            warp_graphs.cap()
+        out = jax.device_get(out)
+        rows = {k: (views[k] if k in views else out[k])[active] for k in names}  # copies: finished worlds' go
+        for j, i in enumerate(active):
+            for k in names:
+                buf[k][i].append(rows[k][j])
+        steps[active] += 1
+        success[active] |= out["success"][active]
+        done[active] |= out["success"][active] | (steps[active] >= caps[active])
+        if bar is not None and t % 10 == 0:
+            bar.set_postfix(step=t, done=f"{int(done.sum())}/{n}")
+    ev, trig = jax.device_get(carry[3]), jax.device_get(carry[4])
+    result = []
+    for i in range(n):
+        kind = int(draws.kind[i])
+        if kind in (TARGET_SHIFT, GRASP_SHIFT):
+            outcome = perturb.Shift(int(ev.target[i])).name.lower()
+        elif kind == GOAL_SHIFT:
+            outcome = perturb.Shift(int(ev.goal[i])).name.lower()
+        elif kind == DROP:
+            outcome = "applied" if trig.fired_at[i] >= 0 else "pending"
+        else:
+            outcome = ""
+        b = {k: buf[k][i] for k in names}
+        for k in names:
+            buf[k][i] = []  # the stacked copy replaces the step rows: one copy of the frames held
+        result.append(
+            Episode(
+                agentview=np.stack(b["agentview"]),
+                wrist=np.stack(b["wrist"]),
+                state=np.stack(b["state"]).astype(np.float32),
+                label=np.stack(b["label"]).astype(np.float32),
+                executed=np.stack(b["executed"]).astype(np.float32),
+                stage=np.asarray(b["stage"], np.int8),
+                failure=np.asarray(b["failure"], np.int8),
+                recovery=np.asarray(b["recovery"], np.int8),
+                success=bool(success[i]),
+                outcome=outcome,
+            )
+        )
+    return result
+
+
+def episode_demos(gen: Generator, ep: Episode, attrs: dict) -> list:
+    """An episode's demos (`train.policy.Demo`), one per prompt segment (`segments`)."""
+    out = []
+    for k, seg in enumerate(segments(ep.failure, ep.stage, ep.recovery, gen.cfg.horizon)):
+        sl = slice(seg.start, seg.stop)
+        if seg.stage < 0:
+            prompt, failure, stage = gen.env.prompt, "", ""
+        else:
+            failure, stage = Failure(seg.failure).name.lower(), Stage(seg.stage).name.lower()
+            record = prompts.RecoveryRecord(Stage(seg.stage), gen.object, gen.goal, failure)
+            prompt = prompts.recovery_prompt(gen.env.prompt, record)
+        out.append(
+            Demo(
+                agentview=ep.agentview[sl],
+                wrist=ep.wrist[sl],
+                state=ep.state[sl],
+                actions=ep.label[sl],
+                prompt=prompt,
+                attrs={**attrs, "segment": k, "t0": seg.start, "failure": failure, "recovery_stage": stage},
+                extra={
+                    "executed_actions": ep.executed[sl],
+                    "labels/stage": ep.stage[sl],
+                    "labels/failure": ep.failure[sl],
+                    "labels/t": np.arange(seg.start, seg.stop, dtype=np.int32),
+                },
+            )
+        )
+    return out
+
+
+# ---- the folder ----------------------------------------------------------------------------------
+
+
+def open_folder(out: str, cfg: DemoConfig) -> dict:
+    """The manifest of `out` (created with this run's settings for a new folder). UsageError if
+    `out` is a file, unreadable, holds another format, or was made with other settings; nothing is
+    changed then."""
+    path = os.path.join(out, MANIFEST)
+    record = {"by": GENERATOR, **cfg.record()}
+    if os.path.exists(out) and not os.path.isdir(out):
+        cli.fail(f"--out {out} is a file; pass a folder for the demonstrations")
+    if not os.path.exists(path):
+        if os.path.isdir(out) and os.listdir(out):
+            cli.fail(f"--out {out} holds files but no {MANIFEST}; pass an empty or new folder")
+        try:
+            os.makedirs(out, exist_ok=True)
+        except OSError as e:
+            cli.fail(f"cannot create --out {out} ({e.strerror or e}); pass a folder you can write")
+        manifest = {"format": FORMAT, "suite": cfg.suite, "generator": record, "shards": {}}
+        _write_json(path, manifest)
+        return manifest
+    try:
+        manifest = _load(path)
+        stored, shards = manifest.get("generator"), manifest["shards"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        cli.fail(f"{path} is not a readable demonstration manifest ({type(e).__name__}: {e}); move the folder away")
+    if manifest.get("format") != FORMAT or not isinstance(shards, dict):
+        cli.fail(f"{path} has format {manifest.get('format')!r}; expected {FORMAT!r}: use another --out")
+    if stored != record:
+        if not isinstance(stored, dict):
+            cli.fail(f"{out} holds demonstrations not made by {GENERATOR}; use another --out")
+        diff = sorted(k for k in set(stored) | set(record) if stored.get(k) != record.get(k))
+        cli.fail(
+            f"{out} holds demonstrations made with other settings ({', '.join(diff)} differ); use another --out, "
+            "or the same arguments to resume"
+        )
+    return manifest
+
+
+def _load(path: str) -> dict:
+    with open(path) as f:
+        return json.load(f)
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
+
+
+def summarize(out: str, manifest: dict) -> dict:
+    """Counts over every shard of the folder."""
+    shards = manifest["shards"].values()
+    segs: dict[str, int] = {}
+    kinds: dict[str, dict] = {}
+    for s in shards:
+        for k, v in s.get("recovery_segments", {}).items():
+            segs[k] = segs.get(k, 0) + v
+        for kind, ok, outcome in zip(s.get("kinds", []), s.get("success", []), s.get("outcomes", [])):
+            entry = kinds.setdefault(kind, {"episodes": 0, "success": 0, "outcomes": {}})
+            entry["episodes"] += 1
+            entry["success"] += int(ok)
+            if outcome:
+                entry["outcomes"][outcome] = entry["outcomes"].get(outcome, 0) + 1
+    steps = sum(sum(s["steps"]) for s in shards)
+    size = sum(os.path.getsize(os.path.join(out, name)) for name in manifest["shards"])
+    episodes = sum(len(s.get("episodes", [])) for s in shards)
+    succeeded = sum(sum(s.get("success", [])) for s in shards)
+    return {
+        "out": out,
+        "suite": manifest["suite"],
+        "shards": len(manifest["shards"]),
+        "episodes": episodes,
+        "succeeded": succeeded,
+        "kept": sum(sum(s.get("kept", [])) for s in shards),
+        "failed": episodes - succeeded,
+        "demos": sum(len(s["demos"]) for s in shards),
+        "steps": steps,
+        "recovery_segments": dict(sorted(segs.items())),
+        "recovery_steps": sum(s.get("recovery_steps", 0) for s in shards),
+        "kinds": kinds,
+        "bytes": size,
+        "bytes_per_step": round(size / steps) if steps else None,
+    }
+
+
+# ---- command line --------------------------------------------------------------------------------
+
+
+def parse_args(argv) -> tuple[DemoConfig, str]:
+    """The command line -> (DemoConfig, --out); UsageError (exit 2) for what cannot work, before any
+    scene is built."""
+    d = DemoConfig()
+    ap = cli.parser(__doc__)
+    ap.add_argument("--suite", required=True, help=f"one of {', '.join(suites.LIBERO_SUITES)}")
+    ap.add_argument("--out", required=True, help="demonstration folder (created; a rerun resumes in it)")
+    ap.add_argument("--tasks", default=None, help="comma-separated task indices or BDDL stems (default: all)")
+    ap.add_argument("--init-states", default="0:50", help="initial states (episodes), A:B (B excluded) or 0,3,7")
+    ap.add_argument("--repeats", type=int, default=d.repeats, help="episodes per initial state")
+    ap.add_argument("--placements", choices=suites.INIT_STATES, default=d.placements)
+    ap.add_argument("--worlds", type=int, default=d.worlds, help="episodes per batch and shard")
+    ap.add_argument("--dart", type=float, default=d.dart, help="sigma of the arm noise [action units]")
+    ap.add_argument("--recovery-fraction", type=float, default=d.recovery_fraction)
+    ap.add_argument("--kinds", default=",".join(d.kinds), help=f"perturbations: some of {', '.join(KINDS[1:])}")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--max-steps", type=int, default=None, help="step cap of every episode (default: openpi's)")
+    ap.add_argument("--keep-failed", action="store_true", help="write episodes that did not succeed too")
+    args = ap.parse_args(argv)
+    with cli.bad_input():
+        if args.suite not in suites.LIBERO_SUITES:
+            raise ValueError(
+                f"--suite {args.suite!r}: the port builds {', '.join(suites.LIBERO_SUITES)} of LIBERO's suites"
+            )
+        tasks = tuple(suites.task_list("libero", args.suite, args.tasks))
+        if not tasks:
+            raise ValueError(f"--tasks {args.tasks!r} names no task")
+        count = libero_env.EPISODES if args.placements == "libero" else libero_env.LiberoConfig().sampled_episodes
+        inits = libero_data.parse_inits(args.init_states, count)
+        kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+        bad = [k for k in kinds if k not in KINDS[1:]]
+        if bad or not kinds:
+            raise ValueError(f"--kinds {args.kinds!r}: pass some of {', '.join(KINDS[1:])}")
+        if args.worlds < 1 or args.repeats < 1:
+            raise ValueError(f"--worlds and --repeats must be >= 1; got {args.worlds}, {args.repeats}")
+        if not (math.isfinite(args.dart) and args.dart >= 0):
+            raise ValueError(f"--dart {args.dart}: pass a noise sigma >= 0 in action units (e.g. 0.1)")
+        if not 0.0 <= args.recovery_fraction <= 1.0:
+            raise ValueError(f"--recovery-fraction {args.recovery_fraction} is not a fraction in [0, 1]")
+        if args.max_steps is not None and args.max_steps < 1:
+            raise ValueError(f"--max-steps {args.max_steps}: pass a step cap >= 1")
+        replay.check_assets(args.suite, tasks[0])
+    return DemoConfig(
+        suite=args.suite,
+        tasks=tasks,
+        inits=tuple(inits),
+        repeats=args.repeats,
+        placements=args.placements,
+        worlds=args.worlds,
+        dart=args.dart,
+        recovery_fraction=args.recovery_fraction,
+        kinds=tuple(k for k in KINDS if k in kinds),
+        seed=args.seed,
+        max_steps=args.max_steps,
+        keep_failed=args.keep_failed,
+    ), args.out
+
+
+def plan(cfg: DemoConfig) -> list[tuple[int, int, list[int], list[int]]]:
+    """(task, batch, positions in the task's list, episodes) of every shard, in order."""
+    count = libero_env.EPISODES if cfg.placements == "libero" else libero_env.LiberoConfig().sampled_episodes
+    episodes = [i + count * r for r in range(cfg.repeats) for i in cfg.inits]
+    out = []
+    for task in cfg.tasks:
+        for b, a in enumerate(range(0, len(episodes), cfg.worlds)):
+            chunk = episodes[a : a + cfg.worlds]
+            out.append((task, b, list(range(a, a + len(chunk))), chunk))
+    return out
+
+
+def shard_name(task: int, batch: int) -> str:
+    return f"task{task:02d}_batch{batch:04d}.hdf5"
+
+
+def generator(cfg: DemoConfig, task: int) -> Generator:
+    """The compiled generator of `task` (one at a time, kept for the task's next batch or a rerun)."""
+    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps)
+    if key not in _GENERATORS:
+        _GENERATORS.clear()
+        _GENERATORS[key] = Generator(cfg.suite, task, cfg.worlds, cfg.placements, cfg)
+    gen = _GENERATORS[key]
+    gen.cfg = cfg
+    return gen
+
+
+def generate_shard(cfg: DemoConfig, task: int, positions, episodes, bar=None) -> tuple[list, dict]:
+    """One batch -> (demos to write, the shard's manifest entry)."""
+    t0 = time.time()
+    gen = generator(cfg, task)
+    n, env = len(episodes), gen.env
+    pad = cfg.worlds - n  # worlds past the batch's episodes repeat its first one and are not stored
+    worlds = np.asarray(list(episodes) + [episodes[0]] * pad)
+    spots = list(positions) + [positions[0]] * pad
+    draws = draw(cfg, task, spots, worlds, gen.kinds(cfg.kinds))
+    keys = episode_keys(cfg.seed, task, worlds)
+    base = env.max_steps if cfg.max_steps is None else cfg.max_steps
+    extra = cfg.horizon if cfg.max_steps is None else 0
+    caps = np.where(draws.kind != NOMINAL, base + extra, base)
+    eps = run_batch(gen, worlds, draws, keys, caps, bar)[:n]
+    demos, segs = [], {}
+    recovery_steps = 0
+    kept = []
+    for i, (e, ep) in enumerate(zip(episodes, eps)):
+        keep = ep.success or cfg.keep_failed
+        kept.append(bool(keep))
+        if not keep:
+            continue
+        attrs = {
+            "task": task,
+            "task_name": env.stem,
+            "episode": int(e),
+            "init_state": int(e) % env.episodes,
+            "seed": cfg.seed,
+            "dart": cfg.dart,
+            "kind": KINDS[int(draws.kind[i])],
+            "outcome": ep.outcome,
+            "success": ep.success,
+            "episode_steps": len(ep.label),
+        }
+        for d in episode_demos(gen, ep, attrs):
+            demos.append(d)
+            if d.attrs["recovery_stage"]:
+                segs[d.attrs["recovery_stage"]] = segs.get(d.attrs["recovery_stage"], 0) + 1
+                recovery_steps += len(d.actions)
+    info = {
+        "task": task,
+        "episodes": [int(e) for e in episodes],
+        "success": [ep.success for ep in eps],
+        "kept": kept,
+        "episode_steps": [len(ep.label) for ep in eps],
+        "kinds": [KINDS[int(k)] for k in draws.kind[:n]],
+        "outcomes": [ep.outcome for ep in eps],
+        "events": [[Failure(int(f)).name.lower() for f in ep.failure[observable_events(ep.failure)]] for ep in eps],
+        "recovery_segments": {s.name.lower(): segs[s.name.lower()] for s in Stage if s.name.lower() in segs},
+        "recovery_steps": recovery_steps,
+        "seconds": round(time.time() - t0, 1),
+    }
+    return demos, info
+
+
+@cli.command
+def main(argv=None, progress: bool = True) -> int:
+    """`python -m train.demos`; `progress` False hides the bar (tests)."""
+    cfg, out = parse_args(argv)
+    manifest = open_folder(out, cfg)
+    shards = plan(cfg)
+    todo = [s for s in shards if shard_name(s[0], s[1]) not in manifest["shards"]]
+    t0 = time.time()
+    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), unit="batch", desc=cfg.suite, disable=not progress)
+    for task, batch, positions, episodes in todo:
+        demos, info = generate_shard(cfg, task, positions, episodes, bar)
+        write_demos(out, demos, cfg.suite, shard=shard_name(task, batch), info=info)
+        bar.update(1)
+    bar.close()
+    summary = summarize(out, _load(os.path.join(out, MANIFEST)))
+    summary.update({"written": len(todo), "skipped": len(shards) - len(todo), "seconds": round(time.time() - t0, 1)})
+    cli.emit(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
