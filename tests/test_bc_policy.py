@@ -1,6 +1,7 @@
 """corrector.policy.tokenizer / bc and train.policy: tokenizer, model wiring, overfit, resume, the
 registry entry, and the refusals (checkpoints, data). Tiny model and synthetic demos on the CPU."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -327,3 +328,23 @@ def test_registry_takes_a_bare_path_only_where_declared():
     with pytest.raises(ValueError, match="'path' both bare and as path="):
         registry.parse_spec("bc:a,path=b")
     assert "bc" in registry.names() and os.path.basename(bc.shipped(SUITE)) == "checkpoint"
+
+
+def test_segments_of_one_episode_are_held_out_together(tmp_path):
+    """Demos cut from one episode (attrs task and episode, as train.demos writes them) are held out
+    with each other; demos that say nothing are each their own episode."""
+    demos = []
+    for ep in range(6):
+        for seg in range(3):
+            x = demo(KETCHUP if seg != 1 else MILK, t=2, seed=ep * 3 + seg)
+            x.attrs = {"task": 0, "episode": ep, "segment": seg}
+            demos.append(x)
+    write_demos(tmp_path / "d", demos, SUITE)
+    d = read_demos(str(tmp_path / "d"), SUITE)
+    assert len(set(d.groups)) == 6
+    for seed in range(5):
+        _, _, held = train_policy.split_demos(d, 0.34, seed)
+        episodes = {i // 3 for i in held}
+        assert len(episodes) == 2 and held == [e * 3 + s for e in sorted(episodes) for s in range(3)]
+    plain = dataclasses.replace(d, groups=[])
+    assert len(train_policy.split_demos(plain, 0.34, 0)[2]) == 6  # 18 demos, each its own

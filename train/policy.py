@@ -31,7 +31,7 @@ after observation t. Reading refuses data that cannot train: wrong shapes or dty
 with NaN/inf in state or actions, and empty demos (T = 0), with their counts and names. All of it is
 held in host memory (~300 KB per step for the two views).
 
-Training: episode-disjoint split (`--val-fraction` of the demos held out, seeded); every training
+Training: episode-disjoint split (`--val-fraction` of the episodes held out with all their demos, seeded); every training
 step is a sample of `--batch` steps of the training demos (a seeded permutation per epoch, a pure
 function of seed and step), each with its chunk of the next 10 actions (masked past the episode's
 end); random shifts of both views by up to `--shift` px (DrQ-style, 0 disables); AdamW with gradient
@@ -190,6 +190,9 @@ class Demos:
     prompts: list[str]  # (E,)
     names: list[str]  # (E,) "shard_00000.hdf5/demo_3"
     fingerprint: str  # sha256 of the manifest
+    # (E,) the episode each demo was cut from: "task T episode e" where the demo's attributes say
+    # (train.demos writes one demo per prompt run of an episode), else the demo's own name
+    groups: list[str] = dataclasses.field(default_factory=list)
 
     @property
     def episode(self) -> np.ndarray:
@@ -226,7 +229,7 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
     wrist = np.empty((total, *IMAGE_SHAPE), np.uint8)
     state = np.empty((total, STATE_DIM), np.float32)
     actions = np.empty((total, ACTION_DIM), np.float32)
-    offsets, prompts, names, nan = [0], [], [], []
+    offsets, prompts, names, groups, nan = [0], [], [], [], []
     by_shard: dict[str, list] = {}
     for s, n, t in entries:
         by_shard.setdefault(s, []).append((n, t))
@@ -252,6 +255,11 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
                     )
                 prompts.append(prompt)
                 names.append(f"{shard}/{name}")
+                groups.append(
+                    f"task {g.attrs['task']} episode {g.attrs['episode']}"
+                    if "task" in g.attrs and "episode" in g.attrs
+                    else names[-1]
+                )
                 offsets.append(b)
                 bar.update(1)
     bar.close()
@@ -269,7 +277,7 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
         raise DemoError(
             f"{folder}: of {len(entries)} demos, " + "; ".join(parts) + "; remove them or regenerate the data"
         )
-    return Demos(agent, wrist, state, actions, np.asarray(offsets, np.int64), prompts, names, fingerprint)
+    return Demos(agent, wrist, state, actions, np.asarray(offsets, np.int64), prompts, names, fingerprint, groups)
 
 
 def _check_shapes(g, where: str) -> int:
@@ -309,11 +317,16 @@ class Split:
 
 
 def split_demos(d: Demos, val_fraction: float, seed: int) -> tuple[Split, Split, list[int]]:
-    """Episode-disjoint: round(val_fraction x E) demos (at least one when E >= 2 and the fraction is
-    positive), drawn with `seed`, are held out. -> (train, val, held-out demo indices)."""
-    e = len(d.prompts)
-    n_val = 0 if val_fraction <= 0 or e < 2 else min(e - 1, max(1, round(val_fraction * e)))
-    held = sorted(np.random.default_rng(seed).permutation(e)[:n_val].tolist())
+    """Episode-disjoint: of the G episodes the demos were cut from (`Demos.groups`; each demo its own
+    where they do not say), round(val_fraction x G) (at least one when G >= 2 and the fraction is
+    positive), drawn with `seed`, are held out with every demo of theirs, so no segment of a held-out
+    episode trains. -> (train, val, held-out demo indices)."""
+    groups = d.groups or d.names
+    order = list(dict.fromkeys(groups))  # the episodes in order of first appearance
+    g = len(order)
+    n_val = 0 if val_fraction <= 0 or g < 2 else min(g - 1, max(1, round(val_fraction * g)))
+    held_groups = {order[i] for i in np.random.default_rng(seed).permutation(g)[:n_val]}
+    held = [i for i, x in enumerate(groups) if x in held_groups]
     ep = d.episode
     end = d.offsets[1:][ep]
     is_val = np.isin(ep, held)
