@@ -20,8 +20,9 @@ step. This module gives it LIBERO's ground truth and geometry:
 - :func:`task_consts`: the expert's constants from the BDDL goal. Pick-and-place goals are solved:
   ``In(object, region)`` (LIBERO-Object: into the basket, down into the region's box) and
   ``On(object, object | region)`` (onto the top face of the object's box or the region's site:
-  LIBERO-Spatial's bowl on the plate, LIBERO-Goal's put-on tasks and its plate, carried
-  to the front of the stove), TurnOn of a knob that turns about the vertical (the stove: grasp
+  LIBERO-Spatial's bowl on the plate, LIBERO-Goal's put-on tasks; a flat target On a table region,
+  LIBERO-Goal's plate to the front of the stove, is slid there, pinched by its rim:
+  :class:`Slide`), TurnOn of a knob that turns about the vertical (the stove: grasp
   its lever from above, turn the wrist; :func:`act_skill`), Open of a drawer (the hand level,
   pointing into the cabinet, pinches the handle bar from above and below and pulls) and In a
   drawer's region (:attr:`Task.chained`: open the drawer, then pick and place past the cabinet's
@@ -312,6 +313,8 @@ class Task:
     # An articulation (open a drawer, turn a knob): the goal itself (goal_kind "none"), or what comes
     # before the pick-and-place (open the drawer the goal region is in); None: a pick-and-place.
     skill: Skill | None = None
+    # A flat target slid along the table into its region, held by the rim, instead of carried.
+    slide: Slide | None = None
 
     @property
     def chained(self) -> bool:
@@ -409,7 +412,61 @@ def task_consts(scene: libero_scene.LiberoScene, t: Tables, init_state: np.ndarr
         rim_dir=None,
         **hand,
     )
-    return Task(consts, goal_kind, goal_index, skill)
+    slide = _slide(scene, t, target, goal_index) if skill is None and goal_kind == "site" else None
+    return Task(consts, goal_kind, goal_index, skill, slide)
+
+
+#: A target no taller than this [m] (its collision box) and wider on its narrow side than
+#: :data:`SLIDE_MIN_WIDTH`, whose goal is a region of the table, is slid there along the table,
+#: pinched by its rim, not lifted. LIBERO-Goal's plate (1.9 cm tall, 13.8 cm across; its rim a ring
+#: of thin slabs rising 1.6 cm outward) slid out of the pinch as the lift began on initial states 2,
+#: 3, 4 and 6 of 0-9 in the original LIBERO; slid, it reached the stove's front on all 50. Pushing it
+#: from behind does not fit there: the cabinet's drawer handles, 3 to 6 cm behind the plate on the
+#: line to the region, stood in the way of the hand and the wrist above it on initial states 0-3.
+SLIDE_MAX_HEIGHT = 0.03
+SLIDE_MIN_WIDTH = 0.08  # m: the open hand's reach (7.7 cm between robosuite's Panda pads): no body grasp
+#: control steps in a phase of the slide (from the lift on) before it moves on, its tolerances
+#: fixed: the hand drags the plate, and the cream cheese it pushes ahead, at ~3 mm per step, and
+#: act_one's 60 (its tolerances widening meanwhile) ended the slide 20 cm along the 26 to
+#: LIBERO-Goal's stove front, the plate 5 cm off the region.
+SLIDE_TIMEOUT = 150
+
+
+class Slide(NamedTuple):
+    """Slide the target into a table region: the pick-and-place with the carry at the height where
+    the target's bottom sits on the region's top (:func:`make_policy`)."""
+
+    body: int  # the target's root body: LIBERO's On reads its origin
+    site: int  # the region's site
+    size: tuple[float, float, float]  # the region's size (LIBERO's SiteObject.size) [m]
+
+
+def _slide(scene: libero_scene.LiberoScene, t: Tables, target: int, site: int) -> Slide | None:
+    """The slide (:data:`SLIDE_MAX_HEIGHT`, :data:`SLIDE_MIN_WIDTH`) of a flat target whose goal is
+    On a table region (LIBERO's ``TargetZone``: an area of the table, no parent to touch) at
+    ``site``; None for any other goal."""
+    from envs_mjx import libero_predicates
+
+    m = scene.model
+    (term,) = libero_predicates.build(m, scene.spec).terms
+    hx, hy, hz = t.box_half[target]
+    table_region = term.kind == "on_region" and term.site == site and term.contact < 0
+    if not (table_region and 2 * hz <= SLIDE_MAX_HEIGHT and 2 * min(hx, hy) > SLIDE_MIN_WIDTH):
+        return None
+    return Slide(int(t.object_bodies[target]), int(site), tuple(float(v) for v in m.site_size[site]))
+
+
+def slide_done(task: Task, d):
+    """(N,) bool: LIBERO's On of the slid target on its table region (``libero_predicates.on_region``
+    on its root body's origin; a table region needs no contact)."""
+    from envs_mjx import libero_predicates
+
+    sl = task.slide
+    n = d.qpos.shape[0]
+    site_mat = jnp.reshape(d.site_xmat, (n, -1, 3, 3))[:, sl.site]
+    return libero_predicates.on_region(
+        d.xpos[:, sl.body], d.site_xpos[:, sl.site], site_mat, jnp.asarray(sl.size), jnp.ones(n, bool)
+    )
 
 
 #: Articulation skills: how far past LIBERO's threshold to drive the joint, where the fingers go.
@@ -679,6 +736,11 @@ RIM_TILT_MIN = np.radians(10.0)
 #: leaning wall (pinched toward the robot, the tilted bowl was pushed off the ramekin, then taken
 #: again), so the pinch goes where the wall stands upright, at the tilt's side, unless it is blocked.
 RIM_LEAN_COST = 0.05
+#: m of clearance per unit of the pinch's direction along the slide (its cosine): a plate pinched at
+#: the rim ahead of its centre (the inner finger then drags it by the rim's sloping inner face)
+#: slipped out of the fingers within ~8 steps of the slide, five times on LIBERO-Goal's initial
+#: state 2; pinched beside it (initial states 0, 1), it slid to the region at the first grasp.
+SLIDE_AHEAD_COST = 0.03
 #: rad: a hand leaning this far from pointing down while it holds a rim target has turned it level
 #: (level_rotation), and goes on holding it so.
 LEVEL_HAND_TILT = np.radians(5.0)
@@ -733,14 +795,17 @@ def _rim_pads(k: expert.TaskConsts, centre, axis, u, cfg: expert.ExpertConfig):
     return pads, jnp.arctan2(jnp.abs(along[..., 0]), nz[..., 0])
 
 
-def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG, level=False):
+def rim_direction(
+    t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.ExpertConfig = CONFIG, level=False, slide=None
+):
     """(N, 2): of :data:`RIM_DIRECTIONS` directions around the target's rim (centre (N, 3)), the one
     whose outer finger and hand have the most room from every other collision geom (up to
     :data:`RIM_CLEARANCE`), nearest the robot among equals. A bowl against the stove, in a drawer
     or on a ramekin is pinched where the fingers fit. A tilted rim (:func:`rim_axis`) is pinched
     where its wall stands upright (:data:`RIM_LEAN_COST`): the directions then start at the side
     of the tilt, which the fingers, closing level, grip as they grip a level bowl's wall; where
-    ``level`` (N,) bool, the rim is read level all the same (:func:`rim_axis`)."""
+    ``level`` (N,) bool, the rim is read level all the same (:func:`rim_axis`). A target slid along
+    ``slide`` (N, 2) unit is pinched beside or behind its centre, not ahead (:data:`SLIDE_AHEAD_COST`)."""
     n = centre.shape[0]
     axis, tilted = rim_axis(t, k, d, level)
     start = jnp.where(tilted, jnp.arctan2(axis[:, 0], -axis[:, 1]), 0.0)  # (-n_y, n_x): level wall
@@ -765,6 +830,8 @@ def rim_direction(t: Tables, k: expert.TaskConsts, d, centre, cfg: expert.Expert
     to_robot = jnp.asarray(k.robot_xy) - centre[:, :2]
     turn = jnp.abs(jnp.angle(jnp.exp(1j * (angle - jnp.arctan2(to_robot[:, 1], to_robot[:, 0])[:, None]))))
     score = jnp.minimum(dist, RIM_CLEARANCE) - RIM_TURN_COST * turn - RIM_LEAN_COST * lean
+    if slide is not None:
+        score = score - SLIDE_AHEAD_COST * jnp.maximum(jnp.einsum("nai,ni->na", u, slide), 0.0)
     return jnp.take_along_axis(u, jnp.argmax(score, axis=-1)[:, None, None], axis=1)[:, 0]
 
 
@@ -921,7 +988,11 @@ def goal_position(
         priv = priv.replace(goal_pos=priv.obj_pos[:, task.goal_index])
     if t is not None and task.consts.grasp == "rim":
         centre = priv.obj_pos[:, task.consts.target]
-        priv = priv.replace(rim_dir=rim_direction(t, task.consts, d, centre, cfg, held))
+        slide = None
+        if task.slide is not None:
+            to_goal = (priv.goal_pos - centre)[:, :2]
+            slide = to_goal / jnp.maximum(jnp.linalg.norm(to_goal, axis=-1, keepdims=True), 1e-9)
+        priv = priv.replace(rim_dir=rim_direction(t, task.consts, d, centre, cfg, held, slide))
     return priv
 
 
@@ -947,6 +1018,15 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     phase runs through :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`."""
     k = task.consts
     place = jax.vmap(lambda p, s: expert.act_one(p, s, k, cfg))
+    if task.slide is not None:
+        # From the lift on, a slide's carry and place heights are where the target's bottom sits on
+        # the region's top: no hover or clearance above it, no support surface below; the carry
+        # goes on until the hand is where it puts the target on the region (SLIDE_TIMEOUT).
+        slide_cfg = dataclasses.replace(
+            cfg, hover=0.0, lift_clearance=0.0, place_clearance=0.0, tol_growth=0, phase_timeout=SLIDE_TIMEOUT
+        )
+        slide_k = dataclasses.replace(k, surface_z=-np.inf)
+        place_slide = jax.vmap(lambda p, s: expert.act_one(p, s, slide_k, slide_cfg))
     # The same, lifting at carrying speed: once the lifted object has left its support (LIFT_SLOW).
     fast = dataclasses.replace(cfg, lift_speed=cfg.carry_speed)
     place_fast = jax.vmap(lambda p, s: expert.act_one(p, s, k, fast)[0])
@@ -979,11 +1059,19 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
             # rim read level points elsewhere, and turning to it wrenched the bowl off its ramekin).
             finger = jnp.einsum("nij,j->ni", priv.eef_mat, jnp.asarray(k.finger_axis))[:, :2]
             finger = finger / jnp.maximum(jnp.linalg.norm(finger, axis=-1, keepdims=True), 1e-9)
-            hold = carrying(state.phase) & rim_axis(t, k, d)[1]
+            # So does a slid one: its direction turns as the target slides off the line.
+            hold = carrying(state.phase) & (rim_axis(t, k, d)[1] | (task.slide is not None))
             aimed = aimed.replace(rim_dir=jnp.where(hold[:, None], finger, aimed.rim_dir))
         action, new = place(aimed, state)
         risen = (state.phase == expert.Phase.LIFT) & (priv.eef_pos[:, 2] > state.grasp_z + LIFT_SLOW)
         action = jnp.where(risen[:, None], place_fast(aimed, state), action)
+        if task.slide is not None:
+            slid = state.phase >= expert.Phase.LIFT
+            a_slide, s_slide = place_slide(aimed, state)
+            action = jnp.where(slid[:, None], a_slide, action)
+            new = jax.tree.map(
+                lambda a, b: jnp.where(jnp.reshape(slid, (-1,) + (1,) * (a.ndim - 1)), a, b), s_slide, new
+            )
         grasped = ((state.phase == expert.Phase.CLOSE) & (new.phase == expert.Phase.LIFT))[:, None]
         new = new.replace(offset=jnp.where(grasped, new.offset - shift, new.offset))
         if k.grasp == "rim":
@@ -991,6 +1079,20 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
             action = action.at[:, 3:6].set(jnp.where(level[:, None], drot, action[:, 3:6]))
         return action, _still_held(t, k, priv, state, new)
 
+    if task.slide is not None:
+
+        @jax.jit
+        def act(d, contacts, state: expert.ExpertState):
+            priv = goal_position(task, d, privileged(t, d, contacts), t, cfg, carrying(state.phase))
+            # The target's centre goes where its origin, which LIBERO's On reads, sits on the region's centre.
+            centre = priv.obj_pos[:, k.target]
+            offset = (centre - d.xpos[:, task.slide.body]).at[:, 2].set(0.0)
+            action, new = pick_and_place(d, priv.replace(goal_pos=priv.goal_pos + offset), state)
+            # Set down short of the region (held back by what it pushed ahead): taken again.
+            again = (new.phase == expert.Phase.DONE) & ~slide_done(task, d)
+            return action, new.replace(phase=jnp.where(again, expert.Phase.APPROACH, new.phase))
+
+        return act
     if task.skill is None:
 
         @jax.jit

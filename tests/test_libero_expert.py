@@ -2,8 +2,9 @@
 as they lie (a can on its side: its up axis is a body axis other than z), privileged() reads the
 grip site, fingers, contacts and goal from MuJoCo data, the task's constants come from the BDDL
 goal (a drawer goal: a level pull of its handle, alone or before the place into the drawer; a body
-grasp moves along a flat box away from a neighbour), and goals the expert does not solve are refused
-by name. C MuJoCo only (no MJX compile)."""
+grasp moves along a flat box away from a neighbour; a flat plate bound for a table region is slid,
+pinched beside or behind, held at the region's height and taken again if it ends off the region),
+and goals the expert does not solve are refused by name. C MuJoCo only (no MJX compile)."""
 
 from __future__ import annotations
 
@@ -262,3 +263,83 @@ def test_a_tilted_rim_is_pinched_where_its_wall_stands_upright():
     assert not bool(libero_expert.rim_axis(t, k, b)[1][0])
     u = libero_expert.rim_direction(t, k, b, centre)
     assert np.abs(np.asarray(libero_expert.rim_shift(t, k, b, centre, u))).max() == 0
+
+
+@functools.cache
+def _goal5():
+    """LIBERO-Goal task 5 (push the plate to the front of the stove) at its initial state 0."""
+    scene, t, task = libero_expert.setup("libero_goal", 5)
+    d = mujoco.MjData(scene.model)
+    d.qpos[:] = libero_data.init_states("libero_goal", scene.stem)[0][1 : 1 + scene.model.nq]
+    mujoco.mj_forward(scene.model, d)
+    return scene, t, task, d
+
+
+def test_a_flat_target_on_a_table_region_is_slid():
+    """The plate (1.9 cm tall, 13.8 cm across) to a table region is slid; a bowl onto the plate or
+    onto the stove's region (a fixture's), a bottle onto the cabinet's top are carried, and so is a
+    plate-sized target that stands taller or one the open hand spans."""
+    scene, t, task, _ = _goal5()
+    m, k = scene.model, task.consts
+    assert task.slide is not None and task.skill is None
+    assert m.body(task.slide.body).name == "plate_1_main" == f"{t.objects[k.target]}_main"
+    assert m.site(task.slide.site).name == "main_table_stove_front_region"
+    for other in (1, 2, 8):  # bowl on the stove's cook region, bottle on the cabinet, bowl on the plate
+        assert libero_expert.setup("libero_goal", other)[2].slide is None
+    plate = t.box_half[k.target]
+    taller = t._replace(box_half=t.box_half.copy())
+    taller.box_half[k.target] = (*plate[:2], libero_expert.SLIDE_MAX_HEIGHT / 2 + 1e-3)
+    assert libero_expert._slide(scene, taller, k.target, task.goal_index) is None
+    narrow = t._replace(box_half=t.box_half.copy())
+    narrow.box_half[k.target] = (plate[0], libero_expert.SLIDE_MIN_WIDTH / 2 - 1e-3, plate[2])
+    assert libero_expert._slide(scene, narrow, k.target, task.goal_index) is None
+    assert libero_expert._slide(scene, t, k.target, task.goal_index) == task.slide
+
+
+def test_slide_done_is_libero_on_of_the_table_region():
+    """The plate's origin on the region's centre, resting on the table: On; 1 cm past the region's
+    half in x: not; at the initial state: not."""
+    scene, t, task, d0 = _goal5()
+    m, sl = scene.model, task.slide
+    adr = m.jnt_qposadr[m.body_jntadr[sl.body]]
+    b = libero_expert._batched(d0)
+    assert not bool(libero_expert.slide_done(task, b)[0])
+    d = mujoco.MjData(m)
+    d.qpos[:] = d0.qpos
+    site = d0.site_xpos[sl.site]
+    for dx, on in ((0.0, True), (sl.size[0] + 0.01, False)):
+        d.qpos[adr : adr + 3] = site + np.array([dx, 0.0, sl.size[2]])  # origin just above the site's top
+        mujoco.mj_forward(m, d)
+        assert bool(libero_expert.slide_done(task, libero_expert._batched(d))[0]) is on
+
+
+def test_a_slid_rim_is_pinched_beside_or_behind_not_ahead():
+    """Pretend the plate slides the way the unconstrained pinch faces: the pinch moves beside or
+    behind its centre (a pinch ahead slipped out as the slide began)."""
+    scene, t, task, d = _goal5()
+    k = task.consts
+    b = libero_expert._batched(d)
+    centre = _priv(t, task, d).obj_pos[:, k.target]
+    free = np.asarray(libero_expert.rim_direction(t, k, b, centre))
+    slid = np.asarray(libero_expert.rim_direction(t, k, b, centre, slide=free))
+    assert float(free[0] @ free[0]) == pytest.approx(1.0)
+    assert float(slid[0] @ free[0]) <= np.cos(np.radians(60.0))
+
+
+def test_the_slide_holds_the_target_down_and_takes_it_again():
+    """From the lift on, the slid plate is carried where its bottom sits on the region's top (the
+    hand holds its height where a carried target's rises), and a slide that ends off the region
+    starts over, where a pick-and-place is done."""
+    scene, t, task, d = _goal5()
+    carried = dataclasses.replace(task, slide=None)
+    slide_act, carry_act = libero_expert.make_policy(t, task), libero_expert.make_policy(t, carried)
+    p = _priv(t, task, d)
+    eef, obj = np.asarray(p.eef_pos[0]), np.asarray(p.obj_pos[0, task.consts.target])
+    lift = expert.ExpertState(
+        phase=np.array([expert.Phase.LIFT]), timer=np.zeros(1, np.int32), offset=(obj - eef)[None], grasp_z=eef[2:]
+    )
+    b, contacts = libero_expert._batched(d), libero_expert.mujoco_contacts(d)
+    assert abs(float(slide_act(b, contacts, lift)[0][0, 2])) < 0.01 < 0.2 < float(carry_act(b, contacts, lift)[0][0, 2])
+    over = lift.replace(phase=np.array([expert.Phase.RETREAT]), timer=np.array([libero_expert.SLIDE_TIMEOUT]))
+    assert int(slide_act(b, contacts, over)[1].phase[0]) == expert.Phase.APPROACH
+    assert int(carry_act(b, contacts, over)[1].phase[0]) == expert.Phase.DONE
