@@ -31,6 +31,7 @@ import contextlib
 import functools
 import importlib
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
@@ -95,6 +96,15 @@ def import_allowed(modules: Sequence[str]) -> None:
             importlib.import_module(name)
         except ImportError as e:
             fail(f"--allow-module {name}: cannot import it ({e}); pass a module on the Python path")
+
+
+def write_json(path: str, obj) -> None:
+    """Writes ``obj`` as JSON to ``path`` atomically (a temporary file, then a rename): a killed
+    writer leaves the old file or the new one, never half of one."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
 
 
 def emit(result: dict) -> None:

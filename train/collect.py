@@ -178,13 +178,6 @@ def open_manifest(out: str, run_args: dict) -> dict:
     return manifest
 
 
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
-
-
 @cli.command
 def main(argv=None) -> int:
     ap = cli.parser(__doc__)
@@ -321,7 +314,7 @@ def main(argv=None) -> int:
             "success": [r.success for r in records],
             "samples": [len(b["t"]) for b in rec.buf],
         }
-        _write_json(manifest_path, manifest)
+        cli.write_json(manifest_path, manifest)
         bar.update(n)
     bar.close()
     shards = manifest["shards"].values()

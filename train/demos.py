@@ -490,7 +490,7 @@ def open_folder(out: str, cfg: DemoConfig) -> dict:
         except OSError as e:
             cli.fail(f"cannot create --out {out} ({e.strerror or e}); pass a folder you can write")
         manifest = {"format": FORMAT, "suite": cfg.suite, "generator": record, "shards": {}}
-        _write_json(path, manifest)
+        cli.write_json(path, manifest)
         return manifest
     try:
         manifest = _load(path)
@@ -513,13 +513,6 @@ def open_folder(out: str, cfg: DemoConfig) -> dict:
 def _load(path: str) -> dict:
     with open(path) as f:
         return json.load(f)
-
-
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def summarize(out: str, manifest: dict) -> dict:

@@ -149,15 +149,8 @@ def write_demos(
             steps.append(int(len(d.actions)))
     os.replace(tmp, os.path.join(folder, shard))
     manifest["shards"][shard] = {**(info or {}), "demos": names, "steps": steps}
-    _write_json(path, manifest)
+    cli.write_json(path, manifest)
     return os.path.join(folder, shard)
-
-
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 def _read_manifest(folder: str) -> dict:
@@ -544,7 +537,7 @@ def open_run(cfg: TrainConfig, fingerprint: str) -> None:
     if os.path.isdir(os.path.join(cfg.out, "train_state")):
         raise ValueError(f"{cfg.out} holds a training state without run.json; use another --out")
     os.makedirs(cfg.out, exist_ok=True)
-    _write_json(path, run)
+    cli.write_json(path, run)
 
 
 def folder_mb(path: str) -> float:
@@ -693,7 +686,7 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
         "model_config": bcfg.as_dict(),
         "device": str(jax.devices()[0]),
     }
-    _write_json(os.path.join(cfg.out, "metrics.json"), metrics)
+    cli.write_json(os.path.join(cfg.out, "metrics.json"), metrics)
     return metrics, complete
 
 
