@@ -39,7 +39,7 @@ clipping and a warmup + cosine schedule over `--steps`. Every `--eval-every` ste
 loss (up to 1024 steps of them) is logged; every `--save-every` steps the training state (model,
 optimizer, step, rng, data position and the log) is saved atomically with Orbax, so rerunning the
 same command resumes exactly where it stopped. `--time-limit S` saves and stops after S seconds
-(exit 3: incomplete, rerun to continue), for machines lent in calls of 10 minutes.
+(exit 3: incomplete, rerun to continue), so a run can go on in time-boxed jobs.
 
 Writes to --out: run.json (the arguments and the data's fingerprint a rerun must match),
 train_state/ (Orbax CheckpointManager), checkpoint/ (the policy: what `--policy bc:OUT` loads; at
