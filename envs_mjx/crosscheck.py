@@ -65,7 +65,7 @@ import numpy as np
 from envs_mjx import cli, libero_data, reference
 
 # MJX-Warp's contact and constraint buffers sized for LIBERO's scenes: the replay's.
-from envs_mjx.replay import NACONMAX, NJMAX  # noqa: E402
+from envs_mjx.replay import NACONMAX, NJMAX, warp_model  # noqa: E402
 
 
 def model_check(suite: str, task: int, init: int, substeps: int, workdir: pathlib.Path) -> dict:
@@ -96,7 +96,7 @@ def model_check(suite: str, task: int, init: int, substeps: int, workdir: pathli
         c4.append(d.qpos.copy())
     c4 = np.stack(c4)
 
-    mx = mjx.put_model(m, impl="warp")
+    mx = warp_model(m)
     dx = mjx.make_data(m, impl="warp", naconmax=NACONMAX, njmax=NJMAX)
     dx = dx.replace(
         time=jnp.asarray(state[0]), qpos=jnp.asarray(state[1 : 1 + m.nq]), qvel=jnp.asarray(state[1 + m.nq :])
@@ -176,7 +176,7 @@ def controller_check(suite: str, task: int, init: int, steps: int, workdir: path
         )
     cfg = osc.OSCConfig()
     consts = osc.model_consts(m, cfg)
-    mx = mjx.put_model(m, impl="warp")
+    mx = warp_model(m)
     dx = mjx.make_data(m, impl="warp", naconmax=NACONMAX, njmax=NJMAX)
     dx = dx.replace(
         time=jnp.asarray(state[0]), qpos=jnp.asarray(state[1 : 1 + m.nq]), qvel=jnp.asarray(state[1 + m.nq :])

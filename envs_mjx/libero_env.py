@@ -85,7 +85,7 @@ from envs_mjx import (
     rotations,
     suites,
 )
-from envs_mjx.replay import NACONMAX, NJMAX, check_assets
+from envs_mjx.replay import BOX_BOX, NACONMAX, NJMAX, check_assets, warp_model
 
 __all__ = [
     "LiberoConfig",
@@ -118,6 +118,7 @@ class LiberoConfig:
     sampled_seed: int = 0  # init_states="sampled": episode e is the reset after env.seed(sampled_seed + e)
     naconmax: int = NACONMAX  # contacts per world (MJX-Warp's buffer is NACONMAX x worlds)
     njmax: int = NJMAX  # constraint rows per world
+    box_box: str = BOX_BOX[0]  # MJX-Warp's box-box contacts: C MuJoCo's ("primitive") or GJK ("convex")
     osc: osc.OSCConfig = osc.OSCConfig()
     obs: libero_obs.ObsConfig = libero_obs.ObsConfig()
 
@@ -294,7 +295,7 @@ class LiberoEnv:
         self.tables = libero_obs.tables(m, self.scene.objects, cfg.obs)
         self.goal = libero_predicates.build(m, self.scene.spec)
         # Overflow warnings are per-step host callbacks that stall the GPU (envs_mjx.env.Env).
-        self.mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
+        self.mx = warp_model(m, cfg.box_box).tree_replace({"opt._impl.warn_overflow": 0})
         self._renderers: dict[int, libero_obs.Renderer] = {}
         self._reset = self._per_device(self._reset_fn)
         self._step = self._per_device(self._step_fn)

@@ -670,8 +670,10 @@ def evaluate(m: mujoco.MjModel, goal: Goal, states: np.ndarray) -> dict[str, np.
     ``terms`` (S, G) bool, ``contacts`` (S, Q) bool, ``overflow`` () bool (contact buffer full)."""
     from mujoco import mjx
 
+    from envs_mjx.replay import warp_model
+
     n = len(states)
-    mx = mjx.put_model(m, impl="warp")
+    mx = warp_model(m)
     naconmax = NACON_PER_WORLD * n
     d = jax.vmap(lambda _: mjx.make_data(m, impl="warp", naconmax=naconmax, njmax=NJMAX))(jnp.arange(n))
     d = d.replace(

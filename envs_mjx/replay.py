@@ -53,8 +53,33 @@ from envs_mjx import cli, libero_data, reference
 #: MJX-Warp's contact buffer per world and constraint rows per world, sized for LIBERO's scenes
 #: (~210 contacts at an initial state of a compound-box object scene; smaller buffers drop contacts).
 NACONMAX, NJMAX = 256, 1024
+#: How MJX-Warp finds box-box contacts (LIBERO's objects are compounds of boxes): "primitive", its
+#: analytic box-box clipping, which gives each touching pair the contact polygon's corners (up to 8)
+#: as C MuJoCo's mjc_BoxBox does; "convex", its default GJK/EPA, one or two points per pair.
+BOX_BOX = ("primitive", "convex")
 #: What to run when LIBERO's assets or robosuite's models are not in the cache.
 FETCH_ASSETS = "python -m envs_mjx.libero_data --assets and python -m envs_mjx.libero_data --robot"
+
+
+def warp_model(m, box_box: str = "primitive"):
+    """LIBERO's model on MJX-Warp (`mjx.put_model(m, impl="warp")`), box-box contacts as `box_box`
+    says (`BOX_BOX`; `m` itself is left as it was). "primitive" is what C MuJoCo, and so the
+    original LIBERO, computes: with "convex", a bowl dropped onto LIBERO-Spatial task 5's ramekin
+    meets it with half of C MuJoCo's contact points and bounces off another way (8.8e-2 apart in
+    qpos after 250 substeps from LIBERO's initial state 0, against 3.6e-5 with "primitive"; MJX-Warp
+    selects its box-box routine by MuJoCo's NATIVECCD disable flag, which it otherwise ignores)."""
+    import mujoco
+    from mujoco import mjx
+
+    if box_box not in BOX_BOX:
+        raise ValueError(f"box_box {box_box!r}; choose from {', '.join(BOX_BOX)}")
+    flags = m.opt.disableflags
+    if box_box == "primitive":
+        m.opt.disableflags = flags | mujoco.mjtDisableBit.mjDSBL_NATIVECCD
+    try:
+        return mjx.put_model(m, impl="warp")
+    finally:
+        m.opt.disableflags = flags
 
 
 def _scene(suite: str, task: int):
@@ -112,7 +137,6 @@ class Replay:
 
     def __init__(self, model, objects, nworld: int = 1, spec=None, render: bool = True, osc_cfg=None, obs_cfg=None):
         import jax
-        from mujoco import mjx
 
         from envs_mjx import libero_obs, osc
 
@@ -121,7 +145,7 @@ class Replay:
         self.obs_cfg = obs_cfg or libero_obs.ObsConfig()
         self.consts = osc.model_consts(model, self.osc_cfg)
         self.tables = libero_obs.tables(model, objects, self.obs_cfg)
-        self.mx = mjx.put_model(model, impl="warp")
+        self.mx = warp_model(model)
         self._success = _success_hook(model, spec) if spec is not None else None
         self.renderer = libero_obs.Renderer(model, nworld, self.obs_cfg) if render else None
         self._reset = jax.jit(self._reset_fn)

@@ -7,6 +7,7 @@
     python -m eval.bench policy --transport inprocess --batch 1024 --iters 20 [--policy noop]
     python -m eval.bench policy --transport websocket --batch 64 --connections 8 [--policy noop]
     python -m eval.bench verifier [--batch 1] [--calls 1000] [--model gru] [--checkpoint runs/object]
+    python -m eval.bench bctrain --batch 128 --image-size 112 --steps 50 [--model-config '{"hidden": 256}']
 
 `env`: batched env steps per second with random LIBERO actions. --render policy adds both policy
 cameras at 256x256 every 5 steps (the replan interval); --render schedule adds, on top, both
@@ -18,6 +19,12 @@ count: throughput(D) / (D / D0 x throughput(D0)).
 `policy`: frozen-policy transport, `infer_batch` over B openpi LIBERO observations (two 224x224x3
 images, state (8,), prompt), in-process or through our websocket server on 127.0.0.1 (run in this
 process, so client and server share the CPU). Prints requests/s, p50/p95 batch latency, JSON last.
+
+`bctrain`: training steps per second of the learned policy (`corrector.policy.bc`, the default
+network unless --model-config) as `train.policy` runs them: each step a host batch of --batch
+samples (two views at --image-size px, uint8, state, prompt tokens, a 10 x 7 chunk) gathered from a
+host array and fed to the jitted AdamW step with random shifts; after --warmup steps, --steps timed
+ones (synchronised at the end). Weights and pixel values do not change the cost.
 
 `verifier`: one online step of the Learned Verifier (carry in, risk and stage probabilities on the
 host) for B environments, p50/p95 over --calls calls after a warm-up; from features, and from the
@@ -152,6 +159,7 @@ def bench_libero(
     profile: bool,
     arm_dynamics: str = "tree",
     policy_samples: int | None = None,
+    box_box: str = "primitive",
 ) -> dict:
     """Env steps/s on LIBERO's own scene (``envs_mjx.libero_scene``): LIBERO's initial states
     (episode e from state e mod 50), random OSC_POSE actions through ``envs_mjx.osc.step`` (25
@@ -159,7 +167,7 @@ def bench_libero(
     ``profile``, also the time of the step's parts over the same batch: one ``mjx.forward``, one
     ``mjx.step`` (its own forward + integration), the controller maths, each x25 per env step.
     ``policy_samples``: samples per pixel and axis of the policy views (default LIBERO's 2 x 2;
-    the verifier views take 1)."""
+    the verifier views take 1). ``box_box``: MJX-Warp's box-box contacts (``replay.warp_model``)."""
     import numpy as np
     from mujoco import mjx
 
@@ -170,8 +178,9 @@ def bench_libero(
     states = states[np.arange(worlds) % len(states)]
     cfg = osc.OSCConfig(arm_dynamics=arm_dynamics)
     consts = osc.model_consts(m, cfg)
-    mx = mjx.put_model(m, impl="warp").tree_replace({"opt._impl.warn_overflow": 0})
-    from envs_mjx.replay import NACONMAX, NJMAX  # LIBERO's scenes' contact buffers, per world
+    from envs_mjx.replay import NACONMAX, NJMAX, warp_model  # LIBERO's scenes' contact buffers, per world
+
+    mx = warp_model(m, box_box).tree_replace({"opt._impl.warn_overflow": 0})
 
     @jax.jit
     def reset(states):
@@ -235,6 +244,7 @@ def bench_libero(
         "steps": steps,
         "render": render,
         "settings": {k: v for k, v in settings.items() if v is not None} or "LIBERO's",
+        "box_box": box_box,
         "arm_dynamics": arm_dynamics,
         "policy_samples_per_pixel": obs_cfg.samples_per_pixel if render != "none" else None,
         "env_steps_per_s": worlds * steps / wall,
@@ -380,6 +390,70 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
     }
 
 
+def bench_bc_train(batch: int, image_size: int, steps: int, warmup: int, model_config: str) -> dict:
+    import json
+
+    import numpy as np
+    from flax import nnx
+
+    from corrector.policy import bc
+    from train import policy as train_policy
+
+    bcfg = bc.BCConfig.from_dict(json.loads(model_config))
+    bc.view_pool(image_size, bcfg.image_size, bcfg.pool)  # ValueError for a size the network does not take
+    cfg = train_policy.TrainConfig(batch=batch, steps=steps + warmup)
+    model = bc.BCModel(bcfg, vocab_size=256, rngs=nnx.Rngs(0))
+    optimizer = train_policy.optimizer_for(model, cfg)
+    rng = np.random.default_rng(0)
+    pool = 4 * batch  # a host array to gather from, as train.policy gathers from the demos
+    views = [rng.integers(0, 256, (pool, image_size, image_size, 3), dtype=np.uint8) for _ in range(2)]
+    tokens = rng.integers(1, 256, (pool, 24)).astype(np.int32)
+    tokens = np.pad(tokens, ((0, 0), (0, bcfg.max_tokens - 24)))
+    state = rng.standard_normal((pool, 8)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (pool, bcfg.chunk, 7)).astype(np.float32)
+    shift = round(cfg.shift * image_size / bcfg.image_size)
+    key = jax.random.PRNGKey(0)
+    train_step = train_policy.stepper(model, optimizer)
+
+    def step(i, key):
+        f = np.random.default_rng(i).integers(0, pool, batch)
+        b = {
+            "images_agent": views[0][f],
+            "images_wrist": views[1][f],
+            "state": state[f],
+            "tokens": tokens[f],
+            "actions": actions[f],
+            "mask": np.ones((batch, bcfg.chunk), np.float32),
+        }
+        return train_step(key, b, shift, cfg.gripper_weight)
+
+    t0 = time.perf_counter()
+    key, m = step(0, key)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    for i in range(1, warmup):
+        key, m = step(i, key)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for i in range(steps):
+        key, m = step(warmup + i, key)
+    jax.block_until_ready(m)
+    dt = time.perf_counter() - t0
+    return {
+        "bench": "bctrain",
+        "batch": batch,
+        "image_size": image_size,
+        "steps": steps,
+        "steps_per_s": steps / dt,
+        "samples_per_s": steps * batch / dt,
+        "step_ms": 1000 * dt / steps,
+        "compile_s": round(compile_s, 1),
+        "params": bc.count_params(model),
+        "model_config": bcfg.as_dict(),
+        "device_kind": jax.devices()[0].device_kind,
+    }
+
+
 def _add_privileged(obs: list[dict], rng) -> None:
     """Privileged keys for policies that declare needs_privileged (the stand-in VLA): LIBERO-Object
     task 0's geometry, the hand at its home pose, targets scattered on the floor."""
@@ -456,6 +530,8 @@ def _env_args(parser, steps: int):
 
 @cli.command
 def main(argv=None):
+    from envs_mjx.replay import BOX_BOX  # the box-box contact choices
+
     ap = cli.parser(__doc__)
     sub = ap.add_subparsers(dest="what", required=True)
     e = _env_args(sub.add_parser("env", help="env steps per second"), steps=200)
@@ -469,6 +545,12 @@ def main(argv=None):
     lb.add_argument("--ls-iterations", type=int, default=None, help="line-search iterations (LIBERO: 50)")
     lb.add_argument("--cone", default=None, choices=["elliptic", "pyramidal"], help="friction cone (LIBERO: elliptic)")
     lb.add_argument("--profile", action="store_true", help="also time forward / step / controller separately")
+    lb.add_argument(
+        "--box-box",
+        default="primitive",
+        choices=BOX_BOX,
+        help="MJX-Warp's box-box contacts: C MuJoCo's analytic ones (LIBERO's) or its GJK (envs_mjx.replay.warp_model)",
+    )
     lb.add_argument(
         "--arm-dynamics", default="tree", choices=["tree", "forward"], help="the controller's view of the arm (osc)"
     )
@@ -486,6 +568,12 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--connections", type=int, default=8, help="websocket connections in flight")
+    t = sub.add_parser("bctrain", help="training steps per second of the learned policy (train.policy's step)")
+    t.add_argument("--batch", type=int, default=128)
+    t.add_argument("--image-size", type=int, default=112, help="stored view size: 224, or 112 (train.demos' default)")
+    t.add_argument("--steps", type=int, default=50, help="timed steps")
+    t.add_argument("--warmup", type=int, default=5, help="untimed steps first (the first compiles)")
+    t.add_argument("--model-config", default="{}", help="JSON of BCConfig fields to change")
     v = sub.add_parser("verifier", help="latency of one online Learned Verifier step")
     v.add_argument("--model", default="gru", help="registered verifier variant (fresh weights)")
     v.add_argument("--checkpoint", default=None, help="a train.verifier checkpoint or run folder instead")
@@ -503,6 +591,18 @@ def main(argv=None):
             f"verifier {r['model']}, batch {r['batch']}: step p50 {r['step_p50_ms']:.3f} ms, p95 {r['step_p95_ms']:.3f} ms; "
             f"with featurizer p50 {r['with_features_p50_ms']:.3f} ms, p95 {r['with_features_p95_ms']:.3f} ms "
             f"({r['calls']} calls on {r['device_kind']})"
+        )
+        cli.emit(r)
+        return 0
+    if args.what == "bctrain":
+        if args.batch < 1 or args.steps < 1 or args.warmup < 1:
+            ap.error("--batch, --steps and --warmup must be >= 1")
+        with cli.bad_input():
+            r = bench_bc_train(args.batch, args.image_size, args.steps, args.warmup, args.model_config)
+        print(
+            f"bc training, batch {r['batch']} at {r['image_size']} px: {r['steps_per_s']:.1f} steps/s "
+            f"({r['samples_per_s']:,.0f} samples/s, {r['step_ms']:.1f} ms/step; compile {r['compile_s']} s; "
+            f"{r['params']:,} parameters) on {r['device_kind']}"
         )
         cli.emit(r)
         return 0
@@ -534,6 +634,7 @@ def main(argv=None):
                 args.profile,
                 args.arm_dynamics,
                 args.policy_samples,
+                args.box_box,
             )
             print(
                 f"{r['scene']} ({r['settings']}, arm {r['arm_dynamics']}), {n} worlds, render {r['render']}: {r['env_steps_per_s']:,.0f} env steps/s "

@@ -37,6 +37,8 @@ from eval import grid
 
 @cli.command
 def main(argv=None):
+    from envs_mjx.replay import BOX_BOX  # the box-box contact choices
+
     ap = cli.parser(__doc__)
     grid.add_arguments(ap)
     ap.add_argument("--max-steps", type=int, default=None, help="default: the suite's cap")
@@ -46,6 +48,13 @@ def main(argv=None):
     )
     ap.add_argument("--backend", choices=("port", "reference"), default="port", help="--scenes libero: where to run")
     ap.add_argument("--save-actions", default=None, metavar="DIR", help="--scenes libero: write executed actions")
+    ap.add_argument(
+        "--box-box",
+        default="primitive",
+        choices=BOX_BOX,
+        help="--scenes libero, port: MJX-Warp's box-box contacts, C MuJoCo's analytic ones (LIBERO's) or its GJK "
+        "(envs_mjx.replay.warp_model); default %(default)s",
+    )
     args = ap.parse_args(argv)
     if args.scenes == "libero":
         return libero_main(args)
@@ -120,11 +129,12 @@ def libero_main(args) -> int:
         if args.save_actions:
             out_dir = pathlib.Path(args.save_actions)
             out_dir.mkdir(parents=True, exist_ok=True)
-    cfg = libero_env.LiberoConfig()
+    cfg = libero_env.LiberoConfig(box_box=args.box_box)
     result = {
         "scenes": "libero",
         "suite": args.suite,
         "backend": args.backend,
+        **({"box_box": args.box_box} if args.backend == "port" else {}),
         "init_states": list(inits),
         "max_steps": steps,
         "device": str(jax.devices()[0]) if args.backend == "port" else "cpu (original LIBERO)",

@@ -212,3 +212,37 @@ def test_replay_writes_libero_names_and_starts_at_the_init_states_kinematics(tmp
     assert r["robot0_gripper_qpos"][2, 0] < r["robot0_gripper_qpos"][0, 0]
     # Collision geoms hidden, LIBERO's lighting: not a blank or saturated frame.
     assert 60 < r["init_agentview_image"].mean() < 150
+
+
+# LIBERO-Spatial task 5's ramekin landing (its wall segment g3 and the table, as C MuJoCo has them 66
+# substeps after LIBERO's initial state 0): a thin box tilted 8.6 deg, 2-3 mm into the table.
+WALL_ON_TABLE = """<mujoco><worldbody>
+  <geom name="table" type="box" size="0.5 0.6 0.025" pos="0 0 0.875"/>
+  <body pos="-0.23504 0.20071 0.91810" quat="-0.013410 -0.074587 -0.001054 0.997124"><freejoint/>
+    <geom name="wall" type="box" size="0.0026 0.00948 0.02085"/></body>
+</worldbody></mujoco>"""
+
+
+@pytest.mark.slow
+def test_warp_model_finds_c_mujocos_box_box_contacts_and_leaves_the_model_as_it_was():
+    """C MuJoCo's mjc_BoxBox gives the wall's four corners in the table; MJX-Warp's analytic
+    box-box ("primitive", LIBERO's) the same four at the same depths, its GJK ("convex") two."""
+    import jax
+    from mujoco import mjx
+
+    m = mujoco.MjModel.from_xml_string(WALL_ON_TABLE)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    c_depths = np.sort([d.contact[i].dist for i in range(d.ncon)])
+    flags = m.opt.disableflags
+    depths = {}
+    for box_box in replay.BOX_BOX:
+        mx = replay.warp_model(m, box_box)
+        assert m.opt.disableflags == flags  # the caller's model untouched
+        dx = jax.jit(mjx.forward)(mx, mjx.make_data(m, impl="warp", naconmax=16, njmax=64))
+        n = int(np.asarray(dx._impl.nacon).reshape(-1)[0])
+        depths[box_box] = np.sort(np.asarray(dx._impl.contact__dist)[:n])
+    assert len(c_depths) == 4 and np.allclose(depths["primitive"], c_depths, atol=1e-6)
+    assert len(depths["convex"]) == 2
+    with pytest.raises(ValueError, match="box_box 'gjk'; choose from primitive, convex"):
+        replay.warp_model(m, "gjk")
