@@ -291,11 +291,51 @@ def test_demos_with_nan_or_empty_episodes_are_refused_with_counts(tmp_path, caps
     small.agentview = small.agentview[:, :112, :112]
     write_demos(tmp_path / "s", [small], SUITE)
     with pytest.raises(
-        DemoError, match=r"demo_0: obs/agentview_rgb is uint8 \(2, 112, 112, 3\); expected \(T, 224, 224, 3\)"
+        DemoError, match=r"demo_0: obs/eye_in_hand_rgb is uint8 \(2, 224, 224, 3\); expected \(T, 112, 112, 3\)"
     ):
         read_demos(str(tmp_path / "s"), SUITE)
+    mixed = demo(MILK, t=2)
+    mixed.agentview, mixed.wrist = mixed.agentview[:, :112, :112], mixed.wrist[:, :112, :112]
+    write_demos(tmp_path / "m", [demo(KETCHUP, t=2), mixed], SUITE)
+    with pytest.raises(DemoError, match="views of 112 and 224 px; every demo of one training run needs the same size"):
+        read_demos(str(tmp_path / "m"), SUITE)
+    odd = demo(MILK, t=2)
+    odd.agentview, odd.wrist = odd.agentview[:, :100, :100], odd.wrist[:, :100, :100]
+    write_demos(tmp_path / "o", [odd], SUITE)
+    capsys.readouterr()
+    assert train_policy.main(args(tmp_path / "o", tmp_path / "out_o"), progress=False) == 2
+    err = capsys.readouterr().err
+    assert "views of 100 px; the policy takes 224 px (openpi's) or views average-pooled toward its working" in err
+    assert "resolution 16 px (224, 112, 32, 16 px" in err and not (tmp_path / "out_o").exists()
     with pytest.raises(FileNotFoundError, match="no demonstration folder"):
         read_demos(str(tmp_path / "none"), SUITE)
+
+
+def test_pooled_views_give_the_full_views_outputs_and_several_folders_read_as_one(tmp_path):
+    cfg = bc.BCConfig(**{**TINY, "channels": (8, 8), "strides": (2, 2)})
+    model = bc.BCModel(cfg, vocab_size=40, rngs=nnx.Rngs(0))
+    d = demo(KETCHUP, t=3)
+    tokens = np.tile(np.arange(1, 9, dtype=np.int32), (3, 1))
+    full = model(d.agentview, d.wrist, d.state, tokens)
+    for factor in (2, 7, 14):  # 112, 32 and 16 px: the working resolution
+        agent, wrist = bc.pooled_views(d.agentview, factor), bc.pooled_views(d.wrist, factor)
+        assert agent.shape == (3, 224 // factor, 224 // factor, 3) and agent.dtype == np.uint8
+        part = model(agent, wrist, d.state, tokens)
+        for a, b in zip(full, part):  # the pooled views are rounded to uint8: 0.5 of 255 at most
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=0.05)
+    with pytest.raises(ValueError, match="views of 56 px; the policy takes 224 px"):
+        model(d.agentview[:, :56, :56], d.wrist[:, :56, :56], d.state, tokens)
+    a, b = demo(KETCHUP, t=3), demo(MILK, t=4, seed=1)
+    a.attrs, b.attrs = {"task": 0, "episode": 5}, {"task": 0, "episode": 5}  # one name, two processes
+    write_demos(tmp_path / "a", [a], SUITE)
+    write_demos(tmp_path / "b", [b], SUITE)
+    both = read_demos(f"{tmp_path / 'a'},{tmp_path / 'b'}", SUITE)
+    assert both.offsets.tolist() == [0, 3, 7] and both.prompts == [KETCHUP, MILK]
+    assert both.names == [f"{tmp_path / 'a'}/shard_00000.hdf5/demo_0", f"{tmp_path / 'b'}/shard_00000.hdf5/demo_0"]
+    assert len(set(both.groups)) == 2  # episodes of different folders stay apart in the split
+    assert both.fingerprint != read_demos(str(tmp_path / "a"), SUITE).fingerprint
+    with pytest.raises(DemoError, match="names a folder twice"):
+        read_demos(f"{tmp_path / 'a'},{tmp_path / 'a'}", SUITE)
 
 
 def test_demo_round_trip_and_chunk_targets(tmp_path):

@@ -1,9 +1,14 @@
 """train.demos: the expert's demonstrations for train.policy. Fast: the prompt segments from the
 teacher's outputs, the per-episode draws and noise, bad input. Slow (one generation on LIBERO-Object
-task 0, 2 worlds, 40 steps, one target-shift episode and one nominal): the files train.policy
-reads, labels that are the expert's clean actions on the executed (noised) trajectory, recovery
-segments with the teacher's directive, a rerun that adds nothing, and train.policy on the result."""
+task 0: 3 episodes of 40 steps streamed through 2 worlds, two target-shift episodes and one
+nominal, killed while writing its second shard and rerun): the files train.policy reads, labels
+that are the expert's clean actions on the executed (noised) trajectory, recovery segments with the
+teacher's directive, an episode refilled into a world equal to it run from the batch's start, a
+resume that streams only the episodes missing, a rerun that adds nothing, and train.policy on the
+result."""
 
+import contextlib
+import io
 import json
 import os
 
@@ -14,6 +19,7 @@ import pytest
 from corrector import prompts
 from corrector.stages import Stage
 from corrector.teacher import RECOVERY_STAGE, Failure
+from envs_mjx import cli
 from train import demos
 from train import policy as train_policy
 
@@ -23,8 +29,10 @@ INSTRUCTION = "pick up the alphabet soup and place it in the basket"  # LIBERO-O
 TINY = {"pool": 14, "channels": [8, 8], "strides": [2, 2], "groups": 4, "keypoints": 4, "embed": 16, "text_layers": 1,
         "text_heads": 2, "state_hidden": 8, "hidden": 32}  # fmt: skip
 STEPS = 40  # the expert's reach on task 0 takes ~20 steps: a shift and the re-approach fit
-ARGS = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:2", "--worlds", "2", "--max-steps", str(STEPS),
+# Episodes 0 and 2 get a target shift (positions 0 and 2: (j x golden ratio) mod 1 < 0.5), 1 none.
+ARGS = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:3", "--worlds", "2", "--max-steps", str(STEPS),
         "--kinds", "target_shift", "--recovery-fraction", "0.5", "--keep-failed"]  # fmt: skip
+FIRST, SECOND = "task00_part0000.hdf5", "task00_part0001.hdf5"
 
 
 # ---- labels, draws, noise (no simulation) ---------------------------------------------------------
@@ -136,36 +144,76 @@ def test_a_folder_of_other_settings_or_another_writer_is_refused_untouched(tmp_p
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demos") / "object"
+    """The generation: episodes 0 and 1 start in worlds 0 and 1 and end together at the cap, then
+    episode 2 refills world 0 while world 1 idles. The run is killed (Ctrl-C) as it writes its
+    second shard, after the first (episodes 0, 1); that shard, episode 2 as the refilled world ran
+    it, goes to a side folder instead. The rerun then streams episode 2 alone, from the batch's
+    start. -> {out, argv, side, killed (exit status), shards (names the killed run wrote), after_kill
+    (manifest and first shard's bytes and mtime then), summary (the rerun's JSON line)}."""
+    root = tmp_path_factory.mktemp("demos")
+    out, side = root / "object", root / "refilled"
     argv = ARGS + ["--out", str(out)]
-    assert demos.main(argv, progress=False) == 0
-    return out, argv
+    write, shards = demos.write_demos, []
+
+    def killed_at_second(folder, shard_demos, suite, shard=None, info=None):
+        shards.append(shard)
+        if len(shards) == 1:
+            return write(folder, shard_demos, suite, shard=shard, info=info)
+        write(str(side), shard_demos, suite, shard=shard, info=info)
+        raise KeyboardInterrupt
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(demos, "write_demos", killed_at_second)
+        killed = demos.main(argv, progress=False)
+    after_kill = {
+        "files": sorted(os.listdir(out)),
+        "manifest": json.loads((out / "manifest.json").read_text()),
+        "first": (out / FIRST).read_bytes(),
+        "mtime": os.path.getmtime(out / FIRST),
+    }
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert demos.main(argv, progress=False) == 0
+    summary = json.loads(stdout.getvalue().strip().splitlines()[-1])
+    return {"out": out, "argv": argv, "side": side, "killed": killed, "shards": shards, "after_kill": after_kill,
+            "summary": summary}  # fmt: skip
 
 
-def _episodes(out):
-    """{episode: [demo groups' (attrs, datasets) in segment order]} of the folder's one shard."""
+def _episodes(out, shard=None):
+    """{episode: [demo groups' (attrs, datasets) in segment order]} of the folder's shards (or one)."""
     eps: dict[int, list] = {}
-    with h5py.File(out / "task00_batch0000.hdf5") as f:
-        for name in f["data"]:
-            g = f["data"][name]
-            keys = ("obs/state", "actions", "executed_actions", "labels/stage", "labels/failure", "labels/t")
-            rows = {k.removeprefix("obs/"): g[k][()] for k in keys}
-            eps.setdefault(int(g.attrs["episode"]), []).append((dict(g.attrs), rows))
+    names = [shard] if shard else json.loads((out / "manifest.json").read_text())["shards"]
+    for shard_name in names:
+        with h5py.File(out / shard_name) as f:
+            for name in f["data"]:
+                g = f["data"][name]
+                keys = ("obs/state", "obs/agentview_rgb", "obs/eye_in_hand_rgb", "actions", "executed_actions",
+                        "labels/stage", "labels/failure", "labels/t")  # fmt: skip
+                rows = {k.removeprefix("obs/"): g[k][()] for k in keys}
+                eps.setdefault(int(g.attrs["episode"]), []).append((dict(g.attrs), rows))
     return {e: sorted(v, key=lambda x: x[0]["segment"]) for e, v in eps.items()}
 
 
 @pytest.mark.slow
 @pytest.mark.needs_assets
 def test_generated_demos_are_what_train_policy_reads(generated):
-    out, _ = generated
+    out = generated["out"]
     d = train_policy.read_demos(str(out), SUITE)
-    assert d.agent.shape[1:] == (224, 224, 3) and d.agent.std() > 5 and d.wrist.std() > 5  # rendered views
-    assert len(d.state) == 2 * STEPS  # --keep-failed: both 40-step episodes, every step once
+    assert d.agent.shape[1:] == (112, 112, 3) and d.agent.std() > 5 and d.wrist.std() > 5  # rendered views
+    assert len(d.state) == 3 * STEPS  # --keep-failed: the three 40-step episodes, every step once
     man = json.loads((out / "manifest.json").read_text())
-    assert man["generator"]["by"] == "train.demos" and man["generator"]["dart"] == 0.1
-    entry = man["shards"]["task00_batch0000.hdf5"]
-    assert entry["episodes"] == [0, 1] and entry["kinds"] == ["target_shift", "nominal"]
-    for e, segs in _episodes(out).items():
+    assert (
+        man["generator"]["by"] == "train.demos"
+        and man["generator"]["dart"] == 0.1
+        and man["generator"]["image_size"] == 112
+    )
+    assert sorted(man["shards"]) == [FIRST, SECOND]  # one per --worlds (2) episodes ended, one for the rest
+    first, second = man["shards"][FIRST], man["shards"][SECOND]
+    assert first["episodes"] == [0, 1] and first["kinds"] == ["target_shift", "nominal"]
+    assert second["episodes"] == [2] and second["kinds"] == ["target_shift"] and second["episode_steps"] == [STEPS]
+    eps = _episodes(out)
+    assert sorted(eps) == [0, 1, 2]
+    for e, segs in eps.items():
         t = np.concatenate([rows["labels/t"] for _, rows in segs])
         np.testing.assert_array_equal(t, np.arange(STEPS))  # the demos tile the episode in order
         assert [a["t0"] for a, _ in segs] == [rows["labels/t"][0] for _, rows in segs]
@@ -180,7 +228,7 @@ def test_labels_are_the_experts_clean_actions_and_the_env_executed_them_plus_the
 
     from envs_mjx import expert, libero_expert
 
-    out, argv = generated
+    out, argv = generated["out"], generated["argv"]
     eps = _episodes(out)
     label = np.stack([np.concatenate([r["actions"] for _, r in eps[e]]) for e in (0, 1)], 1)  # (T, 2, 7)
     executed = np.stack([np.concatenate([r["executed_actions"] for _, r in eps[e]]) for e in (0, 1)], 1)
@@ -215,13 +263,11 @@ def test_labels_are_the_experts_clean_actions_and_the_env_executed_them_plus_the
 @pytest.mark.slow
 @pytest.mark.needs_assets
 def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(generated):
-    out, _ = generated
-    eps = _episodes(out)
-    with h5py.File(out / "task00_batch0000.hdf5") as f:
-        prompt = {(int(g.attrs["episode"]), int(g.attrs["segment"])): g.attrs["prompt"] for g in f["data"].values()}
+    eps = _episodes(generated["out"])
+    prompt = {(e, a["segment"]): a["prompt"] for e, segs in eps.items() for a, _ in segs}
     assert all(prompt[(1, a["segment"])] == INSTRUCTION for a, _ in eps[1] if not a["failure"])
     recovering = [(e, k) for e, segs in eps.items() for k, (a, _) in enumerate(segs) if a["failure"]]
-    assert (0, 1) in recovering  # the shifted episode: nominal, then the re-approach
+    assert (0, 1) in recovering and (2, 1) in recovering  # the shifted episodes: nominal, then the re-approach
     for e, k in recovering:
         attrs, rows = eps[e][k]
         before = eps[e][k - 1][1]
@@ -234,29 +280,67 @@ def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(ge
         assert (rows["labels/stage"][:-1] <= stage).all()
         if k + 1 < len(eps[e]) and not eps[e][k + 1][0]["failure"]:
             assert rows["labels/stage"][-1] > stage  # closed by progress, not by the horizon
-    assert eps[0][1][0]["failure"] == "target_moved" and eps[0][1][0]["recovery_stage"] == "approach"
+    for e in (0, 2):
+        assert eps[e][1][0]["failure"] == "target_moved" and eps[e][1][0]["recovery_stage"] == "approach"
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_a_run_killed_between_shards_resumes_with_the_missing_episodes_only(generated):
+    out, kill = generated["out"], generated["after_kill"]
+    # Killed as it wrote its second shard: the first on disk and in the manifest, nothing half-written.
+    assert generated["killed"] == cli.EXIT_INTERRUPTED and generated["shards"] == [FIRST, SECOND]
+    assert kill["files"] == ["manifest.json", FIRST] and list(kill["manifest"]["shards"]) == [FIRST]
+    assert kill["manifest"]["shards"][FIRST]["episodes"] == [0, 1]
+    # The rerun streamed episode 2 alone, into a shard of the next name; the first is untouched.
+    summary = generated["summary"]
+    assert summary["written"] == 1 and summary["skipped"] == 2 and summary["episodes"] == 3 and summary["shards"] == 2
+    assert (out / FIRST).read_bytes() == kill["first"] and os.path.getmtime(out / FIRST) == kill["mtime"]
+    shards = json.loads((out / "manifest.json").read_text())["shards"]
+    assert shards[FIRST] == kill["manifest"]["shards"][FIRST] and shards[SECOND]["episodes"] == [2]
+    assert sorted(os.listdir(out)) == ["manifest.json", FIRST, SECOND]
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_an_episode_refilled_into_a_world_equals_it_run_from_the_batch_start(generated):
+    # Episode 2 as the killed run streamed it (world 0 refilled at step 40, world 1 idle beside it)
+    # and as the rerun ran it (world 0 from the batch's start): its own noise, step count and
+    # perturbation timing (the shift fires again: world 0's last episode had fired its own).
+    refilled = _episodes(generated["side"], SECOND)[2]
+    fresh = _episodes(generated["out"], SECOND)[2]
+    assert [a for a, _ in refilled] == [a for a, _ in fresh]  # prompts, segments, kind, outcome, steps
+    assert fresh[0][0]["kind"] == "target_shift" and fresh[0][0]["outcome"] == "applied" and len(fresh) >= 2
+    for (_, a), (_, b) in zip(refilled, fresh):
+        for k in ("labels/stage", "labels/failure", "labels/t"):
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        # MJX-Warp's float32 rounding depends on the batch (world 1 idles beside one, runs beside the other).
+        for k in ("state", "actions", "executed_actions"):
+            np.testing.assert_allclose(a[k], b[k], atol=1e-4, err_msg=k)
+        for k in ("agentview_rgb", "eye_in_hand_rgb"):
+            assert np.abs(a[k].astype(int) - b[k]).mean() < 0.5, k
 
 
 @pytest.mark.slow
 @pytest.mark.needs_assets
 def test_a_rerun_adds_nothing(generated, capsys):
-    out, argv = generated
-    shard = out / "task00_batch0000.hdf5"
-    manifest, mtime = (out / "manifest.json").read_bytes(), os.path.getmtime(shard)
+    out, argv = generated["out"], generated["argv"]
+    manifest, mtimes = (out / "manifest.json").read_bytes(), [os.path.getmtime(out / s) for s in (FIRST, SECOND)]
     capsys.readouterr()
     assert demos.main(argv, progress=False) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["written"] == 0 and summary["skipped"] == 1 and summary["episodes"] == 2
-    assert summary["steps"] == 2 * STEPS and summary["recovery_segments"].get("approach", 0) >= 1
+    assert summary["written"] == 0 and summary["skipped"] == 3 and summary["episodes"] == 3
+    assert summary["steps"] == 3 * STEPS and summary["recovery_segments"].get("approach", 0) >= 2
     assert summary["bytes_per_step"] > 0
-    assert (out / "manifest.json").read_bytes() == manifest and os.path.getmtime(shard) == mtime
-    assert sorted(os.listdir(out)) == ["manifest.json", "task00_batch0000.hdf5"]
+    assert (out / "manifest.json").read_bytes() == manifest
+    assert [os.path.getmtime(out / s) for s in (FIRST, SECOND)] == mtimes
+    assert sorted(os.listdir(out)) == ["manifest.json", FIRST, SECOND]
 
 
 @pytest.mark.slow
 @pytest.mark.needs_assets
 def test_train_policy_trains_on_them(generated, tmp_path, capsys):
-    out, _ = generated
+    out = generated["out"]
     run = ["--suite", SUITE, "--data", str(out), "--out", str(tmp_path / "run"), "--model-config", json.dumps(TINY),
            "--steps", "2", "--batch", "4", "--eval-every", "2", "--save-every", "2", "--val-fraction", "0.25"]  # fmt: skip
     capsys.readouterr()

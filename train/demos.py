@@ -1,5 +1,5 @@
 """Demonstrations for the learned prompt-following policy (`train.policy`): the privileged expert on
-LIBERO's scenes, batched over worlds, with DART noise and recovery segments.
+LIBERO's scenes, streamed through a batch of worlds, with DART noise and recovery segments.
 
     python -m train.demos --suite libero_object --out data/demos/object
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
@@ -20,6 +20,18 @@ goal first holds, or at the step cap (openpi's, `LiberoEnv.max_steps`; a recover
 `DemoConfig.horizon` more for its detour; `--max-steps` sets one cap for all). Only episodes that
 succeed are written (`--keep-failed` writes the others too, marked `success` False: for
 inspection); the summary counts the rest.
+
+A task's episodes (`plan`: the initial states, once per repeat) stream through one batch of
+`--worlds` worlds (`run_stream`): a world whose episode ended takes the task's next one, its env,
+expert, teacher and perturbation state, noise key and step count started afresh (the batch's
+`env.reset`, the refilled worlds picked from it by mask) while the other worlds run on. A refill
+resets the whole batch, so it waits until `REFILL_AT` of the worlds are idle (or the episodes left
+fit); worlds with none left hold still, unrecorded, until the task's last episode ends. An
+episode's draws, noise (keyed by its own step) and perturbation timing are its own, so its
+content is a function of (seed, task, episode), whichever world and step it starts at, up to
+MJX-Warp's batch-dependent float32 rounding (~1e-6 per step), which can part a borderline episode
+(and a shift applied in another world at the same step: perturb's forward of every world
+recomputes that step's observation in all of them).
 
 DART noise (Laskey et al. 2017). The env executes clip(expert action + eps, -1, 1), eps ~ N(0,
 sigma^2) on the six arm dimensions (`--dart` sigma in action units: x 0.05 m, x 0.5 rad per step),
@@ -59,24 +71,34 @@ bare instruction. Events in nominal episodes (a grasp missed under the noise) ar
 way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
 with one prompt (attrs `episode`, `segment`, `t0` tie them together).
 
-Layout (`train.policy.write_demos`: one HDF5 shard per batch of `--worlds` episodes of one task,
-written atomically, then the manifest):
+Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
+ended, and one for its rest, written atomically, then the manifest):
 
-    <out>/manifest.json  {"format", "suite", "generator": {settings}, "shards": {"task03_batch0000.hdf5":
+    <out>/manifest.json  {"format", "suite", "generator": {settings}, "shards": {"task03_part0000.hdf5":
                           {"demos", "steps", "task", "episodes", "success", "kept", "episode_steps", "kinds",
                            "outcomes", "events", "recovery_segments", "recovery_steps", "seconds"}}}
       data/demo_<i>/ attrs: prompt, task, task_name, episode, init_state, seed, dart, kind, outcome,
                             success, episode_steps, segment, t0, failure, recovery_stage
-        obs/agentview_rgb, obs/eye_in_hand_rgb (T, 224, 224, 3) uint8 (as env.observe(images="policy"))
+        obs/agentview_rgb, obs/eye_in_hand_rgb (T, S, S, 3) uint8: as env.observe(images="policy"),
+                            S = --image-size: 112 (default) pooled to the policy's working resolution
+                            on the device (`bc.pooled_views`), 224 as sent
         obs/state (T, 8) float32   actions (T, 7) float32: the expert's clean labels
         executed_actions (T, 7) float32   labels/stage (T,) int8, labels/failure (T,) int8: the
         teacher's stage and event after each step's action   labels/t (T,) int32: step in the episode
 
-Images are gzip-compressed one frame per chunk (write_demos): ~171 KB per step for both views
-(of 301 KB raw; LIBERO-Object task 0: the floor's wood texture leaves gzip little to take). A rerun of the same command skips the
-shards in the manifest and never writes one twice; a folder made with other settings is refused.
-Prints one JSON line last: episodes, kept, failed, steps, recovery segments per stage, bytes and
-bytes per step over the folder, seconds of this run.
+A shard holds the next `--worlds` episodes to end, its entry lists them in the task's order
+(`seconds`: the stream's time since the task's previous shard). Images are gzip-compressed one
+frame per chunk (write_demos): at 224 px ~171 KB per step for both views (of 301 KB raw;
+LIBERO-Object task 0: the floor's wood texture leaves gzip little to take), at 112 px a quarter of
+that.
+
+Resume. A rerun of the same command reads the manifest and streams only the episodes of each task
+that no shard of it lists, numbering its shards on from the task's last: no name is reused and no
+episode written twice, and a killed run loses only the episodes in flight and those ended since
+its last shard. A folder made with other settings is refused. Prints one JSON line last:
+episodes, kept, failed, steps, recovery segments per stage, bytes and bytes per step over the
+folder; `written`, the episodes this run streamed, `skipped`, those the folder held already;
+seconds of this run.
 """
 
 from __future__ import annotations
@@ -96,17 +118,26 @@ from flax import struct
 from tqdm import tqdm
 
 from corrector import prompts, teacher
+from corrector.policy import bc
 from corrector.stages import Stage
 from corrector.teacher import Failure, observable_events
 from envs_mjx import cli, expert, libero_data, libero_env, libero_expert, perturb, replay, suites, warp_graphs
+from envs_mjx.env import select_worlds
 from train.policy import FORMAT, MANIFEST, Demo, write_demos
 
 KINDS = ("nominal", "target_shift", "grasp_shift", "drop", "goal_shift")
 NOMINAL, TARGET_SHIFT, GRASP_SHIFT, DROP, GOAL_SHIFT = range(len(KINDS))
 GOLDEN = 0.6180339887  # low-discrepancy sequence: which of a task's episodes get a perturbation
 NEVER = 2**30  # a perturb schedule step that never comes
+# perturb's condition of each of KINDS: the shifts are perturb's, the drop is this module's own
+CONDITIONS = ("clean", "target_shift", "target_shift", "clean", "goal_shift")
+# Share of the worlds idle that makes a refill. A refill resets the whole batch (openpi's 10 wait
+# steps of every world, unrendered: about R = 2 of its env steps); waiting for k of N worlds idles
+# about k / 2 per step. The sum is least at k / N = sqrt(2 R / L) for episodes of L ~ 150 steps.
+REFILL_AT = 0.15
 GENERATOR = "train.demos"
-_GENERATORS: dict = {}  # the compiled task being generated, reused across its batches and reruns
+IMAGE_SIZES = (bc.IMAGE_SHAPE[0], bc.IMAGE_SHAPE[0] // bc.BCConfig().pool)  # 224 as sent, 112 working
+_GENERATORS: dict = {}  # the compiled task being generated, reused by a rerun
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +149,8 @@ class DemoConfig:
     inits: tuple[int, ...] = tuple(range(50))  # LIBERO's initial states (or sampled placements)
     repeats: int = 1  # episodes per initial state (other noise and perturbation draws)
     placements: str = "libero"  # "libero": LIBERO's initial states; "sampled": seeded placements
-    worlds: int = 64  # episodes per batch and shard
+    worlds: int = 64  # worlds in flight; episodes per shard
+    image_size: int = 112  # stored views [px]: 224 as sent, or the policy's working resolution
     dart: float = 0.1  # sigma of the arm noise [action units]; the protocol's action noise is 0.1
     recovery_fraction: float = 0.3
     kinds: tuple[str, ...] = KINDS[1:]  # perturbations a recovery episode draws from
@@ -243,8 +275,8 @@ def segments(failure, stage, recovery, horizon: int) -> list[Segment]:
 
 
 class Generator:
-    """One task's compiled env (`nworld` worlds), expert, rule teacher and perturbations, and the
-    jitted step of all of them (`tick`)."""
+    """One task's compiled env (`nworld` worlds), expert, rule teacher and perturbations, the
+    jitted step of all of them (`tick`) and the start of episodes in some worlds (`begin`, `pick`)."""
 
     def __init__(self, suite: str, task: int, nworld: int, placements: str, cfg: DemoConfig):
         self.cfg = cfg
@@ -267,23 +299,31 @@ class Generator:
         # its captured graphs only on reused buffers. (The teacher's state shares buffers with the
         # privileged view it was made from, so neither is.)
         self.tick = jax.jit(self._tick, donate_argnums=(0, 1))
+        self.begin = jax.jit(self._begin)
+        # A refill: the refilled worlds' (carry, schedule) from `begin`'s, the others' kept. The old
+        # ones are donated, so the result reuses their buffers (the graphs `tick` captured replay).
+        self.pick = jax.jit(select_worlds, donate_argnums=(2,))
+        # The views as stored: pooled to the policy's working resolution on the device (before the
+        # copy to the host) where --image-size asks for it.
+        factor = bc.IMAGE_SHAPE[0] // cfg.image_size
+        self.store = jax.jit(lambda v: bc.pooled_views(v, factor)) if factor > 1 else (lambda v: v)
 
     def kinds(self, wanted: tuple[str, ...]) -> tuple[str, ...]:
         """The perturbation kinds of `wanted` this task allows."""
         return tuple(k for k in self.allowed if k in wanted)
 
-    def start(self, episodes: np.ndarray, draws: Draws, keys: np.ndarray):
-        """The worlds' first states -> ((env state, expert state, teacher state, perturb events,
-        triggers, privileged): what `tick` carries, perturb's schedule or None)."""
-        env, n = self.env, self.env.nworld
-        state = env.reset(np.asarray(episodes))
-        priv = env.privileged(state)
+    def _begin(self, state, kind, share, close_at, height, keys):
+        """The carry of worlds that start episodes from `state` (env.reset's), their draws (N,)
+        (`Draws`' fields) and keys (N, 2) -> ((env state, expert state, teacher state, perturb
+        events, triggers, privileged): what `tick` carries, perturb's schedule or None)."""
+        n = kind.shape[0]
+        priv = self.env.privileged(state)
         tgt = priv.obj_pos[:, self.target]
         trig = Triggers(
-            kind=jnp.asarray(draws.kind),
-            share=jnp.asarray(draws.share),
-            close_at=jnp.asarray(draws.close_at),
-            height=jnp.asarray(draws.height),
+            kind=kind,
+            share=share,
+            close_at=close_at,
+            height=height,
             rest_z=tgt[:, 2].astype(jnp.float32),
             reach0=jnp.linalg.norm(priv.eef_pos[:, :2] - tgt[:, :2], axis=-1),
             carry0=jnp.full(n, -1.0, jnp.float32),
@@ -292,16 +332,14 @@ class Generator:
         )
         sched = ev = None
         if self.pert is not None:
-            shifts = np.isin(draws.kind, (TARGET_SHIFT, GRASP_SHIFT))
-            names = np.where(shifts, "target_shift", np.where(draws.kind == GOAL_SHIFT, "goal_shift", "clean"))
-            cond = jnp.asarray([perturb.condition_index(c) for c in names])
-            sched_keys = perturb.schedule_keys(jnp.asarray(keys))
-            sched = self.pert.schedule(sched_keys, cond)
+            cond = jnp.asarray([perturb.condition_index(c) for c in CONDITIONS], jnp.int32)[kind]
+            sched = self.pert.schedule(perturb.schedule_keys(keys), cond)
             ev = self.pert.init_events(sched)
         return (state, expert.init_state(n), self.teacher.init(priv), ev, trig, priv), sched
 
-    def _due(self, trig: Triggers, es, priv, t):
-        """(triggers, target shift due (N,), goal shift due (N,)) at the start of step t."""
+    def _due(self, trig: Triggers, es, priv, t, live):
+        """(triggers, target shift due (N,), goal shift due (N,)) at the start of step t (N,); only
+        worlds `live` (N,) bool fire."""
         place = es.phase - self.place_offset
         tgt = priv.obj_pos[:, self.target]
         reach = jnp.linalg.norm(priv.eef_pos[:, :2] - tgt[:, :2], axis=-1)
@@ -310,7 +348,7 @@ class Generator:
         held = (place == expert.Phase.LIFT) | moving
         risen = tgt[:, 2] - trig.rest_z >= trig.height
         carry0 = jnp.where(moving & (trig.carry0 < 0), carry, trig.carry0).astype(jnp.float32)
-        free, kind = trig.fired_at < 0, trig.kind
+        free, kind = (trig.fired_at < 0) & live, trig.kind
         reached = (place == expert.Phase.APPROACH) & perturb.progress_reached(reach, trig.reach0, trig.share)
         carried = moving & perturb.progress_reached(carry, carry0, trig.share)
         closing = (place == expert.Phase.CLOSE) & (es.timer == trig.close_at)
@@ -325,18 +363,20 @@ class Generator:
         )
         return trig, target, goal
 
-    def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma):
+    def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma, live):
         """One step of every world: the expert's clean action (the label), DART noise, the
-        perturbations due, the env step, the goal test and the teacher. -> (state, es, ts, ev,
-        trig, priv, outputs: label, executed (N, 7), success, stage, failure, recovery (N,))."""
+        perturbations due, the env step, the goal test and the teacher; worlds not `live` (N,)
+        bool (no episode) hold still and fire nothing. -> (state, es, ts, ev, trig, priv,
+        outputs: label, executed (N, 7), success, stage, failure, recovery (N,))."""
         env, t = self.env, state.t
         label, es_next = self.act(state.data, libero_expert.mjx_contacts(state.data), es)
         label = label.astype(jnp.float32)
         executed = jnp.clip(label + dart_noise(keys, t, sigma), -1.0, 1.0)
         if self.allowed:
-            trig, due_target, due_goal = self._due(trig, es, priv, t)
+            trig, due_target, due_goal = self._due(trig, es, priv, t, live)
             executed = executed.at[:, 6].set(jnp.where(trig.open_left > 0, -1.0, executed[:, 6]))
             trig = trig.replace(open_left=jnp.maximum(trig.open_left - 1, 0))
+        executed = jnp.where(live[:, None], executed, jnp.asarray(libero_env.WAIT_ACTION, jnp.float32))
         if self.pert is not None:
             # Window timing with each world's step set when its trigger is due: perturb applies the
             # shift after this step's physics, so the next observation shows it.
@@ -376,69 +416,103 @@ class Episode(NamedTuple):
     outcome: str  # what the perturbation did ("" for none)
 
 
-def run_batch(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: np.ndarray, bar=None) -> list[Episode]:
-    """Runs every world from its episode until success or its cap (N,) [steps]; -> N Episodes."""
-    env, n = gen.env, gen.env.nworld
-    carry, sched = gen.start(np.asarray(episodes), draws, keys)
-    keys_d, sigma = jnp.asarray(keys), jnp.float32(gen.cfg.dart)
-    names = ("agentview", "wrist", "state", "label", "executed", "stage", "failure", "recovery")
-    buf = {k: [[] for _ in range(n)] for k in names}
-    done, success = np.zeros(n, bool), np.zeros(n, bool)
-    steps = np.zeros(n, np.int64)
-    for t in range(int(caps.max())):
-        active = np.flatnonzero(~done)
-        if not len(active):
-            break
+ROWS = ("agentview", "wrist", "state", "label", "executed", "stage", "failure", "recovery")  # recorded per step
+
+
+def run_stream(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: np.ndarray, bar=None):
+    """Streams episodes (E,) (their draws, keys (E, 2), step caps (E,)) through the env's N
+    worlds: each runs until success or its cap; a world whose episode ended takes the next one
+    (`REFILL_AT`; worlds past the last hold still). Yields (index into `episodes`, Episode) as
+    each ends."""
+    env, n, total = gen.env, gen.env.nworld, len(episodes)
+    episodes = np.asarray(episodes)
+    want = max(1, math.ceil(REFILL_AT * n))
+    slot = np.full(n, -1)  # each world's episode (index into `episodes`; -1: none)
+    src = np.zeros(n, np.int64)  # the episode each world was last reset to (kept while it idles)
+    steps, success = np.zeros(n, np.int64), np.zeros(n, bool)
+    buf: list = [None] * n
+    carry = sched = keys_d = None
+    sigma = jnp.float32(gen.cfg.dart)
+    started = t = 0
+    while True:
+        idle = np.flatnonzero(slot < 0)
+        left = total - started
+        if left and len(idle) and (len(idle) >= min(want, left) or len(idle) == n):
+            fill = idle[:left]
+            slot[fill] = src[fill] = np.arange(started, started + len(fill))
+            started += len(fill)
+            steps[fill], success[fill] = 0, False
+            for i in fill:
+                buf[i] = {k: [] for k in ROWS}
+            mask = np.zeros(n, bool)
+            mask[fill] = True
+            fresh = gen.begin(env.reset(episodes[src]), *(jnp.asarray(a[src]) for a in draws), jnp.asarray(keys[src]))
+            if carry is None or mask.all():
+                carry, sched = fresh
+            else:
+                carry, sched = gen.pick(jnp.asarray(mask), fresh, (carry, sched))
+            keys_d = jnp.asarray(keys[src])
+        live = np.flatnonzero(slot >= 0)
+        if not len(live):
+            return
         obs = env.observe(carry[0], images="policy")
         views = {
-            "agentview": np.asarray(obs["agentview"]),
-            "wrist": np.asarray(obs["wrist"]),
+            "agentview": np.asarray(gen.store(obs["agentview"])),
+            "wrist": np.asarray(gen.store(obs["wrist"])),
             "state": np.asarray(obs["state"], np.float32),
         }
-        *carry, out = gen.tick(*carry, sched, keys_d, sigma)
+        *carry, out = gen.tick(*carry, sched, keys_d, sigma, jnp.asarray(slot >= 0))
         carry = tuple(carry)
         if t == 0:
             warp_graphs.cap()
+        t += 1
         out = jax.device_get(out)
-        rows = {k: (views[k] if k in views else out[k])[active] for k in names}  # copies: finished worlds' go
-        for j, i in enumerate(active):
-            for k in names:
-                buf[k][i].append(rows[k][j])
-        steps[active] += 1
-        success[active] |= out["success"][active]
-        done[active] |= out["success"][active] | (steps[active] >= caps[active])
+        rows = {k: (views[k] if k in views else out[k])[live] for k in ROWS}  # copies: idle worlds' go
+        for j, i in enumerate(live):
+            for k in ROWS:
+                buf[i][k].append(rows[k][j])
+        steps[live] += 1
+        success[live] |= out["success"][live]
+        ended = live[success[live] | (steps[live] >= caps[slot[live]])]
         if bar is not None and t % 10 == 0:
-            bar.set_postfix(step=t, done=f"{int(done.sum())}/{n}")
-    ev, trig = jax.device_get(carry[3]), jax.device_get(carry[4])
-    result = []
-    for i in range(n):
-        kind = int(draws.kind[i])
-        if kind in (TARGET_SHIFT, GRASP_SHIFT):
-            outcome = perturb.Shift(int(ev.target[i])).name.lower()
-        elif kind == GOAL_SHIFT:
-            outcome = perturb.Shift(int(ev.goal[i])).name.lower()
-        elif kind == DROP:
-            outcome = "applied" if trig.fired_at[i] >= 0 else "pending"
-        else:
-            outcome = ""
-        b = {k: buf[k][i] for k in names}
-        for k in names:
-            buf[k][i] = []  # the stacked copy replaces the step rows: one copy of the frames held
-        result.append(
-            Episode(
-                agentview=np.stack(b["agentview"]),
-                wrist=np.stack(b["wrist"]),
-                state=np.stack(b["state"]).astype(np.float32),
-                label=np.stack(b["label"]).astype(np.float32),
-                executed=np.stack(b["executed"]).astype(np.float32),
-                stage=np.asarray(b["stage"], np.int8),
-                failure=np.asarray(b["failure"], np.int8),
-                recovery=np.asarray(b["recovery"], np.int8),
-                success=bool(success[i]),
-                outcome=outcome,
+            bar.set_postfix(step=t, running=len(live))
+        if not len(ended):
+            continue
+        ev, trig = carry[3], carry[4]
+        marks = jax.device_get((None if ev is None else (ev.target, ev.goal), trig.fired_at))
+        for i in ended:
+            j, b = int(slot[i]), buf[i]
+            slot[i], buf[i] = -1, None
+            if bar is not None:
+                bar.update(1)
+            yield (
+                j,
+                Episode(
+                    agentview=np.stack(b["agentview"]),
+                    wrist=np.stack(b["wrist"]),
+                    state=np.stack(b["state"]).astype(np.float32),
+                    label=np.stack(b["label"]).astype(np.float32),
+                    executed=np.stack(b["executed"]).astype(np.float32),
+                    stage=np.asarray(b["stage"], np.int8),
+                    failure=np.asarray(b["failure"], np.int8),
+                    recovery=np.asarray(b["recovery"], np.int8),
+                    success=bool(success[i]),
+                    outcome=outcome(int(draws.kind[j]), marks, i),
+                ),
             )
-        )
-    return result
+
+
+def outcome(kind: int, marks, i: int) -> str:
+    """What world i's perturbation did: perturb's Shift of a shift, applied / pending of a drop,
+    "" for none; marks = ((events' target, goal) (N,) or None, triggers' fired_at (N,))."""
+    shifts, fired_at = marks
+    if kind in (TARGET_SHIFT, GRASP_SHIFT):
+        return perturb.Shift(int(shifts[0][i])).name.lower()
+    if kind == GOAL_SHIFT:
+        return perturb.Shift(int(shifts[1][i])).name.lower()
+    if kind == DROP:
+        return "applied" if fired_at[i] >= 0 else "pending"
+    return ""
 
 
 def episode_demos(gen: Generator, ep: Episode, attrs: dict) -> list:
@@ -565,7 +639,15 @@ def parse_args(argv) -> tuple[DemoConfig, str]:
     ap.add_argument("--init-states", default="0:50", help="initial states (episodes), A:B (B excluded) or 0,3,7")
     ap.add_argument("--repeats", type=int, default=d.repeats, help="episodes per initial state")
     ap.add_argument("--placements", choices=suites.INIT_STATES, default=d.placements)
-    ap.add_argument("--worlds", type=int, default=d.worlds, help="episodes per batch and shard")
+    ap.add_argument("--worlds", type=int, default=d.worlds, help="worlds in flight; episodes per shard")
+    ap.add_argument(
+        "--image-size",
+        type=int,
+        choices=IMAGE_SIZES,
+        default=d.image_size,
+        help="stored views [px]: 224 as the policy receives them, or 112, its working resolution "
+        "(bc.pooled_views: a quarter of the bytes); default %(default)s",
+    )
     ap.add_argument("--dart", type=float, default=d.dart, help="sigma of the arm noise [action units]")
     ap.add_argument("--recovery-fraction", type=float, default=d.recovery_fraction)
     ap.add_argument("--kinds", default=",".join(d.kinds), help=f"perturbations: some of {', '.join(KINDS[1:])}")
@@ -603,6 +685,7 @@ def parse_args(argv) -> tuple[DemoConfig, str]:
         repeats=args.repeats,
         placements=args.placements,
         worlds=args.worlds,
+        image_size=args.image_size,
         dart=args.dart,
         recovery_fraction=args.recovery_fraction,
         kinds=tuple(k for k in KINDS if k in kinds),
@@ -612,25 +695,31 @@ def parse_args(argv) -> tuple[DemoConfig, str]:
     ), args.out
 
 
-def plan(cfg: DemoConfig) -> list[tuple[int, int, list[int], list[int]]]:
-    """(task, batch, positions in the task's list, episodes) of every shard, in order."""
+def plan(cfg: DemoConfig) -> list[int]:
+    """Every task's episodes in the order they stream: the initial states, once per repeat."""
     count = libero_env.EPISODES if cfg.placements == "libero" else libero_env.LiberoConfig().sampled_episodes
-    episodes = [i + count * r for r in range(cfg.repeats) for i in cfg.inits]
-    out = []
-    for task in cfg.tasks:
-        for b, a in enumerate(range(0, len(episodes), cfg.worlds)):
-            chunk = episodes[a : a + cfg.worlds]
-            out.append((task, b, list(range(a, a + len(chunk))), chunk))
-    return out
+    return [i + count * r for r in range(cfg.repeats) for i in cfg.inits]
 
 
-def shard_name(task: int, batch: int) -> str:
-    return f"task{task:02d}_batch{batch:04d}.hdf5"
+def shard_name(task: int, part: int) -> str:
+    return f"task{task:02d}_part{part:04d}.hdf5"
+
+
+def listed(manifest: dict, task: int) -> tuple[set[int], int]:
+    """(episodes of `task` the folder's shards list, the number its next shard takes)."""
+    done, parts = set(), []
+    prefix = shard_name(task, 0)[: -len("0000.hdf5")]
+    for name, entry in manifest["shards"].items():
+        if entry.get("task") == task:
+            done.update(int(e) for e in entry.get("episodes", []))
+            if name.startswith(prefix):
+                parts.append(int(name[len(prefix) : -len(".hdf5")]))
+    return done, max(parts, default=-1) + 1
 
 
 def generator(cfg: DemoConfig, task: int) -> Generator:
-    """The compiled generator of `task` (one at a time, kept for the task's next batch or a rerun)."""
-    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps)
+    """The compiled generator of `task` (one at a time, kept for a rerun)."""
+    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps, cfg.image_size)
     if key not in _GENERATORS:
         _GENERATORS.clear()
         _GENERATORS[key] = Generator(cfg.suite, task, cfg.worlds, cfg.placements, cfg)
@@ -639,36 +728,48 @@ def generator(cfg: DemoConfig, task: int) -> Generator:
     return gen
 
 
-def generate_shard(cfg: DemoConfig, task: int, positions, episodes, bar=None) -> tuple[list, dict]:
-    """One batch -> (demos to write, the shard's manifest entry)."""
-    t0 = time.time()
+def generate(cfg: DemoConfig, task: int, positions, episodes, bar=None):
+    """Streams the task's `episodes` (at `positions` in its list) through `cfg.worlds` worlds;
+    yields (demos to write, the shard's manifest entry) each time `cfg.worlds` of them have
+    ended, and once for the rest at the end."""
     gen = generator(cfg, task)
-    n, env = len(episodes), gen.env
-    pad = cfg.worlds - n  # worlds past the batch's episodes repeat its first one and are not stored
-    worlds = np.asarray(list(episodes) + [episodes[0]] * pad)
-    spots = list(positions) + [positions[0]] * pad
-    draws = draw(cfg, task, spots, worlds, gen.kinds(cfg.kinds))
-    keys = episode_keys(cfg.seed, task, worlds)
+    env = gen.env
+    draws = draw(cfg, task, positions, episodes, gen.kinds(cfg.kinds))
+    keys = episode_keys(cfg.seed, task, episodes)
     base = env.max_steps if cfg.max_steps is None else cfg.max_steps
     extra = cfg.horizon if cfg.max_steps is None else 0
     caps = np.where(draws.kind != NOMINAL, base + extra, base)
-    eps = run_batch(gen, worlds, draws, keys, caps, bar)[:n]
+    t0, ended = time.time(), []
+    for j, ep in run_stream(gen, episodes, draws, keys, caps, bar):
+        ended.append((j, ep))
+        if len(ended) == cfg.worlds:
+            yield shard(gen, task, episodes, draws, sorted(ended, key=lambda x: x[0]), round(time.time() - t0, 1))
+            t0, ended = time.time(), []
+    if ended:
+        yield shard(gen, task, episodes, draws, sorted(ended, key=lambda x: x[0]), round(time.time() - t0, 1))
+
+
+def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, seconds: float) -> tuple[list, dict]:
+    """Ended episodes [(index into `episodes`, Episode)] -> (their demos, the shard's manifest
+    entry; `seconds`: the stream's time since its last shard)."""
+    cfg, env = gen.cfg, gen.env
     demos, segs = [], {}
     recovery_steps = 0
     kept = []
-    for i, (e, ep) in enumerate(zip(episodes, eps)):
+    for j, ep in ended:
         keep = ep.success or cfg.keep_failed
         kept.append(bool(keep))
         if not keep:
             continue
+        e = int(episodes[j])
         attrs = {
             "task": task,
             "task_name": env.stem,
-            "episode": int(e),
-            "init_state": int(e) % env.episodes,
+            "episode": e,
+            "init_state": e % env.episodes,
             "seed": cfg.seed,
             "dart": cfg.dart,
-            "kind": KINDS[int(draws.kind[i])],
+            "kind": KINDS[int(draws.kind[j])],
             "outcome": ep.outcome,
             "success": ep.success,
             "episode_steps": len(ep.label),
@@ -678,18 +779,19 @@ def generate_shard(cfg: DemoConfig, task: int, positions, episodes, bar=None) ->
             if d.attrs["recovery_stage"]:
                 segs[d.attrs["recovery_stage"]] = segs.get(d.attrs["recovery_stage"], 0) + 1
                 recovery_steps += len(d.actions)
+    eps = [ep for _, ep in ended]
     info = {
         "task": task,
-        "episodes": [int(e) for e in episodes],
+        "episodes": [int(episodes[j]) for j, _ in ended],
         "success": [ep.success for ep in eps],
         "kept": kept,
         "episode_steps": [len(ep.label) for ep in eps],
-        "kinds": [KINDS[int(k)] for k in draws.kind[:n]],
+        "kinds": [KINDS[int(draws.kind[j])] for j, _ in ended],
         "outcomes": [ep.outcome for ep in eps],
         "events": [[Failure(int(f)).name.lower() for f in ep.failure[observable_events(ep.failure)]] for ep in eps],
         "recovery_segments": {s.name.lower(): segs[s.name.lower()] for s in Stage if s.name.lower() in segs},
         "recovery_steps": recovery_steps,
-        "seconds": round(time.time() - t0, 1),
+        "seconds": seconds,
     }
     return demos, info
 
@@ -699,17 +801,24 @@ def main(argv=None, progress: bool = True) -> int:
     """`python -m train.demos`; `progress` False hides the bar (tests)."""
     cfg, out = parse_args(argv)
     manifest = open_folder(out, cfg)
-    shards = plan(cfg)
-    todo = [s for s in shards if shard_name(s[0], s[1]) not in manifest["shards"]]
-    t0 = time.time()
-    bar = tqdm(total=len(shards), initial=len(shards) - len(todo), unit="batch", desc=cfg.suite, disable=not progress)
-    for task, batch, positions, episodes in todo:
-        demos, info = generate_shard(cfg, task, positions, episodes, bar)
-        write_demos(out, demos, cfg.suite, shard=shard_name(task, batch), info=info)
-        bar.update(1)
+    episodes = plan(cfg)
+    todo = {}
+    for task in cfg.tasks:
+        done, part = listed(manifest, task)
+        todo[task] = ([j for j, e in enumerate(episodes) if e not in done], part)
+    total, pending = len(cfg.tasks) * len(episodes), sum(len(p) for p, _ in todo.values())
+    t0, count = time.time(), 0
+    bar = tqdm(total=total, initial=total - pending, unit="episode", desc=cfg.suite, disable=not progress)
+    for task, (positions, part) in todo.items():
+        if not positions:
+            continue
+        for demos, info in generate(cfg, task, positions, [episodes[j] for j in positions], bar):
+            write_demos(out, demos, cfg.suite, shard=shard_name(task, part), info=info)
+            part += 1
+            count += len(info["episodes"])
     bar.close()
     summary = summarize(out, _load(os.path.join(out, MANIFEST)))
-    summary.update({"written": len(todo), "skipped": len(shards) - len(todo), "seconds": round(time.time() - t0, 1)})
+    summary.update({"written": count, "skipped": total - pending, "seconds": round(time.time() - t0, 1)})
     cli.emit(summary)
     return 0
 

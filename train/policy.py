@@ -17,7 +17,7 @@ Demonstrations (`write_demos` writes them; `python -m train.demos` generates the
       data/ attrs: suite
         demo_<i>/ attrs: prompt (the instruction the policy was given, possibly with a recovery
                          directive), and whatever the writer adds (task, seed, success, ...)
-          obs/agentview_rgb (T, 224, 224, 3) uint8   obs/eye_in_hand_rgb (T, 224, 224, 3) uint8
+          obs/agentview_rgb (T, S, S, 3) uint8       obs/eye_in_hand_rgb (T, S, S, 3) uint8
           obs/state (T, 8) float32                    actions (T, 7) float32
           [more datasets of T rows the writer adds (`Demo.extra`), e.g. executed_actions]
 
@@ -26,15 +26,18 @@ records its settings and per-shard counts there); the reader needs only the ones
 extra datasets.
 
 The views are stored as the policy receives them (`env.observe(state, images="policy")`: rotated and
-padded to 224 as openpi's LIBERO client does); nothing flips them again. Action t is the one taken
+padded to 224 as openpi's LIBERO client does), S = 224, or at the policy's working resolution
+(S = 112: `bc.pooled_views`, the network's own first step, a quarter of the memory; the network
+takes either); nothing flips them again. `--data` may name several folders (comma-separated, one
+suite, one view size: e.g. one per `train.demos` process), read as one. Action t is the one taken
 after observation t. Reading refuses data that cannot train: wrong shapes or dtypes (named), demos
 with NaN/inf in state or actions, and empty demos (T = 0), with their counts and names. All of it is
-held in host memory (~300 KB per step for the two views).
+held in host memory (~300 KB per step for the two views at 224 px, ~75 KB at 112).
 
 Training: episode-disjoint split (`--val-fraction` of the episodes held out with all their demos, seeded); every training
 step is a sample of `--batch` steps of the training demos (a seeded permutation per epoch, a pure
 function of seed and step), each with its chunk of the next 10 actions (masked past the episode's
-end); random shifts of both views by up to `--shift` px (DrQ-style, 0 disables); AdamW with gradient
+end); random shifts of both views by up to `--shift` px at 224 (DrQ-style, 0 disables; half that on 112 px data); AdamW with gradient
 clipping and a warmup + cosine schedule over `--steps`. Every `--eval-every` steps the held-out demos'
 loss (up to 1024 steps of them) is logged; every `--save-every` steps the training state (model,
 optimizer, step, rng, data position and the log) is saved atomically with Orbax, so rerunning the
@@ -175,8 +178,8 @@ def _read_manifest(folder: str) -> dict:
 class Demos:
     """Every step of a demonstration folder, concatenated (E demos, N steps)."""
 
-    agent: np.ndarray  # (N, 224, 224, 3) uint8
-    wrist: np.ndarray  # (N, 224, 224, 3) uint8
+    agent: np.ndarray  # (N, S, S, 3) uint8: S 224, or the policy's working resolution
+    wrist: np.ndarray  # (N, S, S, 3) uint8
     state: np.ndarray  # (N, 8) float32
     actions: np.ndarray  # (N, 7) float32
     offsets: np.ndarray  # (E + 1,) int64: demo e is steps offsets[e]:offsets[e + 1]
@@ -194,41 +197,60 @@ class Demos:
 
 
 def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
-    """Reads and validates a demonstration folder of `suite` (see the module docstring). Raises
+    """Reads and validates a demonstration folder of `suite` (see the module docstring), or several
+    (comma-separated: e.g. one per `train.demos` process), concatenated in the order given. Raises
     FileNotFoundError without a manifest, DemoError for another suite, missing shards, wrong shapes
-    (naming the dataset, its shape and the expected one), NaN / inf or empty demos (with counts)."""
+    (naming the dataset, its shape and the expected one), views of different sizes, NaN / inf or
+    empty demos (with counts)."""
     import h5py
 
-    manifest = _read_manifest(folder)
-    if manifest.get("suite") != suite:
-        raise DemoError(f"{folder} holds demos of suite {manifest.get('suite')!r}; expected {suite!r} (--suite)")
-    with open(os.path.join(folder, MANIFEST), "rb") as f:
-        fingerprint = hashlib.sha256(f.read()).hexdigest()[:16]
-    entries = []  # (shard, demo name, T)
-    for shard, info in manifest["shards"].items():
-        path = os.path.join(folder, shard)
-        if not os.path.isfile(path):
-            raise DemoError(f"{path} is listed in {MANIFEST} but missing; restore it or remove it from the manifest")
-        with h5py.File(path, "r") as f:
-            for name in info["demos"]:
-                if f"data/{name}" not in f:
-                    raise DemoError(f"{path}: no group data/{name} (listed in {MANIFEST})")
-                entries.append((shard, name, _check_shapes(f[f"data/{name}"], f"{shard}/{name}")))
+    folders = [f.strip() for f in folder.split(",") if f.strip()]
+    if not folders:
+        raise DemoError(f"--data {folder!r} names no folder")
+    if len(set(folders)) != len(folders):
+        raise DemoError(f"--data {folder!r} names a folder twice; each may appear once")
+    digest = hashlib.sha256()
+    entries = []  # (folder, shard, demo name, T, view size)
+    for where in folders:
+        manifest = _read_manifest(where)
+        if manifest.get("suite") != suite:
+            raise DemoError(f"{where} holds demos of suite {manifest.get('suite')!r}; expected {suite!r} (--suite)")
+        with open(os.path.join(where, MANIFEST), "rb") as f:
+            digest.update(f.read())
+        for shard, info in manifest["shards"].items():
+            path = os.path.join(where, shard)
+            if not os.path.isfile(path):
+                raise DemoError(f"{path} is listed in {MANIFEST} but missing; restore it or remove it from the manifest")
+            with h5py.File(path, "r") as f:
+                for name in info["demos"]:
+                    if f"data/{name}" not in f:
+                        raise DemoError(f"{path}: no group data/{name} (listed in {MANIFEST})")
+                    entries.append((where, shard, name, *_check_shapes(f[f"data/{name}"], f"{shard}/{name}")))
+    fingerprint = digest.hexdigest()[:16]
     if not entries:
         raise DemoError(f"{folder} holds no demos; expected at least one")
-    empty = [f"{s}/{n}" for s, n, t in entries if t == 0]
-    total = sum(t for _, _, t in entries)
-    agent = np.empty((total, *IMAGE_SHAPE), np.uint8)
-    wrist = np.empty((total, *IMAGE_SHAPE), np.uint8)
+    sizes = sorted({e[4] for e in entries})
+    if len(sizes) > 1:
+        raise DemoError(
+            f"{folder}: views of {' and '.join(map(str, sizes))} px; every demo of one training run needs the "
+            "same size (regenerate with one train.demos --image-size)"
+        )
+    size = sizes[0]
+    single = len(folders) == 1
+    label = lambda where, shard, name: f"{shard}/{name}" if single else f"{where}/{shard}/{name}"  # noqa: E731
+    empty = [label(w, s, n) for w, s, n, t, _ in entries if t == 0]
+    total = sum(e[3] for e in entries)
+    agent = np.empty((total, size, size, 3), np.uint8)
+    wrist = np.empty((total, size, size, 3), np.uint8)
     state = np.empty((total, STATE_DIM), np.float32)
     actions = np.empty((total, ACTION_DIM), np.float32)
     offsets, prompts, names, groups, nan = [0], [], [], [], []
-    by_shard: dict[str, list] = {}
-    for s, n, t in entries:
-        by_shard.setdefault(s, []).append((n, t))
+    by_shard: dict[tuple[str, str], list] = {}
+    for w, s, n, t, _ in entries:
+        by_shard.setdefault((w, s), []).append((n, t))
     bar = tqdm(total=len(entries), desc="reading demos", unit="demo", leave=False, disable=not progress)
-    for shard, demos in by_shard.items():
-        with h5py.File(os.path.join(folder, shard), "r") as f:
+    for (where, shard), demos in by_shard.items():
+        with h5py.File(os.path.join(where, shard), "r") as f:
             for name, t in demos:
                 g = f[f"data/{name}"]
                 a, b = offsets[-1], offsets[-1] + t
@@ -239,17 +261,17 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
                     actions[a:b] = g["actions"][()]
                 bad = int((~np.isfinite(state[a:b])).sum() + (~np.isfinite(actions[a:b])).sum())
                 if bad:
-                    nan.append((f"{shard}/{name}", bad))
+                    nan.append((label(where, shard, name), bad))
                 prompt = g.attrs.get("prompt", "")
                 prompt = prompt.decode() if isinstance(prompt, bytes) else str(prompt)
                 if not prompt.strip():
                     raise DemoError(
-                        f"{shard}/{name}: no 'prompt' attribute; every demo needs the instruction it followed"
+                        f"{label(where, shard, name)}: no 'prompt' attribute; every demo needs the instruction it followed"
                     )
                 prompts.append(prompt)
-                names.append(f"{shard}/{name}")
+                names.append(label(where, shard, name))
                 groups.append(
-                    f"task {g.attrs['task']} episode {g.attrs['episode']}"
+                    f"{'' if single else where + ': '}task {g.attrs['task']} episode {g.attrs['episode']}"
                     if "task" in g.attrs and "episode" in g.attrs
                     else names[-1]
                 )
@@ -273,14 +295,14 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
     return Demos(agent, wrist, state, actions, np.asarray(offsets, np.int64), prompts, names, fingerprint, groups)
 
 
-def _check_shapes(g, where: str) -> int:
-    """-> T of one demo group; DemoError naming a missing dataset or a wrong shape / dtype."""
-    want = {
-        f"obs/{VIEWS[0]}": ((*IMAGE_SHAPE,), "uint8"),
-        f"obs/{VIEWS[1]}": ((*IMAGE_SHAPE,), "uint8"),
-        "obs/state": ((STATE_DIM,), "f"),
-        "actions": ((ACTION_DIM,), "f"),
-    }
+def _check_shapes(g, where: str) -> tuple[int, int]:
+    """-> (T, view size S) of one demo group; DemoError naming a missing dataset or a wrong shape / dtype.
+    Views are square uint8 (T, S, S, 3), both of one size: 224 px as the policy receives them, or
+    its working resolution (`bc.pooled_views`)."""
+    want = {"obs/state": ((STATE_DIM,), "f"), "actions": ((ACTION_DIM,), "f")}
+    size = g[f"obs/{VIEWS[0]}"].shape[1] if f"obs/{VIEWS[0]}" in g and g[f"obs/{VIEWS[0]}"].ndim == 4 else IMAGE_SHAPE[0]
+    for view in VIEWS:
+        want[f"obs/{view}"] = ((size, size, 3), "uint8")
     lengths = {}
     for key, (tail, dtype) in want.items():
         if key not in g:
@@ -295,7 +317,7 @@ def _check_shapes(g, where: str) -> int:
         lengths[key] = ds.shape[0]
     if len(set(lengths.values())) != 1:
         raise DemoError(f"{where}: datasets of different lengths {lengths}; every one needs T rows")
-    return int(lengths["actions"])
+    return int(lengths["actions"]), int(size)
 
 
 # ---- batches -------------------------------------------------------------------------------------
@@ -382,6 +404,14 @@ def train_step(model, optimizer, rng, batch, shift: int, gripper_weight: float):
     return rng, metrics
 
 
+def stepper(model, optimizer):
+    """`train_step` with the model and optimizer bound: (rng, batch, shift, gripper_weight) -> (rng,
+    metrics), updating both in place. `nnx.cached_partial` walks their object graph once instead of
+    on every call (nnx.jit's per-call walk took ~29 ms of host time per step on the GPU machine,
+    more than the step's device time)."""
+    return nnx.cached_partial(train_step, model, optimizer)
+
+
 @nnx.jit(static_argnames=("gripper_weight",))
 def eval_step(model, batch, gripper_weight: float):
     return bc_loss(model, batch, gripper_weight)[1]
@@ -448,6 +478,15 @@ def check(cfg: TrainConfig) -> None:
     if not 0.0 <= cfg.val_fraction < 1.0:
         raise ValueError(f"--val-fraction {cfg.val_fraction}: pass a fraction in [0, 1)")
     model_config(cfg)
+
+
+def check_views(d: Demos, bcfg: BCConfig) -> None:
+    """DemoError unless the model takes the data's views: at its input size, its working resolution,
+    or pooled by a factor between (`bc.view_pool`)."""
+    try:
+        bc.view_pool(d.agent.shape[1], bcfg.image_size, bcfg.pool)
+    except ValueError as e:
+        raise DemoError(f"the demos' {e}; regenerate them (train.demos --image-size) or change --model-config") from None
 
 
 def tokenizer_for(suite: str, prompts: list[str]) -> Tokenizer:
@@ -582,6 +621,8 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
     rng = jax.device_put(rng, device)
     params = bc.count_params(model)
     n = len(tr.frames)
+    shift = round(cfg.shift * d.agent.shape[1] / bcfg.image_size)  # --shift is in px at 224
+    step_fn = stepper(model, optimizer)
 
     def save(at: int) -> None:
         e, o = divmod(at * cfg.batch, n)
@@ -612,7 +653,7 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
     while step < cfg.steps:
         frames = tr.frames[batch_positions(cfg.seed, step, cfg.batch, n)]
         batch = make_batch(d, tr, frames, tokens, bcfg.chunk)
-        rng, m = train_step(model, optimizer, rng, batch, cfg.shift, cfg.gripper_weight)
+        rng, m = step_fn(rng, batch, shift, cfg.gripper_weight)
         pending.append(m)  # fetched in groups: a fetch per step would stall the device on the host
         step += 1
         bar.update(1)
@@ -654,7 +695,7 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
             "steps": step,
             "of": cfg.steps,
             "complete": complete,
-            "data": os.path.abspath(cfg.data),
+            "data": ",".join(os.path.abspath(f.strip()) for f in cfg.data.split(",") if f.strip()),
             "data_fingerprint": d.fingerprint,
             "val_loss": last.get("val_loss"),
             "args": cfg.identity(),
@@ -697,7 +738,9 @@ def parse_args(argv) -> TrainConfig:
     d = TrainConfig()
     ap = cli.parser(__doc__)
     ap.add_argument("--suite", required=True, help="LIBERO suite the policy serves")
-    ap.add_argument("--data", required=True, help="demonstration folder (manifest.json + HDF5 shards)")
+    ap.add_argument(
+        "--data", required=True, help="demonstration folder (manifest.json + HDF5 shards), or several comma-separated"
+    )
     ap.add_argument("--out", required=True, help="run folder (created; a rerun resumes in it)")
     for f in dataclasses.fields(TrainConfig):
         if f.name in ("suite", "data", "out"):
@@ -713,6 +756,7 @@ def main(argv=None, progress: bool = True, after_step=None) -> int:
     with cli.bad_input():
         check(cfg)
         demos = read_demos(cfg.data, cfg.suite, progress=progress)
+        check_views(demos, model_config(cfg))
         tokenizer_for(cfg.suite, demos.prompts).encode_batch(demos.prompts, model_config(cfg).max_tokens)  # fit?
         open_run(cfg, demos.fingerprint)
     metrics, complete = train(cfg, demos, progress, after_step)

@@ -23,7 +23,9 @@ each block's feature map, computed from the instruction embedding, identity at i
 the fused vector directly. The views have separate weights: the agent view sees the scene, the wrist
 view the grasp, and their statistics differ. Why 112 px: LIBERO's objects span tens of pixels at 224,
 a 2x2 average (an exact anti-aliased downsampling) keeps them recognisable while cutting the
-convolutions' cost 4x; it is also the verifier's resolution. Spatial softmax gives the positions of
+convolutions' cost 4x; it is also the verifier's resolution. The network also takes views already
+pooled by part of that factor (`pooled_views`, `view_pool`): training data stored at 112 px takes a
+quarter of the memory and trains the same weights. Spatial softmax gives the positions of
 the features that matter (robomimic / BC-Z), the global average what is there.
 
 Actions. The six arm dims are normalised per dimension to [-1, 1] by the training data's min and
@@ -161,11 +163,44 @@ def spatial_softmax(x, temperature):
     return jnp.einsum("bnk,nd->bkd", attn, grid).reshape(b, 2 * k)
 
 
+def average_pool(x, p: int):
+    """(B, H, W, C) -> (B, H / p, W / p, C): the mean of each p x p block."""
+    if p == 1:
+        return x
+    b, h, w, c = x.shape
+    return x.reshape(b, h // p, p, w // p, p, c).mean(axis=(2, 4))
+
+
+def view_pool(size: int, image_size: int, pool: int) -> int:
+    """The pooling that takes `size` px views to the working resolution image_size / pool: views
+    already pooled by a factor dividing `pool` (as `pooled_views` stores them) need only the rest.
+    ValueError for a size that is not one of those."""
+    work = image_size // pool
+    if size % work or image_size % size:
+        sizes = [image_size // k for k in range(1, pool + 1) if pool % k == 0]
+        raise ValueError(
+            f"views of {size} px; the policy takes {image_size} px (openpi's) or views average-pooled toward "
+            f"its working resolution {work} px ({', '.join(map(str, sizes))} px: `pooled_views`)"
+        )
+    return size // work
+
+
+def pooled_views(images, factor: int):
+    """uint8 (B, 224, 224, 3) views -> uint8 (B, 224 / factor, 224 / factor, 3): the model's first step
+    (average pooling toward the working resolution), rounded to uint8 (within 0.5 of 255 of what the
+    model computes from the full views). Demonstrations stored this way (`train.demos --image-size
+    112`: factor 2, the default model's whole pooling) take a quarter of the memory and train the
+    same network, which takes either size (`view_pool`)."""
+    x = average_pool(jnp.asarray(images, jnp.float32), factor)
+    return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
+
+
 class ViewEncoder(nnx.Module):
-    """One camera: uint8 (B, 224, 224, 3), lang (B, E) -> (B, 2K + C_last)."""
+    """One camera: uint8 (B, 224, 224, 3), or pooled toward the working resolution (`view_pool`),
+    lang (B, E) -> (B, 2K + C_last)."""
 
     def __init__(self, cfg: BCConfig, *, rngs: nnx.Rngs):
-        self.pool = cfg.pool
+        self.pool, self.size = cfg.pool, cfg.image_size
         widths = (3, *cfg.channels)
         self.blocks = nnx.List(
             [ConvBlock(a, c, s, cfg, rngs=rngs) for a, c, s in zip(widths[:-1], widths[1:], cfg.strides)]
@@ -174,10 +209,8 @@ class ViewEncoder(nnx.Module):
         self.log_temperature = nnx.Param(jnp.zeros(()))  # spatial softmax temperature, learned
 
     def __call__(self, images, lang):
-        b, h, w, c = images.shape
-        p = self.pool
         x = images.astype(jnp.float32) / 127.5 - 1.0
-        x = x.reshape(b, h // p, p, w // p, p, c).mean(axis=(2, 4))  # average pooling to the working size
+        x = average_pool(x, view_pool(images.shape[1], self.size, self.pool))
         for block in self.blocks:
             x = block(x, lang)
         kp = spatial_softmax(self.keypoints(x), jnp.exp(self.log_temperature[...]))
