@@ -451,13 +451,44 @@ class SkillTeacher:
         return new.replace(subtask=subtask, place=place), out
 
 
+# The mismatched control of Prompt Recovery (`RuleMonitor(mismatch=True)`, `eval.directives`): each
+# routed stage's directive swapped for the one most unlike it that is still a valid directive of the
+# same scene. A pick-side fix (reach the object again, line up with it, re-grasp it) gets the carry's
+# last step (find the goal and place the object there); a carry-side fix (carry it to the goal, place
+# it) gets the pick's (line the open gripper up with the object again). UNKNOWN_FAILURE's generic
+# restart names no stage, so it has no opposite and stays.
+MISMATCHED_STAGE = {
+    Stage.APPROACH: Stage.PLACE,
+    Stage.ALIGN: Stage.PLACE,
+    Stage.GRASP: Stage.PLACE,
+    Stage.MOVE: Stage.ALIGN,
+    Stage.PLACE: Stage.ALIGN,
+    Stage.UNKNOWN_FAILURE: Stage.UNKNOWN_FAILURE,
+}
+_MISMATCHED = np.arange(len(Stage), dtype=np.int32)  # Stage id -> the mismatched one (SUCCESS kept)
+for _s, _m in MISMATCHED_STAGE.items():
+    _MISMATCHED[_s] = int(_m)
+
+
 class RuleMonitor(Monitor):
     """Rule + Prompt: the teacher drives the gate (p in {0, 1}, certain stages). A loop monitor:
-    `on_step` every env step (the stage machine), `__call__` every `gate_cfg.interval` steps."""
+    `on_step` every env step (the stage machine), `__call__` every `gate_cfg.interval` steps.
 
-    def __init__(self, env, cfg: TeacherConfig = TeacherConfig(), gate_cfg: gate.GateConfig = gate.GateConfig()):
+    `mismatch=True`: the same teacher and gate, so the same triggers at the same steps of the same
+    course, but the routed stage (and so the directive and the trigger record's "stage") is
+    `MISMATCHED_STAGE` of the right one; the record's failure stays the one that fired. The control
+    arm of `eval.directives`: whether the directive's content, not the intervention, helps."""
+
+    def __init__(
+        self,
+        env,
+        cfg: TeacherConfig = TeacherConfig(),
+        gate_cfg: gate.GateConfig = gate.GateConfig(),
+        mismatch: bool = False,
+    ):
         self.teacher, self.gate_cfg = Teacher.for_env(env, cfg), gate_cfg
         self.object, self.goal = prompts.context_names(env.scene)
+        self.mismatch = mismatch
         self.state = self.gate = self.out = None
         self.failures = None  # (N,) last failure type seen, for the records
 
@@ -483,6 +514,8 @@ class RuleMonitor(Monitor):
         onehot = jnp.where((self.out.route_stage == Stage.UNKNOWN_FAILURE)[:, None], 0.2, onehot)
         self.gate, trig, route = gate.update(self.gate_cfg, self.gate, self.out.risk, onehot)
         trig, route = np.asarray(trig), np.asarray(route)
+        if self.mismatch:
+            route = _MISMATCHED[route]
         ctx = [
             prompts.RecoveryRecord(
                 Stage(int(route[i])), self.object, self.goal, Failure(int(self.failures[i])).name.lower()

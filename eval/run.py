@@ -572,6 +572,19 @@ def success_table(records: list[dict], plan: Plan) -> str:
     return "\n".join(lines)
 
 
+def add_protocol_arguments(ap: argparse.ArgumentParser) -> None:
+    """The options that change the episode protocol (and so belong to a results folder)."""
+    ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
+    ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
+    ap.add_argument(
+        "--shift-timing",
+        choices=("window", "stage"),
+        default="window",
+        help="when target / goal shifts happen: at a step drawn in the paper's windows, or at a drawn share "
+        "of the reach / the carry (envs_mjx.perturb.PerturbConfig.timing); default %(default)s",
+    )
+
+
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--suites", default=DEFAULTS["suites"], help="comma-separated: libero_object, libero_spatial")
     ap.add_argument("--tasks", default=DEFAULTS["tasks"], help="comma-separated task indices of every suite, or all")
@@ -598,15 +611,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
         default=None,
         help=f"worlds per batch (default {GPU_MAX_WORLDS} on a GPU, {CPU_MAX_WORLDS} on a CPU)",
     )
-    ap.add_argument("--max-steps", type=int, default=None, help="normal steps per episode (default: the suite's cap)")
-    ap.add_argument("--recovery-budget", type=int, default=None, help="actions per intervention (default 100)")
-    ap.add_argument(
-        "--shift-timing",
-        choices=("window", "stage"),
-        default="window",
-        help="when target / goal shifts happen: at a step drawn in the paper's windows, or at a drawn share "
-        "of the reach / the carry (envs_mjx.perturb.PerturbConfig.timing); default %(default)s",
-    )
+    add_protocol_arguments(ap)
     ap.add_argument(
         "--refill",
         action="store_true",
