@@ -215,8 +215,8 @@ def test_policy_batch_errors_and_recovery_prompts(trained):
 def test_missing_and_incompatible_checkpoints_are_named(trained, tmp_path):
     with pytest.raises(ValueError, match=r"no bc policy checkpoint at .*python -m train.policy --suite S"):
         registry.from_spec(f"bc:{tmp_path / 'nothing'}")
-    with pytest.raises(ValueError, match=r"bc:PATH .* or bc:suite=S"):
-        registry.from_spec("bc")
+    with pytest.raises(ValueError, match=r"a path .* or a suite"):
+        bc.BCPolicy()
     if not (bc.shipped("libero_90") / bc.META).exists():
         with pytest.raises(
             ValueError, match=r"no shipped bc policy for suite 'libero_90'.*--policy bc:runs/policy_libero_90"
@@ -233,6 +233,32 @@ def test_missing_and_incompatible_checkpoints_are_named(trained, tmp_path):
         bc.BCPolicy(str(other))
     with pytest.raises(ValueError, match=r"replan must be an integer in \[1, 10\]"):
         registry.from_spec(f"bc:{trained / 'run'},replan=11")
+
+
+def test_bare_bc_serves_each_prompt_by_its_suites_shipped_checkpoint(trained, tmp_path, monkeypatch):
+    """`--policy bc`: the shipped checkpoints, a request routed by its instruction's suite (recovery
+    directive stripped); an instruction of no shipped suite is a NaN row with the reason."""
+    monkeypatch.setattr(bc, "SHIPPED", tmp_path / "none")
+    with pytest.raises(ValueError, match=r"no shipped bc policy in .*--policy bc:runs/policy_S"):
+        registry.from_spec("bc")
+    shutil.copytree(trained / "run" / "checkpoint", tmp_path / "shipped" / SUITE / "checkpoint")
+    monkeypatch.setattr(bc, "SHIPPED", tmp_path / "shipped")
+    router, alone = registry.from_spec("bc:replan=3"), registry.from_spec(f"bc:{trained / 'run'}")
+    assert isinstance(router, bc.ShippedPolicies) and isinstance(router, Policy)
+    m = router.metadata
+    assert (m["suites"], m["chunk"], m["replan"]) == ([SUITE], [10, 7], 3)
+    assert m["checkpoint_hash"] == {SUITE: alone.metadata["checkpoint_hash"]}
+    recovery = prompts.recovery_prompt(KETCHUP, prompts.RecoveryRecord(prompts.Stage.GRASP, "ketchup", "basket"))
+    drawer = "Open the middle drawer of the cabinet."  # LIBERO-Goal's: no shipped checkpoint of that suite
+    batch = [obs(KETCHUP), obs(MILK), {**obs(KETCHUP), "prompt": recovery}, {**obs(KETCHUP), "prompt": drawer}, "x"]
+    out = router.infer_batch(batch)
+    np.testing.assert_allclose(out[:3], alone.infer_batch(batch[:3]), atol=1e-5)
+    assert np.isnan(out[3:]).all() and sorted(router.last_errors) == [3, 4]
+    assert "none of LIBERO's instructions of the shipped policies' suites (libero_object)" in router.last_errors[3]
+    assert "expected openpi's dict" in router.last_errors[4]
+    with pytest.raises(PolicyError, match="none of LIBERO's instructions"):
+        router.infer({**obs(KETCHUP), "prompt": drawer})
+    assert router.infer(obs(MILK))["actions"].shape == (10, 7)
 
 
 def test_stopped_and_killed_run_resumes_to_the_uninterrupted_one(trained):

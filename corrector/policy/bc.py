@@ -487,20 +487,30 @@ def _act(graphdef, state, agent, wrist, st, tokens):
 
 
 @registry.register("bc")
+def make(path: str | None = None, suite: str | None = None, replan: int = 5):
+    """`--policy bc`: every shipped checkpoint, each prompt served by its suite's (`ShippedPolicies`);
+    `bc:PATH`: a checkpoint or a train.policy run folder; `bc:suite=S`: the shipped checkpoint of S
+    (both a `BCPolicy`). `replan`: actions the loop executes per chunk."""
+    if path is None and suite is None:
+        return ShippedPolicies(replan=replan)
+    return BCPolicy(path, suite, replan)
+
+
+make.positional = "path"  # registry.parse_spec: "bc:PATH" is bc(path=PATH)
+
+
 class BCPolicy:
     """The trained policy in-process: one jitted forward over the whole (padded) batch on the default
     device. `path`: a checkpoint or a train.policy run folder (`--policy bc:PATH`); None: the shipped
     checkpoint of `suite` (`--policy bc:suite=libero_object`). `replan`: actions the loop executes per
     chunk (declared in `metadata`; the loop's `replan_steps` decides)."""
 
-    positional = "path"  # registry.parse_spec: "bc:PATH" is bc(path=PATH)
-
     def __init__(self, path: str | None = None, suite: str | None = None, replan: int = 5):
         if path is None:
             if suite is None:
                 raise ValueError(
-                    "policy 'bc' needs a checkpoint: pass bc:PATH (a train.policy run folder or its "
-                    "checkpoint/) or bc:suite=S for the shipped checkpoint docs/results/policies/S/checkpoint"
+                    "BCPolicy needs a checkpoint: a path (a train.policy run folder or its checkpoint/) or a "
+                    "suite for the shipped checkpoint docs/results/policies/S/checkpoint"
                 )
             path = str(shipped(suite))
             if not os.path.exists(os.path.join(path, META)):
@@ -584,3 +594,97 @@ class BCPolicy:
         if not isinstance(prompt, str) or not prompt.strip():
             raise ValueError(f"prompt is {prompt!r}; expected the instruction text")
         return views[0], views[1], s.astype(np.float32), self.tokenizer.encode(prompt, self.cfg.max_tokens)
+
+
+def _instruction_key(text: str) -> str:
+    """An instruction as the router compares it: its words, lower case (`tokenizer.words`)."""
+    from corrector.policy.tokenizer import words
+
+    return " ".join(words(text))
+
+
+class ShippedPolicies:
+    """`--policy bc`: every shipped checkpoint (`SHIPPED`/<suite>/checkpoint, or `root`), one `BCPolicy`
+    per suite, each request served by the checkpoint of the suite whose LIBERO instruction it carries
+    (the prompt's instruction, a recovery directive stripped: `prompts.parse`). One name for the whole
+    benchmark, as one pi05_libero serves every LIBERO suite: the loop, the server and the collectors
+    need not know the suite. A prompt of no shipped suite gets a NaN row and a reason; an instruction
+    that two shipped suites share is refused when the policies load (pass bc:suite=S instead)."""
+
+    def __init__(self, root: str | os.PathLike | None = None, replan: int = 5):
+        from envs_mjx import libero_data
+
+        root = pathlib.Path(SHIPPED if root is None else root)
+        suites = sorted(p.parent.parent.name for p in root.glob(f"*/checkpoint/{META}")) if root.is_dir() else []
+        if not suites:
+            raise ValueError(
+                f"no shipped bc policy in {root} (no <suite>/checkpoint/{META}); train one with "
+                "`python -m train.policy --suite S --out runs/policy_S --data DEMOS` and pass "
+                "`--policy bc:runs/policy_S`"
+            )
+        self.policies = {s: BCPolicy(str(root / s / "checkpoint"), s, replan) for s in suites}
+        self.route: dict[str, str] = {}  # instruction key -> suite
+        for s in suites:
+            for task in libero_data.task_order(s):
+                key = _instruction_key(libero_data.task_language(task))
+                if self.route.setdefault(key, s) != s:
+                    raise ValueError(
+                        f"the shipped policies of {self.route[key]} and {s} both take the instruction {key!r}: "
+                        "pass --policy bc:suite=S for the suite you run"
+                    )
+        first = self.policies[suites[0]].metadata
+        shapes = {tuple(p.metadata["chunk"]) for p in self.policies.values()}
+        if len(shapes) != 1:
+            raise ValueError(f"the shipped policies' action chunks differ ({sorted(shapes)}); retrain them alike")
+        self.metadata = {
+            "policy": "bc",
+            "suites": suites,
+            "action_horizon": first["action_horizon"],
+            "chunk": first["chunk"],
+            "replan": replan,
+            "needs_images": True,
+            "needs_privileged": False,
+            "checkpoints": {s: p.metadata["checkpoint"] for s, p in self.policies.items()},
+            "checkpoint_hash": {s: p.metadata["checkpoint_hash"] for s, p in self.policies.items()},
+        }
+        self.last_errors: dict[int, str] = {}
+
+    def suite_of(self, obs) -> str:
+        """The suite whose checkpoint serves `obs`; ValueError naming the shipped suites if none."""
+        prompt = obs.get(PROMPT_KEY) if isinstance(obs, dict) else None
+        if not isinstance(prompt, str):
+            return next(iter(self.policies))  # that policy's own checks name what is wrong
+        from corrector import prompts
+
+        suite = self.route.get(_instruction_key(prompts.parse(prompt)[0]))
+        if suite is None:
+            raise ValueError(
+                f"the prompt's instruction {prompts.parse(prompt)[0][:80]!r} is none of LIBERO's instructions of "
+                f"the shipped policies' suites ({', '.join(self.policies)}); pass --policy bc:PATH for another"
+            )
+        return suite
+
+    def infer(self, obs: dict) -> dict:
+        """One observation -> {"actions": (10, 7) float32}; PolicyError if it is malformed or of no suite."""
+        try:
+            return self.policies[self.suite_of(obs)].infer(obs)
+        except ValueError as e:
+            raise PolicyError(str(e)) from None
+
+    def infer_batch(self, obs_list: list[dict]) -> np.ndarray:
+        """(B,) openpi observations -> (B, 10, 7) float32: each suite's rows in one call of its policy;
+        malformed rows and rows of no shipped suite NaN, explained in last_errors."""
+        self.last_errors = {}
+        h, a = self.metadata["chunk"]
+        out = np.full((len(obs_list), h, a), np.nan, np.float32)
+        rows: dict[str, list[int]] = {}
+        for i, o in enumerate(obs_list):
+            try:
+                rows.setdefault(self.suite_of(o), []).append(i)
+            except ValueError as e:
+                self.last_errors[i] = str(e)
+        for suite, idx in rows.items():
+            policy = self.policies[suite]
+            out[idx] = policy.infer_batch([obs_list[i] for i in idx])
+            self.last_errors.update({idx[j]: msg for j, msg in policy.last_errors.items()})
+        return out
