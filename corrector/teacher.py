@@ -22,6 +22,14 @@ fires (so a target that keeps moving, pushed or rolling, fires again each `moved
 stage is where the fix begins (`RECOVERY_STAGE`). Used as a monitor, the teacher
 drives `corrector.gate` with p = 1 on events and one-hot stages (Rule + Prompt).
 
+A slid target (LIBERO-Goal's "push the plate to the front of the stove": `task_spec`'s "slide",
+`Teacher(slide=True)`) is never lifted: the expert pinches the plate's rim and drags it along the
+table (its centre rose at most 1.4 cm on the way, in the original LIBERO). Carried there is held by
+both fingers and moved `lift` in XY from where the reach began (the jaws closing nudged it 3 mm, the
+drag then moved it ~8 mm a step); MOVE and PLACE need it, and DROPPED is a finger off it for
+`lost_steps` steps in MOVE (the plate slipped out of the fingers and stayed where it was). The
+other rules are the pick-and-place's.
+
 Articulation goals (LIBERO-Goal's "open the middle drawer", "turn on the stove": `SkillTeacher`,
 reading `Privileged.handle_pos`, `skill_progress` and `handle_touch`):
 
@@ -98,7 +106,7 @@ class TeacherConfig:
     grasp_dist: float = 0.05  # m: jaws closing within this of the target -> GRASP
     closing_gap: float = 0.07  # m: finger gap below this counts as closing (open: 0.08)
     empty_gap: float = 0.004  # m: closed on nothing below this gap
-    lift: float = 0.02  # m above its rest height: the target is lifted -> MOVE
+    lift: float = 0.02  # m above its rest height: the target is lifted -> MOVE (a slide: m slid in XY)
     place_xy: float = 0.05  # m: target this close to the goal in XY -> PLACE
     moved_dist: float = 0.03  # m: target / goal displaced this far from its reference -> moved
     lost_steps: int = 3  # steps without both fingers on the target while carrying -> dropped
@@ -150,28 +158,33 @@ def _failure(success: jax.Array, *rules: tuple[jax.Array, Failure]) -> jax.Array
 
 
 def task_spec(env) -> tuple[str, int | None]:
-    """(kind, target) of an env's task, what its teacher is built from: ("place", target object
-    index) for a pick-and-place; ("pull" | "twist", None) for an articulation goal, with the
-    target of the pick-and-place after it for a chained one (LIBERO's scenes: ``env.expert_view``)."""
+    """(kind, target) of an env's task, what its teacher is built from: ("place" | "slide", target
+    object index) for a pick-and-place, carried or slid along the table (LIBERO's ``Task.slide``);
+    ("pull" | "twist", None) for an articulation goal, with the target of the pick-and-place after
+    it for a chained one (LIBERO's scenes: ``env.expert_view``)."""
     view = getattr(env, "expert_view", None)  # LiberoEnv; the primitive scenes are pick-and-place
     task = view[1] if view is not None else None
     if task is not None and task.skill is not None:
         return task.skill.kind, (task.consts.target if task.chained else None)
-    return "place", env.scene.movable.index(env.scene.target)
+    slide = task is not None and task.slide is not None
+    return "slide" if slide else "place", env.scene.movable.index(env.scene.target)
 
 
 def teacher_for(spec: tuple[str, int | None], cfg: TeacherConfig = TeacherConfig()) -> Teacher | SkillTeacher:
     """The teacher of a `task_spec`."""
     kind, target = spec
-    return Teacher(target, cfg) if kind == "place" else SkillTeacher(kind, target, cfg)
+    if kind in ("place", "slide"):
+        return Teacher(target, cfg, slide=kind == "slide")
+    return SkillTeacher(kind, target, cfg)
 
 
 class Teacher:
-    """The stage machine for one task: `init(priv)` then `step(state, priv, success)` per env step."""
+    """The stage machine for one task: `init(priv)` then `step(state, priv, success)` per env step.
+    ``slide``: the target is slid along the table, not lifted (module docstring)."""
 
-    def __init__(self, target: int, cfg: TeacherConfig = TeacherConfig()):
-        self.target, self.cfg = target, cfg
-        self.spec = ("place", target)
+    def __init__(self, target: int, cfg: TeacherConfig = TeacherConfig(), slide: bool = False):
+        self.target, self.cfg, self.slide = target, cfg, slide
+        self.spec = ("slide" if slide else "place", target)
         self.step = jax.jit(self._step)
 
     @classmethod
@@ -204,7 +217,10 @@ class Teacher:
         d_xy = jnp.linalg.norm(eef[:, :2] - tgt[:, :2], axis=-1)
         d = jnp.linalg.norm(eef - tgt, axis=-1)
         closing = gap < c.closing_gap
-        lifted = tgt[:, 2] > s.rest_z + c.lift
+        if self.slide:  # held and moved along the table since the reach began
+            carried = both & (jnp.linalg.norm(tgt[:, :2] - s.target_ref[:, :2], axis=-1) > c.lift)
+        else:  # lifted off its support
+            carried = tgt[:, 2] > s.rest_z + c.lift
         to_goal = jnp.linalg.norm(tgt[:, :2] - p.goal_pos[:, :2], axis=-1)
         resting = jnp.linalg.norm(p.obj_vel[:, k], axis=-1) < c.rest_speed
         st = s.stage
@@ -215,7 +231,7 @@ class Teacher:
         )
         empty = (st == Stage.GRASP) & (gap < c.empty_gap) & ~both
         lost = jnp.where((st == Stage.MOVE) & ~both, s.lost + 1, 0)
-        dropped = (st == Stage.MOVE) & (lost >= c.lost_steps) & ~lifted
+        dropped = (st == Stage.MOVE) & (lost >= c.lost_steps) & ~carried
         misplaced = (st == Stage.PLACE) & ~any_finger & (gap > c.closing_gap) & resting & (to_goal > c.place_xy)
         goal_moved = ((st == Stage.MOVE) | (st == Stage.PLACE)) & (
             jnp.linalg.norm(p.goal_pos - s.goal_ref, axis=-1) > c.moved_dist
@@ -238,8 +254,8 @@ class Teacher:
             (st == Stage.APPROACH) & (d_xy < c.align_xy) & (eef[:, 2] - tgt[:, 2] < c.align_height), Stage.ALIGN, nxt
         )
         nxt = jnp.where((st <= Stage.ALIGN) & closing & (d < c.grasp_dist), Stage.GRASP, nxt)
-        nxt = jnp.where((st <= Stage.GRASP) & both & lifted, Stage.MOVE, nxt)
-        nxt = jnp.where((st == Stage.MOVE) & lifted & (to_goal < c.place_xy), Stage.PLACE, nxt)
+        nxt = jnp.where((st <= Stage.GRASP) & both & carried, Stage.MOVE, nxt)
+        nxt = jnp.where((st == Stage.MOVE) & carried & (to_goal < c.place_xy), Stage.PLACE, nxt)
         # Evidence of going back: a target out of the hand and resting means reaching for it again.
         back = (
             ((st == Stage.MOVE) & dropped)

@@ -1,13 +1,13 @@
 """The privileged rule teacher on hand-built privileged states (no physics): each stage change
-and each failure rule, the alarm that drives the gate, firing once per incident, and the loop
-observer that records observable onsets."""
+and each failure rule, the alarm that drives the gate, firing once per incident, a target slid
+along the table instead of lifted, and the loop observer that records observable onsets."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from corrector.stages import Stage
-from corrector.teacher import Failure, OnsetObserver, Teacher, TeacherConfig, observable_events
+from corrector.teacher import Failure, OnsetObserver, Teacher, TeacherConfig, observable_events, teacher_for
 from envs_mjx.env import Privileged
 
 TARGET = np.array([0.0, 0.0, 0.03])
@@ -35,8 +35,8 @@ def priv(eef, gap=OPEN, target=TARGET, goal=GOAL, fingers_on=(False, False), vel
     )
 
 
-def run(seq, cfg=TeacherConfig(), success=None):
-    t = Teacher(target=0, cfg=cfg)
+def run(seq, cfg=TeacherConfig(), success=None, slide=False):
+    t = Teacher(target=0, cfg=cfg, slide=slide)
     s = t.init(seq[0])
     outs = []
     for i, p in enumerate(seq):
@@ -120,6 +120,55 @@ def test_timeout_reenters_the_stalled_stage():
 def test_no_failure_after_success():
     out = run([priv([0.3, 0.3, 0.10], target=[0.3, 0.3, 0.03])] * 3, TeacherConfig(timeouts=(1, 1, 1, 1, 1)), success=0)
     assert all(o[0] == Stage.SUCCESS and o[1] == Failure.NONE for o in out)
+
+
+# A slide: the target pinched and dragged along the table at its resting height, toward the goal.
+SLID = [
+    priv([0.0, 0.0, 0.04], gap=CLOSED_ON_OBJ, target=[x, x, 0.03], fingers_on=HOLD) for x in (0.01, 0.03, 0.19)
+]  # 1.4 cm along: not yet; 4.2 cm: MOVE; within place_xy of the goal: PLACE
+
+
+def test_a_slide_walks_the_stages_without_a_lift():
+    """Held and slid `lift` along the table is carried: MOVE, then PLACE at the goal; the lift
+    rule sees no lift and stays in GRASP until its TIMEOUT."""
+    seq = NOMINAL[:4] + SLID + [SLID[-1]]
+    out = run(seq, success=7, slide=True)
+    walked = [Stage.APPROACH, Stage.ALIGN, Stage.GRASP, Stage.GRASP, Stage.GRASP, Stage.MOVE, Stage.PLACE]
+    assert [o[0] for o in out] == walked + [Stage.SUCCESS]
+    assert all(o[1] == Failure.NONE and o[2] == 0.0 for o in out)
+    lifting = run(seq[:-1] + [SLID[-1]] * 3, TeacherConfig(timeouts=(80, 60, 5, 100, 60)))
+    assert [o[0] for o in lifting][2:] == [Stage.GRASP] * 8
+    assert [o[1] for o in lifting].count(Failure.TIMEOUT) == 1 and lifting[-1][3] == Stage.GRASP
+    assert Teacher(0, slide=True).spec == ("slide", 0) and Teacher(0).spec == ("place", 0)
+    assert teacher_for(("slide", 0)).slide and not teacher_for(("place", 0)).slide
+
+
+def test_a_slide_needs_both_fingers_on_the_target():
+    """Dragged along with one finger on it is not carried: no MOVE."""
+    pushed = [p.replace(touching=p.touching.at[0, 0, 2].set(False).at[0, 2, 0].set(False)) for p in SLID]
+    out = run(NOMINAL[:4] + pushed, slide=True)
+    assert [o[0] for o in out][2:] == [Stage.GRASP] * 5 and all(o[1] == Failure.NONE for o in out)
+
+
+def test_a_slid_target_out_of_the_fingers_is_dropped():
+    """A finger off the slid target for `lost_steps` steps in MOVE is DROPPED, though it lies as far
+    along the table as it was (no lift to lose), re-entering MOVE; off for fewer steps, nothing."""
+    slipped = priv([0.05, 0.05, 0.04], gap=CLOSED_ON_OBJ, target=[0.03, 0.03, 0.03], fingers_on=(True, False))
+    carried = NOMINAL[:4] + SLID[:2]
+    out = run(carried + [slipped] * 3, slide=True)
+    assert [o[1] for o in out[-3:]] == [Failure.NONE, Failure.NONE, Failure.DROPPED]
+    assert out[-4][0] == Stage.MOVE and out[-1][0] == Stage.APPROACH and out[-1][3] == Stage.MOVE
+    assert out[-1][2] == 1.0
+    out = run(carried + [slipped] * 2 + [SLID[1]] * 2, slide=True)
+    assert all(o[1] == Failure.NONE for o in out) and out[-1][0] == Stage.MOVE
+
+
+def test_the_goal_moving_during_a_slide_is_goal_moved():
+    moved_goal = GOAL + np.array([0.1, 0.0, 0.0])
+    out = run(
+        NOMINAL[:4] + SLID[:2] + [SLID[1].replace(goal_pos=jnp.asarray(moved_goal[None], jnp.float32))], slide=True
+    )
+    assert out[-2][0] == Stage.MOVE and out[-1][1] == Failure.GOAL_MOVED and out[-1][3] == Stage.PLACE
 
 
 def test_observable_events_leave_out_timeouts():

@@ -5,9 +5,10 @@ episodes of the scripted expert recorded in the original LIBERO (``reference.Dri
 own physics and controller, the expert closed loop on the returned states), whose MuJoCo states
 ship in ``tests/data/teacher_skills`` and are read back here into C MuJoCo data of the port's model
 (the same model, field for field), so no MJX compile is needed: the drawer, the stove and the
-drawer-then-bowl episodes walk the stages in order without an event; the expert's actions edited
-(the gripper opened mid-pull, the jaws closed short of the bar) and the states edited (the drawer
-slid open during the reach, pushed shut before the bowl is in) fire the events they should.
+drawer-then-bowl episodes walk the stages in order without an event, and so does the plate slid
+to the stove's front (a `Teacher` of a slide: never lifted); the expert's actions edited (the
+gripper opened mid-pull or mid-slide, the jaws closed short of the bar) and the states edited (the
+drawer slid open during the reach, pushed shut before the bowl is in) fire the events they should.
 
 ``python tests/test_teacher_skills.py [NAME ...]`` records the episodes again (the reference venv:
 ``python -m envs_mjx.reference --create``).
@@ -37,6 +38,7 @@ from corrector.teacher import (
     Teacher,
     TeacherConfig,
     task_spec,
+    teacher_for,
 )
 from envs_mjx import expert, libero_env, libero_expert, reference, suites
 from envs_mjx.env import Privileged
@@ -165,19 +167,23 @@ def test_a_skill_teacher_needs_the_articulation_fields():
 
 
 def test_the_env_task_picks_the_teacher_and_the_onset_observer_follows():
-    """`task_spec` reads LIBERO's expert view (a skill: pull / twist, chained or not) or the scene's
-    target; the onset observer rebuilds its teacher only when the task changes."""
+    """`task_spec` reads LIBERO's expert view (a skill: pull / twist, chained or not; a slide) or the
+    scene's target; the onset observer rebuilds its teacher only when the task changes."""
     skill = types.SimpleNamespace(kind="pull")
-    chained = types.SimpleNamespace(skill=skill, chained=True, consts=types.SimpleNamespace(target=2))
-    alone = types.SimpleNamespace(skill=skill, chained=False, consts=types.SimpleNamespace(target=0))
-    place = types.SimpleNamespace(skill=None, chained=False, consts=types.SimpleNamespace(target=1))
+    chained = types.SimpleNamespace(skill=skill, slide=None, chained=True, consts=types.SimpleNamespace(target=2))
+    alone = types.SimpleNamespace(skill=skill, slide=None, chained=False, consts=types.SimpleNamespace(target=0))
+    place = types.SimpleNamespace(skill=None, slide=None, chained=False, consts=types.SimpleNamespace(target=1))
+    slid = types.SimpleNamespace(skill=None, slide=object(), chained=False, consts=types.SimpleNamespace(target=1))
     scene = types.SimpleNamespace(movable=["bowl", "plate"], target="plate")
-    env = lambda task: types.SimpleNamespace(expert_view=(None, task), scene=scene, nworld=1)  # noqa: E731
+    env = lambda task: types.SimpleNamespace(  # noqa: E731
+        expert_view=(None, task), scene=scene, nworld=1, privileged=lambda state: state
+    )
     assert task_spec(env(chained)) == ("pull", 2) and task_spec(env(alone)) == ("pull", None)
     assert task_spec(env(place)) == ("place", 1) and task_spec(types.SimpleNamespace(scene=scene)) == ("place", 1)
+    assert task_spec(env(slid)) == ("slide", 1)
     assert type(Teacher.for_env(env(alone))) is SkillTeacher and type(Teacher.for_env(env(place))) is Teacher
+    assert Teacher.for_env(env(slid)).spec == ("slide", 1) and not Teacher.for_env(env(place)).slide
     drawer = env(alone)
-    drawer.privileged = lambda state: state
     obs = OnsetObserver()
     obs.reset(drawer, FAR)
     first = obs.teacher
@@ -187,6 +193,10 @@ def test_the_env_task_picks_the_teacher_and_the_onset_observer_follows():
     assert obs.record(0) == {"onsets": [2]}  # TARGET_MOVED at the episode's step 2
     obs.reset(drawer, FAR)
     assert obs.teacher is first
+    bowl = types.SimpleNamespace(movable=["bowl"], target="bowl")  # the hand-built states' one object
+    for task, kind in ((place, "place"), (slid, "slide")):  # the same target, carried or slid
+        obs.reset(types.SimpleNamespace(expert_view=(None, task), scene=bowl, nworld=1, privileged=lambda s: s), FAR)
+        assert obs.teacher.spec == (kind, 0)
 
 
 # --------------------------------------------------------------------------
@@ -195,16 +205,19 @@ def test_the_env_task_picks_the_teacher_and_the_onset_observer_follows():
 
 DATA = pathlib.Path(__file__).parent / "data" / "teacher_skills"
 SUITE = "libero_goal"
-DRAWER, DRAWER_THEN_BOWL, STOVE = 0, 3, 7  # LIBERO-Goal: open the middle drawer; open the top drawer
-# and put the bowl inside; turn on the stove
+DRAWER, DRAWER_THEN_BOWL, SLIDE, STOVE = 0, 3, 5, 7  # LIBERO-Goal: open the middle drawer; open the
+# top drawer and put the bowl inside; push the plate to the front of the stove; turn on the stove
 #: name -> (task, edit of the expert's actions, steps recorded: None = up to the first success).
 #: An edit's steps are the clean episode's (the same actions up to there give the same states).
 EPISODES = {
     "drawer": (DRAWER, None, None),
     "stove": (STOVE, None, None),
     "drawer_then_bowl": (DRAWER_THEN_BOWL, None, None),
+    "slide": (SLIDE, None, None),
     # the gripper opened for 15 steps mid-pull (the drawer ~5 cm out)
     "drawer_let_go": (DRAWER, ("open", 70, 84), None),
+    # the gripper opened for 15 steps mid-slide (the plate ~6 cm along)
+    "slide_let_go": (SLIDE, ("open", 60, 74), None),
     # the gripper opened and the hand lifted (5 mm a step, not turning) for 15 steps as the knob
     # began to turn (opened alone, the turning hand went on pushing the lever round)
     "stove_let_go": (STOVE, ("lift", 66, 80), None),
@@ -270,16 +283,17 @@ def record(name: str) -> dict:
 
 @functools.cache
 def _task(task: int):
-    """(scene, tables, task, jitted (batched data, contacts) -> Privileged with the skill's fields)."""
+    """(scene, tables, task, jitted (batched data, contacts) -> Privileged, with the skill's fields
+    for an articulation goal), as LiberoEnv.privileged reads it."""
     scene, t, tk = libero_expert.setup(SUITE, task)
-    st = libero_env.skill_tables(scene, t, tk)
+    st = None if tk.skill is None else libero_env.skill_tables(scene, t, tk)
 
     @jax.jit
     def of(d, contacts):
         p = libero_expert.privileged(t, d, contacts)
-        if tk.chained:  # as LiberoEnv.privileged: a pure articulation has no goal position
+        if tk.skill is None or tk.chained:  # a pure articulation has no goal position
             p = libero_expert.goal_position(tk, d, p, t)
-        return libero_env.skill_privileged(st, d, contacts, p)
+        return p if st is None else libero_env.skill_privileged(st, d, contacts, p)
 
     return scene, t, tk, of
 
@@ -310,15 +324,21 @@ def _recorded(name: str) -> dict:
 
 
 @functools.cache
-def _teacher(task: int) -> SkillTeacher:
-    tk = _task(task)[2]
-    return SkillTeacher(tk.skill.kind, tk.consts.target if tk.chained else None)
+def _teacher(task: int, slide: bool | None = None) -> Teacher | SkillTeacher:
+    """The task's teacher, as `task_spec` picks it; ``slide`` False: a slid target's task as a
+    pick-and-place that lifts it (the teacher before slides)."""
+    scene, _, tk, _ = _task(task)
+    env = types.SimpleNamespace(expert_view=(None, tk), scene=scene)
+    kind, target = task_spec(env)
+    if slide is not None:
+        kind = "slide" if slide else "place"
+    return teacher_for((kind, target))
 
 
-def timeline(task: int, states: np.ndarray, success: np.ndarray) -> dict:
-    """The teacher over an episode: init on states[0], a step on each later one -> {stage, failure,
-    risk, route, subtask}: (T,) int arrays, entry i after states[i + 1]."""
-    teacher, ps = _teacher(task), _privileged(task, states)
+def timeline(task: int, states: np.ndarray, success: np.ndarray, slide: bool | None = None) -> dict:
+    """The teacher over an episode (``slide``: `_teacher`'s): init on states[0], a step on each later
+    one -> {stage, failure, risk, route, subtask}: (T,) int arrays, entry i after states[i + 1]."""
+    teacher, ps = _teacher(task, slide), _privileged(task, states)
     s = teacher.init(ps[0])
     rows = []
     for p, ok in zip(ps[1:], success[1:]):
@@ -378,6 +398,67 @@ def test_the_chained_task_opens_the_drawer_then_picks_and_places_the_bowl():
     assert moved < opened <= switch + 1  # open past LIBERO's threshold during the pull, then the switch
     assert progress[-1] < 0  # pushed back behind it by the end, which is no event
     assert r["phases"][switch] < libero_expert.CHAIN_PHASE  # the expert still on the drawer (its release)
+
+
+def _slid(name: str) -> tuple[np.ndarray, dict]:
+    """The plate's centre (T + 1, 3) [m] over a `SLIDE` recording, and the slide teacher's timeline."""
+    r = _recorded(name)
+    k = _teacher(SLIDE).target
+    centre = np.array([np.asarray(p.obj_pos[0, k]) for p in _privileged(SLIDE, r["states"])])
+    return centre, timeline(SLIDE, r["states"], r["success"])
+
+
+@needs_data
+def test_the_plate_slid_to_the_stove_walks_the_stages_without_a_lift():
+    """Push the plate to the front of the stove (147 steps): the expert pinches its rim and drags
+    it 25 cm along the table, its centre at most 1.4 cm above where it rested. The slide teacher
+    walks APPROACH, GRASP (at the close; the pinch 5 cm off the plate's centre skips ALIGN, as the
+    bowl's rim grasp does), MOVE once it is held and 2 cm along, PLACE within 5 cm of the region,
+    then SUCCESS when LIBERO's goal first holds: no event, no alarm. The lift rule never sees it
+    lifted: it sits in GRASP and times out, the alarm up on a correct slide."""
+    r = _recorded("slide")
+    centre, out = _slid("slide")
+    assert _teacher(SLIDE).spec == ("slide", _task(SLIDE)[2].consts.target)
+    assert _runs(out["stage"]) == [Stage.APPROACH, Stage.GRASP, Stage.MOVE, Stage.PLACE, Stage.SUCCESS]
+    assert np.flatnonzero(out["stage"] == Stage.SUCCESS)[0] + 1 == np.flatnonzero(r["success"])[0]
+    assert not out["failure"].any() and not out["risk"].any()
+    cfg = TeacherConfig()
+    assert 0.01 < (centre[:, 2] - centre[0, 2]).max() < cfg.lift  # risen a little, never lifted
+    slid = np.linalg.norm(centre[:, :2] - centre[0, :2], axis=-1)
+    moved = np.flatnonzero(out["stage"] == Stage.MOVE)[0] + 1  # env steps: states' indices
+    assert slid[moved] > cfg.lift >= slid[moved - 1] and slid[-1] > 0.2
+    phase = lambda stage: expert.Phase(r["phases"][np.flatnonzero(out["stage"] == stage)[0]])  # noqa: E731
+    assert phase(Stage.GRASP) == expert.Phase.CLOSE and phase(Stage.MOVE) == expert.Phase.MOVE
+    lifting = timeline(SLIDE, r["states"], r["success"], slide=False)
+    grasp = np.flatnonzero(lifting["stage"] == Stage.GRASP)[0] + 1
+    assert _runs(lifting["stage"]) == [Stage.APPROACH, Stage.GRASP, Stage.SUCCESS]
+    events = _events(lifting)
+    assert events[0] == (grasp + cfg.timeouts[Stage.GRASP] + 1, Failure.TIMEOUT)
+    assert {f for _, f in events} == {Failure.TIMEOUT} and lifting["risk"].any()
+
+
+@needs_data
+def test_the_plate_slipping_out_of_the_fingers_mid_slide_is_a_drop():
+    """The gripper opened for 15 steps from the slide's 10th step (the plate 6 cm along): DROPPED
+    `lost_steps` after the first finger left the rim, the plate lying where it slipped, the recovery's
+    stage MOVE; the alarm holds until the expert pinches the rim again, then the slide goes on to
+    SUCCESS without another event. The lift rule, which never saw a carry, sees no drop."""
+    r = _recorded("slide_let_go")
+    centre, out = _slid("slide_let_go")
+    clean = _slid("slide")[1]
+    first = EPISODES["slide_let_go"][1][1]
+    events = _events(out)
+    assert events == [(events[0][0], Failure.DROPPED)] and first + 1 < events[0][0] <= first + 8
+    drop = events[0][0]
+    assert (out["stage"][: first + 1] == clean["stage"][: first + 1]).all()  # the same episode up to the edit
+    assert out["stage"][drop - 2] == Stage.MOVE and out["route"][drop - 1] == Stage.MOVE
+    assert abs(centre[drop, 2] - centre[0, 2]) < 0.005  # on the table: no lift to lose
+    again = drop + np.flatnonzero(out["stage"][drop:] == Stage.GRASP)[0]  # the next pinch (an index of out)
+    assert (out["risk"][drop - 1 : again] == 1.0).all() and not out["risk"][again:].any()
+    assert _runs(out["stage"][drop - 1 :]) == [Stage.APPROACH, Stage.GRASP, Stage.MOVE, Stage.SUCCESS]
+    assert r["success"][-1]
+    lifting = timeline(SLIDE, r["states"], r["success"], slide=False)
+    assert {f for _, f in _events(lifting)} == {Failure.TIMEOUT}
 
 
 @needs_data
@@ -492,15 +573,47 @@ def test_rule_monitor_on_the_drawer_triggers_after_the_drop():
     teacher from the env's task, and its gate (4 samples in a row, every 2 steps) triggers after the
     drop, routed to MOVE, the record naming the failure and the drawer."""
     from corrector import prompts
+
+    assert prompts.context_names(_task(DRAWER)[0]) == ("wooden cabinet middle region",) * 2
+    mon, triggers = _rule_monitor("drawer_let_go")
+    assert type(mon.teacher) is SkillTeacher and mon.teacher.spec == ("pull", None)
+    r = _recorded("drawer_let_go")
+    drop = _events(timeline(DRAWER, r["states"], r["success"]))[0][0]
+    step, route, record = triggers[0]
+    assert drop < step <= drop + 2 * GateConfig().k and route == Stage.MOVE
+    assert record.failure == "dropped" and record.object == "wooden cabinet middle region"
+
+
+@needs_data
+def test_rule_monitor_on_the_slide_triggers_after_the_drop_only():
+    """Rule + Prompt on the recorded slides: the monitor builds the slide's teacher from the env's
+    task; on the clean slide it never triggers, with the plate slipping out it triggers after the
+    drop, while the alarm holds, routed to MOVE, the record naming the failure and the plate."""
+    mon, triggers = _rule_monitor("slide")
+    assert type(mon.teacher) is Teacher and mon.teacher.spec == ("slide", _task(SLIDE)[2].consts.target)
+    assert triggers == []
+    _, triggers = _rule_monitor("slide_let_go")
+    r = _recorded("slide_let_go")
+    out = timeline(SLIDE, r["states"], r["success"])
+    drop = _events(out)[0][0]
+    again = drop + np.flatnonzero(out["stage"][drop:] == Stage.GRASP)[0] + 1  # env step of the next pinch
+    step, route, record = triggers[0]
+    assert drop < step <= drop + 2 * GateConfig().k and route == Stage.MOVE
+    assert record.failure == "dropped" and record.object == "plate"
+    assert all(drop < s < again for s, _, _ in triggers)  # only while the alarm holds
+
+
+def _rule_monitor(name: str):
+    """(the RuleMonitor of a recording's task, [(env step, routed stage, recovery record)] of its
+    triggers over the recording), the gate sampled every `GateConfig.interval` steps as the loop does."""
     from corrector.teacher import RuleMonitor
 
-    scene, t, tk, _ = _task(DRAWER)
+    task = EPISODES[name][0]
+    scene, t, tk, _ = _task(task)
     env = types.SimpleNamespace(expert_view=(t, tk), scene=scene, nworld=1, privileged=lambda state: state)
-    assert prompts.context_names(scene) == ("wooden cabinet middle region",) * 2
-    r = _recorded("drawer_let_go")
-    ps = _privileged(DRAWER, r["states"])
+    r = _recorded(name)
+    ps = _privileged(task, r["states"])
     mon = RuleMonitor(env)
-    assert type(mon.teacher) is SkillTeacher and mon.teacher.spec == ("pull", None)
     mon.reset(env, ps[0])
     triggers = []
     for step, (p, ok) in enumerate(zip(ps[1:], r["success"][1:]), 1):
@@ -509,10 +622,7 @@ def test_rule_monitor_on_the_drawer_triggers_after_the_drop():
             trig, route, ctx = mon(env, p, step)
             if trig[0]:
                 triggers.append((step, Stage(int(route[0])), ctx[0]))
-    drop = _events(timeline(DRAWER, r["states"], r["success"]))[0][0]
-    step, route, record = triggers[0]
-    assert drop < step <= drop + 2 * GateConfig().k and route == Stage.MOVE
-    assert record.failure == "dropped" and record.object == "wooden cabinet middle region"
+    return mon, triggers
 
 
 @pytest.mark.slow
