@@ -100,6 +100,43 @@ def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
 
 
 @pytest.mark.needs_assets
+def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
+    """The drop's trigger (Generator._due, no simulation): a lifted target once it rose the drawn
+    height; a slid one (LIBERO-Goal's plate, never lifted) once it travelled that far on the table."""
+    import types
+
+    import jax.numpy as jnp
+
+    from envs_mjx import expert
+
+    def due(slide, obj):
+        gen = object.__new__(demos.Generator)
+        gen.cfg, gen.target, gen.place_offset = demos.DemoConfig(), 0, 0
+        gen.task = types.SimpleNamespace(slide=slide)
+        f = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
+        trig = demos.Triggers(
+            kind=jnp.full(3, demos.DROP, jnp.int32),
+            share=f([0.5] * 3),
+            close_at=jnp.ones(3, jnp.int32),
+            height=f([0.05] * 3),
+            rest=f([[0.0, 0.0, 0.9]] * 3),
+            reach0=f([0.3] * 3),
+            carry0=f([-1.0] * 3),
+            fired_at=jnp.full(3, -1, jnp.int32),
+            open_left=jnp.zeros(3, jnp.int32),
+        )
+        es = expert.init_state(3).replace(phase=jnp.full(3, int(expert.Phase.LIFT), jnp.int32))
+        priv = types.SimpleNamespace(obj_pos=f(obj)[:, None], eef_pos=f(obj), goal_pos=f([[0.5, 0.5, 0.9]] * 3))
+        trig, _, _ = gen._due(trig, es, priv, jnp.full(3, 7, jnp.int32), jnp.ones(3, bool))
+        return np.asarray(trig.fired_at), np.asarray(trig.open_left)
+
+    # Worlds: risen 6 cm in place; slid 6 cm at rest height; risen 2 cm and slid 3 cm.
+    obj = [[0.0, 0.0, 0.96], [0.06, 0.0, 0.9], [0.0, 0.03, 0.92]]
+    fired, open_left = due(None, obj)
+    assert fired.tolist() == [7, -1, -1] and open_left.tolist() == [8, 0, 0]
+    assert due(object(), obj)[0].tolist() == [-1, 7, -1]
+
+
 @pytest.mark.parametrize(
     "change, message",
     [

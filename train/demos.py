@@ -52,8 +52,8 @@ timing measures them; a drop: a height):
 - `grasp_shift`: the same shift as the jaws begin to close on it (`DemoConfig.close_at` steps into
   the expert's CLOSE) -> EMPTY_GRASP (or TARGET_MOVED before the teacher saw the grasp), re-grasp.
 - `drop`: the gripper forced open for `DemoConfig.drop_steps` steps once the lifted target is a
-  drawn height above where it rested (`DemoConfig.drop_height`; the label stays the expert's:
-  close) -> DROPPED, re-grasp and carry.
+  drawn height above where it rested (`DemoConfig.drop_height`; a slid one, LIBERO-Goal's plate,
+  that far along the table; the label stays the expert's: close) -> DROPPED, re-grasp and carry.
 - `goal_shift`: perturb's goal shift of the receptacle during the carry -> GOAL_MOVED, re-place.
 
 The shifts need a pick-and-place the perturbations run on (`LiberoEnv.shift_geometry`; the goal
@@ -160,8 +160,9 @@ class DemoConfig:
     horizon: int = 100  # steps at most labelled after an event: corrector.loop.LoopConfig.recovery_budget
     drop_steps: int = 8  # gripper forced open [steps]: the gripper's full swing takes 8
     share: tuple[float, float] = (0.2, 0.8)  # share of the reach / carry covered when a shift fires
-    # drop: the target this high above its resting height in the hand [m]; low drops land upright and
-    # are taken again, high ones may tip over (the expert re-grasps what it can; the rest is not kept)
+    # drop: the target this high above its resting height in the hand (a slid one: this far along the
+    # table) [m]; low drops land upright and are taken again, high ones may tip over (the expert
+    # re-grasps what it can; the rest is not kept)
     drop_height: tuple[float, float] = (0.03, 0.10)
     close_at: tuple[int, int] = (1, 3)  # grasp_shift: steps into the expert's CLOSE, [lo, hi)
 
@@ -202,8 +203,8 @@ class Triggers:
     kind: jax.Array  # (N,) int32 index into KINDS
     share: jax.Array  # (N,) float32 share of the reach / carry at which it fires
     close_at: jax.Array  # (N,) int32 grasp_shift: steps into the expert's CLOSE
-    height: jax.Array  # (N,) drop: the target's height above rest_z at which the gripper opens [m]
-    rest_z: jax.Array  # (N,) the target's height at the episode's start [m]
+    height: jax.Array  # (N,) drop: the target's rise (a slide: travel) from rest at which the gripper opens [m]
+    rest: jax.Array  # (N, 3) the target's position at the episode's start [m]
     reach0: jax.Array  # (N,) grip site's XY distance to the target at the episode's start [m]
     carry0: jax.Array  # (N,) the target's XY distance to the goal when the carry began [m] (-1: not yet)
     fired_at: jax.Array  # (N,) int32 step the perturbation fired (-1: not yet)
@@ -324,7 +325,7 @@ class Generator:
             share=share,
             close_at=close_at,
             height=height,
-            rest_z=tgt[:, 2].astype(jnp.float32),
+            rest=tgt.astype(jnp.float32),
             reach0=jnp.linalg.norm(priv.eef_pos[:, :2] - tgt[:, :2], axis=-1),
             carry0=jnp.full(n, -1.0, jnp.float32),
             fired_at=jnp.full(n, -1, jnp.int32),
@@ -346,7 +347,10 @@ class Generator:
         carry = jnp.linalg.norm(tgt[:, :2] - priv.goal_pos[:, :2], axis=-1)
         moving = place == expert.Phase.MOVE
         held = (place == expert.Phase.LIFT) | moving
-        risen = tgt[:, 2] - trig.rest_z >= trig.height
+        if self.task.slide is None:  # lifted this high
+            risen = tgt[:, 2] - trig.rest[:, 2] >= trig.height
+        else:  # slid along the table this far (LIBERO-Goal's plate is never lifted)
+            risen = jnp.linalg.norm(tgt[:, :2] - trig.rest[:, :2], axis=-1) >= trig.height
         carry0 = jnp.where(moving & (trig.carry0 < 0), carry, trig.carry0).astype(jnp.float32)
         free, kind = (trig.fired_at < 0) & live, trig.kind
         reached = (place == expert.Phase.APPROACH) & perturb.progress_reached(reach, trig.reach0, trig.share)
