@@ -6,14 +6,21 @@ All of them depend only on the robot's own kinematic tree (its links' inertias, 
 armature) and its joints' positions and velocities: objects and contacts do not enter them. On
 MJX-Warp a full ``mjx.forward`` (collisions and the constraint solve of the whole scene) computes
 them at about the cost of the step itself, so reading them from it doubles a substep's cost. This
-module computes them from the robot's tree alone, as MuJoCo defines them:
+module computes them from the robot's tree alone, as MuJoCo does, from one kinematics pass:
 
     body poses: MuJoCo's kinematics (a hinge turns about its anchor by q - qpos0, a slide shifts
-        along its axis); each body's COM frame from its inertial pose;
-    J_b (6, n): the COM's linear and the body's angular Jacobian over the tree's dofs;
-    M = sum_b m_b J_pb^T J_pb + J_rb^T R_b I_b R_b^T J_rb + diag(armature);
-    qfrc_bias = (dM/dt) qd - d/dq (qd^T M qd / 2) + dV/dq,  V = -sum_b m_b g . com_b
-        (Lagrange's equations with qdd = 0; the derivatives by JAX autodiff),
+        along its axis); each dof's motion axis S_k (6,) as a spatial vector (angular, linear) at
+        one reference point (the tree's root body's origin), world axes (MuJoCo's cdof); each
+        body's spatial inertia I_b about that point from its mass, COM and rotated principal inertia;
+    the site's Jacobian (6, n): S_k's velocity at the site, over the dofs that move it;
+    M by the composite rigid body algorithm (MuJoCo's mj_crb): M_ij = S_i . Ic_b S_j, Ic_b the
+        inertia of b's subtree, b the deeper of the two dofs' bodies, + diag(armature);
+    qfrc_bias by recursive Newton-Euler with qdd = 0 (MuJoCo's mj_rne, flg_acc=0): forward, body
+        velocities v_b = v_parent + sum_k S_k qd_k and accelerations a_b = a_parent + sum_k (v x S_k)
+        qd_k from a = -g at the world; body forces f_b = I_b a_b + v_b x* (I_b v_b) (x*: the cross
+        product of motion on force); backward, each dof's subtree's forces summed and projected on
+        it, S_k . f. Both passes, and M's subtree sums, as products with the tree's static 0/1
+        ancestry matrices (a few batched ops instead of one per body: 2x faster on CPU),
 
 tables built once from a ``mujoco.MjModel`` (:func:`tables`), functions of (qpos, qvel) of the
 whole model, jittable and vmappable. ``tests/test_arm.py`` checks them against MuJoCo.
@@ -94,8 +101,10 @@ def tables(m: mujoco.MjModel, root: str, site: str) -> ArmTables:
         inertia=m.body_inertia[bodies].copy(),
         joints=tuple(joints),
         ancestors=ancestors,
-        qpos=np.array([j[3] for row in joints for j in row]),
-        dof=np.array(dofs),
+        # int32, JAX's index type: with int64 index arrays a jit trace that follows one in the other
+        # x64 mode fails (seen on JAX 0.10.2; tests/test_arm.py runs both)
+        qpos=np.array([j[3] for row in joints for j in row], dtype=np.int32),
+        dof=np.array(dofs, dtype=np.int32),
         armature=m.dof_armature[dofs].copy(),
         gravity=m.opt.gravity.copy(),
         site_body=index[int(m.site_bodyid[site_id])],
@@ -110,38 +119,39 @@ def _under(m, b: int, root: int) -> bool:
     return b == root
 
 
-def _quat_mat(q):
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def _quat_mat(q) -> np.ndarray:
+    """(3, 3) rotation of a wxyz quaternion (NumPy, float64: the tables' constants)."""
+    out = np.zeros(9)
+    mujoco.mju_quat2Mat(out, np.asarray(q, dtype=np.float64))
+    return out.reshape(3, 3)
 
 
-def _axis_angle_mat(axis, angle):
-    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+def _skew(v) -> np.ndarray:
+    """(3, 3) K with K u = v x u (NumPy)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _kinematics(t: ArmTables, q):
-    """q (n,) -> body positions (B, 3), rotations (B, 3, 3), joint anchors and axes (n, 3) (world)."""
+    """q (n,) -> body positions (B, 3), rotations (B, 3, 3), joint anchors and axes (n, 3) (world).
+    Every constant is cast to q's dtype: JAX 0.10.2 reuses a NumPy constant's conversion across x64
+    modes, so an uncast one traced in float32 first stays float32-rounded in a later float64 trace."""
+    const = lambda x: jnp.asarray(x, q.dtype)  # noqa: E731
     xpos, xmat = [], []
     anchors, axes = [None] * len(t.dof), [None] * len(t.dof)
     for i, p in enumerate(t.parent):
-        parent_pos = jnp.zeros(3) if p < 0 else xpos[p]
-        parent_mat = jnp.eye(3) if p < 0 else xmat[p]
-        pos = parent_pos + parent_mat @ t.pos[i]
-        mat = parent_mat @ _quat_mat(t.quat[i])
+        if p < 0:
+            pos, mat = const(t.pos[i]), const(_quat_mat(t.quat[i]))
+        else:
+            pos, mat = xpos[p] + xmat[p] @ const(t.pos[i]), xmat[p] @ const(_quat_mat(t.quat[i]))
         for kind, anchor, axis, _, k, q0 in t.joints[i]:
-            world_anchor = pos + mat @ anchor
-            world_axis = mat @ axis
+            world_anchor = pos + mat @ const(anchor)
+            world_axis = mat @ const(axis)
             anchors[k], axes[k] = world_anchor, world_axis
-            if kind == "hinge":
-                mat = mat @ _axis_angle_mat(axis, q[k] - q0)
-                pos = world_anchor - mat @ anchor
+            if kind == "hinge":  # Rodrigues: I + sin(a) K + (1 - cos(a)) K^2 about the joint's axis
+                angle, skew = q[k] - q0, _skew(axis)
+                turn = const(np.eye(3)) + jnp.sin(angle) * const(skew) + (1.0 - jnp.cos(angle)) * const(skew @ skew)
+                mat = mat @ turn
+                pos = world_anchor - mat @ const(anchor)
             else:
                 pos = pos + world_axis * (q[k] - q0)
         xpos.append(pos)
@@ -151,64 +161,134 @@ def _kinematics(t: ArmTables, q):
 
 def _point_jacobian(t: ArmTables, anchors, axes, body: int, point):
     """(6, n) linear and angular Jacobian of a point fixed to ``body``."""
-    hinge = np.array([kind == "hinge" for row in t.joints for kind, *_ in row])
-    mask = jnp.asarray(t.ancestors[body], dtype=anchors.dtype)
-    lin = jnp.where(hinge[:, None], jnp.cross(axes, point - anchors), axes) * mask[:, None]
-    ang = jnp.where(hinge[:, None], axes, 0.0) * mask[:, None]
+    mask, hinge = jnp.asarray(t.ancestors[body], dtype=anchors.dtype)[:, None], _hinges(t)[:, None]
+    lin = jnp.where(hinge, jnp.cross(axes, point - anchors), axes) * mask
+    ang = jnp.where(hinge, axes, 0.0) * mask
     return jnp.concatenate([lin.T, ang.T])
 
 
-def _coms(t: ArmTables, xpos, xmat):
-    com = xpos + jnp.einsum("bij,bj->bi", xmat, jnp.asarray(t.ipos, xpos.dtype))
-    rot = jnp.einsum("bij,bjk->bik", xmat, jax.vmap(_quat_mat)(jnp.asarray(t.iquat, xpos.dtype)))
-    return com, rot
+def _hinges(t: ArmTables) -> np.ndarray:
+    """(n,) bool: dof k is a hinge (else a slide)."""
+    return np.array([kind == "hinge" for row in t.joints for kind, *_ in row])
+
+
+def _dof_body(t: ArmTables) -> np.ndarray:
+    """(n,) index of each dof's body."""
+    return np.array([b for b, row in enumerate(t.joints) for _ in row], dtype=int)
+
+
+def _massive(t: ArmTables) -> np.ndarray:
+    """Indices of the bodies that enter M and qfrc_bias: neither welded to the world (the mount) nor
+    massless."""
+    moving = t.ancestors.any(axis=1)
+    return np.flatnonzero(moving & ((t.mass > 0.0) | t.inertia.any(axis=1)))
+
+
+class _Inertia(NamedTuple):
+    """Spatial inertias about the reference point, world axes (MuJoCo's cinert); leading axes batch."""
+
+    mass: jax.Array  # () [kg]
+    moment: jax.Array  # (3,) mass * (COM - reference point) [kg m]
+    rot: jax.Array  # (3, 3) rotational inertia about the reference point [kg m^2]
+
+
+def _times(inertia: _Inertia, ang, lin):
+    """I (ang, lin): a motion vector's momentum (torque about the point (3,), force (3,))."""
+    torque = jnp.einsum("...ij,...j->...i", inertia.rot, ang) + jnp.cross(inertia.moment, lin)
+    return torque, inertia.mass[..., None] * lin - jnp.cross(inertia.moment, ang)
+
+
+class _Tree(NamedTuple):
+    """One kinematics pass over the tree at q: what the site, M and the bias are computed from."""
+
+    xpos: jax.Array  # (B, 3) body frames [m]
+    xmat: jax.Array  # (B, 3, 3)
+    anchors: jax.Array  # (n, 3) joint anchors [m]
+    axes: jax.Array  # (n, 3) joint axes (unit)
+    ang: jax.Array  # (n, 3) S_k's angular part (hinge: axis; slide: 0)
+    lin: jax.Array  # (n, 3) S_k's linear part at the reference point (hinge: axis x (point - anchor); slide: axis)
+    inertia: _Inertia  # (C,) leading: the bodies of :func:`_massive`
+
+
+def _tree(t: ArmTables, q) -> _Tree:
+    """Body poses, dof motion axes and body inertias at q (n,), about the root body's origin."""
+    xpos, xmat, anchors, axes = _kinematics(t, q)
+    point = xpos[0]  # any point will do; one on the robot has float32 round-off 3x below the world origin's
+    hinge = _hinges(t)[:, None]
+    ang = jnp.where(hinge, axes, 0.0)
+    lin = jnp.where(hinge, jnp.cross(axes, point - anchors), axes)
+    bodies = _massive(t)
+    turn = jnp.stack([xmat[b] for b in bodies])  # (C, 3, 3)
+    principal = np.stack([_quat_mat(t.iquat[b]) * t.inertia[b] @ _quat_mat(t.iquat[b]).T for b in bodies])
+    com = jnp.stack([xpos[b] for b in bodies]) + jnp.einsum("cij,cj->ci", turn, jnp.asarray(t.ipos[bodies], q.dtype))
+    offset = com - point  # (C, 3)
+    parallel = jnp.sum(offset**2, -1)[:, None, None] * jnp.eye(3, dtype=q.dtype) - offset[:, :, None] * offset[:, None]
+    mass = jnp.asarray(t.mass[bodies], q.dtype)
+    about_com = turn @ jnp.asarray(principal, q.dtype) @ jnp.swapaxes(turn, 1, 2)
+    inertia = _Inertia(mass, mass[:, None] * offset, about_com + mass[:, None, None] * parallel)  # Steiner
+    return _Tree(xpos, xmat, anchors, axes, ang, lin, inertia)
+
+
+def _crb(t: ArmTables, tree: _Tree, dtype) -> jax.Array:
+    """M (n, n) by composite rigid bodies: Ic of dof j's body, the sum of its subtree's inertias."""
+    subtree = jnp.asarray(t.ancestors[_massive(t)].T, dtype)  # (n, C): dof j moves body c
+    composite = jax.tree.map(lambda x: jnp.tensordot(subtree, x, 1), tree.inertia)  # (n,) leading
+    torque, force = _times(composite, tree.ang, tree.lin)  # (n, 3) each: Ic_body(j) S_j
+    products = tree.ang @ torque.T + tree.lin @ force.T  # [i, j] = S_i . Ic_body(j) S_j
+    deeper = t.ancestors[_dof_body(t)].T  # [i, j]: dof i moves dof j's body, so Ic_body(j) is the one of M_ij
+    full = jnp.where(deeper, products, jnp.where(deeper.T, products.T, 0.0))
+    return full + jnp.diag(jnp.asarray(t.armature, dtype))
+
+
+def _rne(t: ArmTables, tree: _Tree, qd) -> jax.Array:
+    """qfrc_bias (n,) by recursive Newton-Euler with qdd = 0 and gravity as the world's acceleration.
+    The recursions are unrolled into sums over static 0/1 matrices: forward, a body's velocity is
+    the sum of S_k qd_k over the dofs that move it; backward, a dof's force the sum over the bodies
+    it moves."""
+    bodies = _massive(t)
+    moves = jnp.asarray(t.ancestors[bodies], qd.dtype)  # (C, n): dof k moves body c
+    k = np.arange(len(qd))
+    # [k, j]: dof j comes before k and moves k's body (the dofs of its ancestors and those before it in it)
+    before = jnp.asarray(t.ancestors[_dof_body(t)] & (k[None, :] < k[:, None]), qd.dtype)
+    w_k, v_k = tree.ang * qd[:, None], tree.lin * qd[:, None]  # (n, 3) each
+    w_before, v_before = before @ w_k, before @ v_k  # the velocity S_k's body has before dof k moves it
+    dw_k = jnp.cross(w_before, tree.ang) * qd[:, None]  # MuJoCo's cdof_dot qd: (v x S_k) qd_k
+    dv_k = (jnp.cross(w_before, tree.lin) + jnp.cross(v_before, tree.ang)) * qd[:, None]
+    w, v = moves @ w_k, moves @ v_k  # (C, 3) each: body velocities
+    dw, dv = moves @ dw_k, moves @ dv_k - jnp.asarray(t.gravity, qd.dtype)  # accelerations, gravity as the base's
+    torque, force = _times(tree.inertia, dw, dv)
+    h_ang, h_lin = _times(tree.inertia, w, v)  # momentum; v x* h: MuJoCo's crossForce
+    torque = torque + jnp.cross(w, h_ang) + jnp.cross(v, h_lin)
+    force = force + jnp.cross(w, h_lin)
+    return jnp.sum(tree.ang * (moves.T @ torque) + tree.lin * (moves.T @ force), axis=1)
 
 
 def mass_matrix(t: ArmTables, q) -> jax.Array:
     """The tree's joint-space inertia (n, n) at q (n,) [kg m^2], armature included (MuJoCo's qM)."""
-    xpos, xmat, anchors, axes = _kinematics(t, q)
-    com, rot = _coms(t, xpos, xmat)
-    m = jnp.diag(jnp.asarray(t.armature, q.dtype))
-    for b in range(len(t.parent)):
-        if not t.ancestors[b].any() or (t.mass[b] == 0.0 and not t.inertia[b].any()):
-            continue  # welded to the world (the mount) or massless: no contribution
-        j = _point_jacobian(t, anchors, axes, b, com[b])
-        inertia = rot[b] @ jnp.diag(jnp.asarray(t.inertia[b], q.dtype)) @ rot[b].T
-        m = m + t.mass[b] * j[:3].T @ j[:3] + j[3:].T @ inertia @ j[3:]
-    return m
-
-
-def _potential(t: ArmTables, q):
-    xpos, xmat, _, _ = _kinematics(t, q)
-    com, _ = _coms(t, xpos, xmat)
-    return -jnp.sum(jnp.asarray(t.mass, q.dtype)[:, None] * com * jnp.asarray(t.gravity, q.dtype))
+    return _crb(t, _tree(t, q), q.dtype)
 
 
 def bias(t: ArmTables, q, qd) -> jax.Array:
     """MuJoCo's ``qfrc_bias`` of the tree (n,) at q, qd (n,): Coriolis, centrifugal and gravity."""
-    return _mass_and_bias(t, q, qd)[1]
+    return _rne(t, _tree(t, q), qd)
 
 
-def _mass_and_bias(t: ArmTables, q, qd):
-    """(M, qfrc_bias) at q, qd: M comes with the derivative dM/dt that the bias needs (one jvp)."""
-    m, dm = jax.jvp(lambda x: mass_matrix(t, x), (q,), (qd,))
-    kinetic = jax.grad(lambda x: 0.5 * qd @ mass_matrix(t, x) @ qd)(q)
-    return m, dm @ qd - kinetic + jax.grad(lambda x: _potential(t, x))(q)
+def _site(t: ArmTables, tree: _Tree, dtype):
+    b = t.site_body
+    pos = tree.xpos[b] + tree.xmat[b] @ jnp.asarray(t.site_pos, dtype)
+    mat = tree.xmat[b] @ jnp.asarray(_quat_mat(t.site_quat), dtype)
+    return pos, mat, _point_jacobian(t, tree.anchors, tree.axes, b, pos)
 
 
 def site_pose(t: ArmTables, q):
     """The site's world position (3,), rotation (3, 3) and Jacobian (6, n) at q."""
-    xpos, xmat, anchors, axes = _kinematics(t, q)
-    b = t.site_body
-    pos = xpos[b] + xmat[b] @ jnp.asarray(t.site_pos, q.dtype)
-    mat = xmat[b] @ _quat_mat(jnp.asarray(t.site_quat, q.dtype))
-    return pos, mat, _point_jacobian(t, anchors, axes, b, pos)
+    return _site(t, _tree(t, q), q.dtype)
 
 
 def dynamics(t: ArmTables, qpos, qvel):
     """From the model's full qpos (nq,) and qvel (nv,): the tree's q, qd (n,), the site's pose and
-    Jacobian, M (n, n) and qfrc_bias (n,)."""
+    Jacobian, M (n, n) and qfrc_bias (n,), from one kinematics pass."""
     q, qd = qpos[t.qpos], qvel[t.dof]
-    pos, mat, jac = site_pose(t, q)
-    mass, frc = _mass_and_bias(t, q, qd)
-    return q, qd, pos, mat, jac, mass, frc
+    tree = _tree(t, q)
+    pos, mat, jac = _site(t, tree, q.dtype)
+    return q, qd, pos, mat, jac, _crb(t, tree, q.dtype), _rne(t, tree, qd)
