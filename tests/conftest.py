@@ -79,3 +79,14 @@ def _mjx_compiles_only_in_slow_tests(request, monkeypatch):
 
     monkeypatch.setattr(mjx, "put_model", refuse)
     yield
+
+
+@pytest.fixture
+def no_envs(monkeypatch):
+    """eval.run's env cache refuses to build: a command must validate its input before any env."""
+    from eval import run
+
+    def refuse(*a, **k):
+        raise AssertionError("an env was built before the input was validated")
+
+    monkeypatch.setattr(run, "_cached", refuse)

@@ -203,13 +203,6 @@ def test_the_acceptance_rule():
 
 
 # --- bad input and other settings ----------------------------------------------------------------
-def _no_envs(monkeypatch):
-    def refuse(*a, **k):
-        raise AssertionError("an env was built before the input was validated")
-
-    monkeypatch.setattr(run, "_cached", refuse)
-
-
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -225,8 +218,7 @@ def _no_envs(monkeypatch):
         (["--policy", "scripted:notice_prob=2"], "notice_prob must be in [0, 1]"),
     ],
 )
-def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
-    _no_envs(monkeypatch)
+def test_bad_input_exits_2_before_building_anything(no_envs, tmp_path, monkeypatch, capsys, extra, message):
     out = tmp_path / "never"
     assert directives.main(["--out", str(out)] + extra) == 2
     err = capsys.readouterr().err
@@ -241,8 +233,7 @@ def _prepared(argv):
     return job
 
 
-def test_a_folder_of_other_settings_is_refused_naming_what_differs(tmp_path, monkeypatch, capsys):
-    _no_envs(monkeypatch)
+def test_a_folder_of_other_settings_is_refused_naming_what_differs(no_envs, tmp_path, monkeypatch, capsys):
     out = tmp_path / "other"
     out.mkdir()
     settings = _prepared(SMALL[:-4] + ["--max-steps", "30", "--recovery-budget", "10"]).settings

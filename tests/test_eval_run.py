@@ -328,8 +328,7 @@ def test_report_videos_section_says_when_a_replay_differs():
         (["--policy", "scripted:notice_prob=2"], "notice_prob must be in [0, 1]"),
     ],
 )
-def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsys, extra, message):
-    _no_envs(monkeypatch)
+def test_bad_input_exits_2_before_building_anything(no_envs, tmp_path, monkeypatch, capsys, extra, message):
     out = tmp_path / "never"
     assert run.main(["--out", str(out)] + extra) == 2
     err = capsys.readouterr().err
@@ -337,8 +336,7 @@ def test_bad_input_exits_2_before_building_anything(tmp_path, monkeypatch, capsy
     assert not out.exists()
 
 
-def test_an_unreachable_policy_server_exits_2(tmp_path, monkeypatch, capsys):
-    _no_envs(monkeypatch)
+def test_an_unreachable_policy_server_exits_2(no_envs, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(run, "PROBE_TIMEOUT_S", 0.3)
     with socket.socket() as s:  # a loopback port that was free a moment ago and is closed now
         s.bind(("127.0.0.1", 0))
@@ -348,8 +346,7 @@ def test_an_unreachable_policy_server_exits_2(tmp_path, monkeypatch, capsys):
     assert f"could not connect to ws://127.0.0.1:{port}" in err and "is the server running?" in err
 
 
-def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monkeypatch, capsys):
-    _no_envs(monkeypatch)
+def test_a_folder_of_another_protocol_exits_2_naming_the_settings(no_envs, tmp_path, monkeypatch, capsys):
     out = str(tmp_path / "other")
     from corrector import loop
     from envs_mjx import perturb
@@ -364,7 +361,7 @@ def test_a_folder_of_another_protocol_exits_2_naming_the_settings(tmp_path, monk
     assert "tasks" not in err.replace("--tasks", "")  # only what differs is named
 
 
-def test_another_server_behind_the_same_address_is_refused(tmp_path, monkeypatch, capsys):
+def test_another_server_behind_the_same_address_is_refused(no_envs, tmp_path, monkeypatch, capsys):
     """The folder records the policy's identity (the server's metadata): a different server on the
     same ws:// address cannot mix its episodes into it."""
     from corrector import loop
@@ -373,7 +370,6 @@ def test_another_server_behind_the_same_address_is_refused(tmp_path, monkeypatch
     from corrector.policy.server import serve
     from envs_mjx import perturb
 
-    _no_envs(monkeypatch)
     out = str(tmp_path / "ws")
     with serve(ScriptedPolicy(), "127.0.0.1", 0) as server:
         uri = f"ws://127.0.0.1:{server.port}"
@@ -393,8 +389,7 @@ def test_another_server_behind_the_same_address_is_refused(tmp_path, monkeypatch
     assert "another protocol" in err and 'policy_identity.policy: stored "noop", requested "scripted"' in err
 
 
-def test_a_second_writer_of_a_folder_is_refused_at_start(tmp_path, monkeypatch, capsys):
-    _no_envs(monkeypatch)
+def test_a_second_writer_of_a_folder_is_refused_at_start(no_envs, tmp_path, monkeypatch, capsys):
     out = str(tmp_path / "busy")
     with store.Store.open(out, {}) as s, s.writer():
         assert run.main(GRID + ["--out", out]) == 2
@@ -440,13 +435,6 @@ def test_per_world_monitor_masks_triggers_and_forwards_on_step():
     assert mon.period == 4
     with pytest.raises(TypeError, match="do not subclass corrector.hooks.Monitor"):
         monitors.PerWorld({"rule_prompt": lambda env, state, t: None}, ["rule_prompt"])
-
-
-def _no_envs(monkeypatch):
-    def refuse(*a, **k):
-        raise AssertionError("an env was built before the input was validated")
-
-    monkeypatch.setattr(run, "_cached", refuse)
 
 
 DEVICES_SCRIPT = """
