@@ -443,11 +443,15 @@ class Drive:
         with reference.Drive("libero_object", 0) as ref:
             success, state = ref.reset(episode)      # env.reset() + set_init_state(init e mod 50)
             success, state = ref.step(action)        # one env.step of a (7,) OSC_POSE action
+            success, state, obs = ref.step_observed(action)   # ... with what env.step returned
 
     ``state`` is robosuite's flattened ``[time, qpos, qvel]`` at the end of the step (float64),
-    ``success`` LIBERO's ``check_success``. The worker (``reference_worker.run_drive``) keeps one env
+    ``success`` LIBERO's ``check_success``, ``obs`` what openpi's client reads of ``env.step``'s
+    observations: ``robot0_eef_pos``, ``robot0_eef_quat`` (xyzw), ``robot0_gripper_qpos`` and both
+    256 px camera frames (``agentview_image``, ``robot0_eye_in_hand_image``, raw orientation). The worker (``reference_worker.run_drive``) keeps one env
     for the whole session, as openpi's eval does: the k-th ``reset`` (from 0) has the fixture poses
-    of openpi's episode k (``fixture_episode`` says which the last reset got). No camera renders.
+    of openpi's episode k (``fixture_episode`` says which the last reset got). The cameras render
+    only in observed steps.
 
     Raises:
         ValueError: bad suite or task, an action that is not 7 finite floats.
@@ -515,6 +519,25 @@ class Drive:
         action = check_actions(np.asarray(action, np.float64).reshape(1, -1), "action")[0]
         self._send([self._protocol.DRIVE_STEP, *action])
         return self._reply()
+
+    def step_observed(self, action) -> tuple[bool, np.ndarray, dict[str, np.ndarray]]:
+        """One ``env.step`` with the cameras on: (success, state, LIBERO's observations as openpi's
+        client reads them: eef position and quaternion, gripper qpos, both raw 256 px frames)."""
+        action = check_actions(np.asarray(action, np.float64).reshape(1, -1), "action")[0]
+        self._send([self._protocol.DRIVE_STEP_OBSERVED, *action])
+        success, state = self._reply()
+        sizes = self._protocol.DRIVE_OBSERVATION
+        values = self._receive(sum(n for _, n in sizes))
+        obs, start = {}, 0
+        for key, n in sizes:
+            obs[key], start = values[start : start + n], start + n
+        px = self.request["camera"]
+        for camera in self._protocol.CAMERAS:
+            data = self._proc.stdout.read(px * px * 3)
+            if len(data) != px * px * 3:
+                self._fail()
+            obs[f"{camera}_image"] = np.frombuffer(data, np.uint8).reshape(px, px, 3).copy()
+        return success, state, obs
 
     def close(self) -> dict:
         """Ends the worker; returns its result (resets and steps served)."""

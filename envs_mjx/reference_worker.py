@@ -582,7 +582,9 @@ def run_fixture_poses(env, request: dict) -> dict:
 # --------------------------------------------------------------------------
 
 #: Commands of the drive protocol (the first float64 of each message from the parent).
-DRIVE_RESET, DRIVE_STEP, DRIVE_QUIT = 0.0, 1.0, 2.0
+DRIVE_RESET, DRIVE_STEP, DRIVE_QUIT, DRIVE_STEP_OBSERVED = 0.0, 1.0, 2.0, 3.0
+#: What an observed step's reply adds (robosuite's names and sizes), as openpi's client reads them.
+DRIVE_OBSERVATION = (("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2))
 
 
 def _read_exact(stream, n: int) -> bytes:
@@ -604,9 +606,13 @@ def run_drive(env, init_states: np.ndarray, inbox, outbox) -> dict:
     for the first RESET, which uses the reset :func:`make_env` did), then
     ``env.set_init_state(init_states[episode % len])``; so the k-th RESET (from 0) has the
     fixture poses of openpi's episode k, whatever the episode asked for. ``[STEP, a0..a6]`` is one
-    ``env.step``;
+    ``env.step``; ``[STEP_OBSERVED, a0..a6]`` one with the cameras on, whose reply adds what
+    ``env.step`` returned to openpi's client: ``DRIVE_OBSERVATION`` (9 float64) and then both camera
+    frames as raw bytes (``CAMERAS`` order, (camera, camera, 3) uint8 each, LIBERO's raw orientation);
     ``[QUIT, ...]`` ends. Each RESET or STEP is answered with ``[success, time, qpos (nq), qvel (nv)]``:
-    ``env.check_success()`` and robosuite's flattened state at the end of the step.
+    ``env.check_success()`` and robosuite's flattened state at the end of the step. The cameras render
+    only in observed steps (switched on for the step: they sample at the substep the other
+    observables do), as the rollout's last step.
     """
     model = env.sim.model._model
     outbox.write(np.array([model.nq, model.nv], "<f8").tobytes())
@@ -624,13 +630,23 @@ def run_drive(env, init_states: np.ndarray, inbox, outbox) -> dict:
             set_cameras(env, False)
             resets += 1
             success = env.check_success()
-        elif command == DRIVE_STEP:
-            _, _, done, _ = env.step(message[1:8].copy())
+        elif command in (DRIVE_STEP, DRIVE_STEP_OBSERVED):
+            observed = command == DRIVE_STEP_OBSERVED
+            if observed:
+                set_cameras(env, True)
+            obs, _, done, _ = env.step(message[1:8].copy())
+            if observed:
+                set_cameras(env, False)
             steps += 1
             success = done or env.check_success()
         else:
             raise RuntimeError(f"drive: unknown command {command}")
         outbox.write(np.concatenate([[float(success)], env.get_sim_state()]).astype("<f8").tobytes())
+        if command == DRIVE_STEP_OBSERVED:
+            values = [np.asarray(obs[key], np.float64).reshape(n) for key, n in DRIVE_OBSERVATION]
+            outbox.write(np.concatenate(values).astype("<f8").tobytes())
+            for camera in CAMERAS:
+                outbox.write(np.ascontiguousarray(obs[f"{camera}_image"], dtype=np.uint8).tobytes())
         outbox.flush()
 
 
