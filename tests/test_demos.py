@@ -96,10 +96,6 @@ def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
     assert not np.allclose(eps, np.asarray(demos.dart_noise(demos.episode_keys(1, 1, np.arange(400)), t, 0.1)))
 
 
-# ---- bad input -----------------------------------------------------------------------------------
-
-
-@pytest.mark.needs_assets
 def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
     """The drop's trigger (Generator._due, no simulation): a lifted target once it rose the drawn
     height; a slid one (LIBERO-Goal's plate, never lifted) once it travelled that far on the table."""
@@ -137,6 +133,10 @@ def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
     assert due(object(), obj)[0].tolist() == [-1, 7, -1]
 
 
+# ---- bad input -----------------------------------------------------------------------------------
+
+
+@pytest.mark.needs_assets
 @pytest.mark.parametrize(
     "change, message",
     [
