@@ -69,20 +69,27 @@ def observation(obs: dict, prompt: str) -> dict:
     return {"observation/image": agent, "observation/wrist_image": wrist, "observation/state": state, "prompt": prompt}
 
 
+def start_episode(drive, episode: int) -> dict:
+    """openpi's start of `episode` on `drive`: the resets of its earlier episodes (their fixture
+    poses' draws), its own, the wait steps; -> LIBERO's observations of the last wait step."""
+    from envs_mjx.libero_env import WAIT_ACTION
+
+    while drive.resets < episode:
+        drive.reset(drive.resets)
+    drive.reset(episode)
+    for _ in range(WAIT_STEPS - 1):
+        drive.step(WAIT_ACTION)
+    return drive.step_observed(WAIT_ACTION)[2]
+
+
 def run_episode(drive, policy, episode: int, prompt: str, max_steps: int, replan: int = REPLAN) -> dict:
     """One openpi episode on `drive` (a `reference.Drive`, its resets made up to `episode`):
     {"success", "steps" (after the wait), "first_success_step" (or None), "policy_calls"}.
     Raises `PolicyError` from the policy."""
     from corrector.policy import validate_actions
-    from envs_mjx.libero_env import WAIT_ACTION
 
-    while drive.resets < episode:  # openpi's earlier episodes' resets: their fixture poses' draws
-        drive.reset(drive.resets)
-    drive.reset(episode)
-    for _ in range(WAIT_STEPS - 1):
-        drive.step(WAIT_ACTION)
-    _, _, obs = drive.step_observed(WAIT_ACTION)  # openpi does not look at success in the wait
-    success, plan, calls, steps = False, [], 0, 0
+    obs = start_episode(drive, episode)
+    success, plan, calls, steps = False, [], 0, 0  # openpi does not look at success in the wait
     while not success and steps < max_steps:
         if not plan:
             chunk = validate_actions(policy.infer(observation(obs, prompt))["actions"], replan)
@@ -158,12 +165,7 @@ def first_requests(suite: str, task: int, inits: tuple[int, ...]) -> dict:
     rows = []
     with reference.Drive(suite, task) as drive:
         for k, e in enumerate(inits):
-            while drive.resets < e:
-                drive.reset(drive.resets)
-            drive.reset(e)
-            for _ in range(WAIT_STEPS - 1):
-                drive.step(libero_env.WAIT_ACTION)
-            q = observation(drive.step_observed(libero_env.WAIT_ACTION)[2], env.prompt)
+            q = observation(start_episode(drive, e), env.prompt)
             row = {"init": e}
             for key, view in (("observation/image", "agentview"), ("observation/wrist_image", "wrist")):
                 mine = np.asarray(port[view][k])

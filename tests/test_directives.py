@@ -18,44 +18,16 @@ from corrector.stages import Stage
 from envs_mjx import cli
 from eval import directives, run, store
 
-# 1 task x 1 condition x 2 seeds x 3 arms = 6 worlds in one batch; 20 steps hold the target shift
-# (steps 5..20) and a Rule + Prompt trigger, recovery cut to 10 (tests/test_eval_run.py's settings).
-SMALL = [
-    "--suite",
-    "libero_object",
-    "--tasks",
-    "0",
-    "--conditions",
-    "target_shift",
-    "--episodes-per-condition",
-    "2",
-    "--max-steps",
-    "20",
-    "--recovery-budget",
-    "10",
-    "--max-worlds",
-    "6",
-]
+# 20 steps hold the target shift (steps 5..20) and a Rule + Prompt trigger, recovery cut to 10
+# (tests/test_eval_run.py's settings), 6 worlds per batch.
+PROTOCOL = ["--tasks", "0", "--conditions", "target_shift", "--max-steps", "20", "--recovery-budget", "10",
+            "--max-worlds", "6"]  # fmt: skip
+# 1 task x 1 condition x 2 seeds x 3 arms = 6 worlds in one batch.
+SMALL = ["--suite", "libero_object", "--episodes-per-condition", "2", *PROTOCOL]
 # eval.run's grid of the same task, condition and protocol, seeds 0..2 x (no_assist, rule_prompt):
 # also 6 worlds, so it runs on the env the directive run compiled.
-EVAL_RUN = [
-    "--suites",
-    "libero_object",
-    "--tasks",
-    "0",
-    "--configs",
-    "no_assist,rule_prompt",
-    "--conditions",
-    "target_shift",
-    "--episodes-per-condition",
-    "3",
-    "--max-steps",
-    "20",
-    "--recovery-budget",
-    "10",
-    "--max-worlds",
-    "6",
-]
+EVAL_RUN = ["--suites", "libero_object", "--configs", "no_assist,rule_prompt", "--episodes-per-condition", "3",
+            *PROTOCOL]  # fmt: skip
 
 
 class Killed(Exception):
