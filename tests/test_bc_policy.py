@@ -235,6 +235,38 @@ def test_missing_and_incompatible_checkpoints_are_named(trained, tmp_path):
         registry.from_spec(f"bc:{trained / 'run'},replan=11")
 
 
+def test_checkpoint_loads_whatever_layout_its_flax_version_saved(trained, tmp_path):
+    """A checkpoint is read as its arrays by path: one saved as another Flax version lays out
+    nnx.State (nested dicts, list indices as strings, each Variable's array under 'value') loads to
+    the same weights; a missing or misshapen array is named."""
+    import orbax.checkpoint as ocp
+
+    model, _, _ = bc.load(str(trained / "run"))
+    nested: dict = {}
+    for key, leaf in bc.flat_state(model).items():
+        node = nested
+        for part in key.split("/"):
+            node = node.setdefault(part, {})
+        node["value"] = np.asarray(leaf)
+
+    def rewrite(name, tree):
+        folder = tmp_path / name
+        shutil.copytree(trained / "run" / "checkpoint", folder, ignore=shutil.ignore_patterns(bc.STATE))
+        ckptr = ocp.StandardCheckpointer()
+        ckptr.save(str(folder / bc.STATE), tree)
+        ckptr.wait_until_finished()
+        return folder
+
+    other, _, _ = bc.load(str(rewrite("nested", nested)))
+    assert bc.state_hash(other) == bc.state_hash(model)
+    del nested["fuse1"]
+    nested["action_low"]["value"] = np.zeros(3, np.float32)
+    with pytest.raises(
+        ValueError, match=r"weights do not fit its config \(missing \['fuse1/.*other shapes \['action_low'\]"
+    ):
+        bc.load(str(rewrite("broken", nested)))
+
+
 def test_bare_bc_serves_each_prompt_by_its_suites_shipped_checkpoint(trained, tmp_path, monkeypatch):
     """`--policy bc`: the shipped checkpoints, a request routed by its instruction's suite (recovery
     directive stripped); an instruction of no shipped suite is a NaN row with the reason."""

@@ -370,7 +370,7 @@ def save(directory: str, model: BCModel, tokenizer: Tokenizer, suite: str, meta:
     shutil.rmtree(tmp, ignore_errors=True)
     os.makedirs(tmp)
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(os.path.join(tmp, STATE), nnx.state(model))
+    ckptr.save(os.path.join(tmp, STATE), flat_state(model))
     ckptr.wait_until_finished()
     info = {
         "policy": "bc",
@@ -449,12 +449,62 @@ def load(directory: str, suite: str | None = None) -> tuple[BCModel, Tokenizer, 
             f"checkpoint at {directory!r}: config chunk ({cfg.chunk}, {cfg.action_dim}) != {meta['chunk']}"
         )
     tokenizer = Tokenizer.from_dict(meta["tokenizer"])
-    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: BCModel(cfg, len(tokenizer), rngs=nnx.Rngs(0))))
+    model = nnx.eval_shape(lambda: BCModel(cfg, len(tokenizer), rngs=nnx.Rngs(0)))
     try:
-        restored = ocp.StandardCheckpointer().restore(state_dir, abstract)
-    except (ValueError, KeyError) as e:
+        stored = _restore_arrays(state_dir)
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        raise ValueError(f"checkpoint at {directory!r}: its weights cannot be read ({e}); retrain it") from None
+    try:
+        set_flat_state(model, _flatten(stored))
+    except ValueError as e:
         raise ValueError(f"checkpoint at {directory!r}: its weights do not fit its config ({e}); retrain it") from None
-    return nnx.merge(graphdef, restored), tokenizer, meta
+    return model, tokenizer, meta
+
+
+def _restore_arrays(state_dir: str) -> dict:
+    """The stored tree as host NumPy arrays: no target tree and no sharding, so a checkpoint saved on
+    a GPU under one Flax version loads on a CPU under another."""
+    import orbax.checkpoint as ocp
+
+    ckptr = ocp.PyTreeCheckpointer()
+    meta = ckptr.metadata(state_dir)
+    tree = meta.item_metadata.tree if hasattr(meta, "item_metadata") else meta.tree
+    args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+    return ckptr.restore(state_dir, args=ocp.args.PyTreeRestore(restore_args=args))
+
+
+def _key(path) -> str:
+    """A state path as 'agent/blocks/0/conv1/kernel', whatever the Flax version calls its parts (an
+    int or a str list index, the Variable's value as an attribute or a 'value' key)."""
+    parts = [str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path]
+    return "/".join(parts[:-1] if parts and parts[-1] == "value" else parts)
+
+
+def _flatten(tree) -> dict[str, np.ndarray]:
+    return {_key(path): np.asarray(leaf) for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def flat_state(model: nnx.Module) -> dict[str, jax.Array]:
+    """The model's arrays keyed by their path ('agent/blocks/0/conv1/kernel'): the checkpoint's layout,
+    the same under every Flax version (nnx.State's own tree is not)."""
+    return {_key(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(model))}
+
+
+def set_flat_state(model: nnx.Module, arrays: dict[str, np.ndarray]) -> None:
+    """Puts `arrays` (as `flat_state` keys them) into the model; ValueError naming the missing, the
+    unexpected and the misshapen ones."""
+    state = nnx.state(model)
+    paths = jax.tree_util.tree_leaves_with_path(state)
+    want = {_key(path): leaf for path, leaf in paths}
+    missing, extra = sorted(set(want) - set(arrays)), sorted(set(arrays) - set(want))
+    shape = [k for k in want if k in arrays and tuple(arrays[k].shape) != tuple(want[k].shape)]
+    if missing or extra or shape:
+        raise ValueError(
+            f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}"
+            f"{'...' if len(extra) > 5 else ''}, other shapes {shape[:5]}"
+        )
+    leaves = [jnp.asarray(arrays[_key(path)], dtype=leaf.dtype) for path, leaf in paths]
+    nnx.update(model, jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state), leaves))
 
 
 def state_hash(model: nnx.Module) -> str:
