@@ -435,7 +435,6 @@ def check_meta(meta: dict, where: str, suite: str | None = None) -> None:
 def load(directory: str, suite: str | None = None) -> tuple[BCModel, Tokenizer, dict]:
     """-> (model with the saved weights and statistics, its tokenizer, policy.json). `suite`: the
     suite the caller runs (ValueError if the checkpoint is another's; see `check_meta`)."""
-    import orbax.checkpoint as ocp
 
     directory = os.path.abspath(resolve(directory))
     meta = read_meta(directory)
