@@ -26,6 +26,12 @@ offscreen OpenGL renders them (measured against the original, docs in ``envs_mjx
   255 brighter and washed out;
 - MuJoCo's lights and headlight, Phong specular with shininess x 128, no shadows (LIBERO's lights
   have ``castshadow="false"``), no skybox (agentview and the wrist camera never see the sky);
+- OpenGL's ``GL_MODULATE`` multiplies the specular term by the texture too (``render_model``: on
+  average, by the texture's mean texel). One difference stays: fixed-function OpenGL clamps the
+  lit colour to 1 before it multiplies it by the texel, MJX-Warp only the product. Where lights,
+  headlight and specular sum past 1 (LIBERO's table seen by the wrist camera looking straight
+  down: 1.04-1.25), the port's table is up to ~40 of 255 brighter (the remaining wrist-frame error
+  at the end of LIBERO-Spatial's grasps); no model or render-context setting changes that order;
 - 2 x 2 supersampling for LIBERO's 4x multisampled offscreen buffer (``vis.quality.offsamples``).
 
 Frames come back in LIBERO's raw orientation (OpenGL's read-back, bottom row first); ``upright``
@@ -149,23 +155,43 @@ def _flat_specular(model: mujoco.MjModel, mat: int) -> float:
     return float(model.mat_specular[mat]) * total
 
 
+def _texels(model: mujoco.MjModel, tex: int) -> np.ndarray:
+    """(texels, nchannel) uint8 view of texture ``tex``'s data in ``model``."""
+    start, nchannel = int(model.tex_adr[tex]), int(model.tex_nchannel[tex])
+    size = int(model.tex_width[tex]) * int(model.tex_height[tex]) * nchannel
+    return model.tex_data[start : start + size].reshape(-1, nchannel)
+
+
 def render_model(model: mujoco.MjModel) -> mujoco.MjModel:
     """A copy of ``model`` for MJX-Warp's renderer to render as MuJoCo's OpenGL does (the physics
-    model is left alone): sRGB textures hold linear values (OpenGL's sRGB sampling, done once on
-    the host: see the module docstring), and materials with shininess 0 carry OpenGL's constant
-    specular term (:func:`_flat_specular`) as emission, which the renderer multiplies by the
-    texture as OpenGL's GL_MODULATE does (LIBERO's table: 0.2 x 0.67, ~+30 of 255 on the table top)."""
+    model is left alone). OpenGL's GL_MODULATE multiplies the whole lit colour, specular included,
+    by the texel (MuJoCo keeps the fixed-function default ``GL_SINGLE_COLOR``); MJX-Warp multiplies
+    ambient, diffuse and emission by it and adds the specular term after. So:
+
+    - sRGB textures hold linear values (OpenGL's sRGB sampling, done once on the host: see the
+      module docstring);
+    - materials with shininess 0 carry OpenGL's constant specular term (:func:`_flat_specular`) as
+      emission, which the renderer multiplies by the texture (LIBERO's table: 0.2 x 0.67, ~+30 of
+      255 on the table top);
+    - textured materials with shininess > 0 have their specular scaled by their texture's mean
+      texel (mean of the RGB channels, as sampled): the modulated highlight on average, exact per
+      texel only for a flat texture. Without it LIBERO's dark wood (mean texel 0.18) and black
+      bowls (0.23) shine ~5x too bright, most of all in the wrist view a few cm from them.
+    """
     out = copy.copy(model)
+    for t in np.flatnonzero(out.tex_colorspace == SRGB):
+        c = _texels(out, t).astype(np.float64) / 255.0
+        linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)  # the sRGB transfer function
+        _texels(out, t)[:] = np.round(linear * 255.0).astype(np.uint8)
+    rgb = int(mujoco.mjtTextureRole.mjTEXROLE_RGB)  # the texture both renderers sample for colour
     for mat in range(out.nmat):
-        if out.mat_shininess[mat] == 0 and out.mat_specular[mat] > 0 and (out.geom_matid == mat).any():
+        if out.mat_specular[mat] == 0 or not (out.geom_matid == mat).any():
+            continue
+        if out.mat_shininess[mat] == 0:
             out.mat_emission[mat] += _flat_specular(model, mat)
             out.mat_specular[mat] = 0.0
-    for t in np.flatnonzero(out.tex_colorspace == SRGB):
-        start = int(out.tex_adr[t])
-        size = int(out.tex_width[t]) * int(out.tex_height[t]) * int(out.tex_nchannel[t])
-        c = out.tex_data[start : start + size].astype(np.float64) / 255.0
-        linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)  # the sRGB transfer function
-        out.tex_data[start : start + size] = np.round(linear * 255.0).astype(np.uint8)
+        elif out.mat_texid[mat, rgb] >= 0:
+            out.mat_specular[mat] *= float(_texels(out, out.mat_texid[mat, rgb])[:, :3].mean()) / 255.0
     return out
 
 

@@ -158,6 +158,27 @@ def test_render_model_linearises_only_srgb_textures():
             np.testing.assert_array_equal(after, before)
 
 
+def test_render_model_scales_textured_specular_by_the_mean_texel():
+    # OpenGL's GL_MODULATE multiplies the specular term by the texel; MJX-Warp adds it unmodulated.
+    model = mujoco.MjModel.from_xml_string("""
+        <mujoco><asset>
+          <texture name="t" type="2d" builtin="flat" rgb1="0.2 0.4 0.6" width="4" height="4" colorspace="linear"/>
+          <material name="shiny" texture="t" specular="0.5" shininess="0.5"/>
+          <material name="plain" specular="0.5" shininess="0.5"/>
+          <material name="matte" texture="t" specular="0.2" shininess="0"/>
+        </asset><worldbody>
+          <geom size="0.1" material="shiny"/><geom size="0.1" material="plain"/><geom size="0.1" material="matte"/>
+        </worldbody></mujoco>""")
+    out = libero_obs.render_model(model)
+    shiny, plain, matte = (
+        mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in ("shiny", "plain", "matte")
+    )
+    np.testing.assert_allclose(out.mat_specular[shiny], 0.5 * 102 / 255, rtol=1e-6)  # texels 51, 102, 153 of 255
+    assert out.mat_specular[plain] == pytest.approx(0.5)  # no texture: nothing modulates it
+    assert out.mat_specular[matte] == 0 and out.mat_emission[matte] > 0  # shininess 0: folded into emission
+    np.testing.assert_allclose(model.mat_specular[[shiny, plain, matte]], [0.5, 0.5, 0.2], rtol=1e-6)  # left alone
+
+
 @pytest.mark.slow
 @pytest.mark.needs_assets
 def test_replay_writes_libero_names_and_starts_at_the_init_states_kinematics(tmp_path, actions_file, capsys):
