@@ -32,6 +32,7 @@ import functools
 import importlib
 import json
 import os
+import pathlib
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
@@ -105,6 +106,16 @@ def write_json(path: str, obj) -> None:
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=1)
     os.replace(tmp, path)
+
+
+def save_npy(path: str | os.PathLike, array) -> None:
+    """Writes ``array`` as ``.npy`` to ``path`` atomically (a hidden partial file, then a rename)."""
+    import numpy as np
+
+    path = pathlib.Path(path)
+    partial = path.with_name(f".{path.stem}.partial.npy")
+    np.save(partial, array)
+    os.replace(partial, path)
 
 
 def emit(result: dict) -> None:

@@ -22,7 +22,6 @@ per-condition and overall success and what the shifts did.
 
 from __future__ import annotations
 
-import os
 import pathlib
 import sys
 import time
@@ -166,7 +165,7 @@ def libero_main(args) -> int:
             continue
         if out_dir is not None:
             for w, init in enumerate(inits):
-                _save_atomic(out_dir / f"{args.suite}_{i}_{init}.npy", executed[w])
+                cli.save_npy(out_dir / f"{args.suite}_{i}_{init}.npy", executed[w])
         total, solved = total + len(inits), solved + int(ok.sum())
         result["tasks"][str(i)] = {
             "name": names[i],
@@ -179,12 +178,6 @@ def libero_main(args) -> int:
     result["overall"] = solved / total if total else None
     cli.emit(result)
     return 0
-
-
-def _save_atomic(path: pathlib.Path, array: np.ndarray) -> None:
-    partial = path.with_name(f".{path.stem}.partial.npy")
-    np.save(partial, array)
-    os.replace(partial, path)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,9 @@ and the state's largest difference. One JSON line per task.
 
 Writes `--out`/episodes.jsonl, one line per episode as it ends (appended and flushed: a crash loses
 at most the episode in flight, and a rerun of the same command runs only the episodes not there;
+before its line, `--out`/actions/<suite>_<task>_<init>.npy: every action the episode executed
+from the initial state, the wait's included (float32), which `python -m envs_mjx.replay --actions`
+replays open loop on the port (does the port's physics part from the original's on this episode?);
 `--out`/run.json holds the settings, and a folder of other settings is refused). Episodes whose
 policy failed are reported and not stored (exit 3; rerun to retry them). Prints per task success,
 then one JSON line: per task and overall success, failed initial states, mean steps.
@@ -52,6 +55,7 @@ from envs_mjx import cli
 WAIT_STEPS = 10  # openpi's num_steps_wait
 REPLAN = 5  # openpi's replan_steps
 EPISODES = "episodes.jsonl"
+ACTIONS = "actions"  # folder of each episode's executed actions
 RUN = "run.json"
 #: What openpi's client reads of LIBERO's observations for `observation/state`.
 STATE_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -69,32 +73,40 @@ def observation(obs: dict, prompt: str) -> dict:
     return {"observation/image": agent, "observation/wrist_image": wrist, "observation/state": state, "prompt": prompt}
 
 
-def start_episode(drive, episode: int) -> dict:
+def start_episode(drive, episode: int, executed: list | None = None) -> dict:
     """openpi's start of `episode` on `drive`: the resets of its earlier episodes (their fixture
-    poses' draws), its own, the wait steps; -> LIBERO's observations of the last wait step."""
+    poses' draws), its own, the wait steps (appended to `executed`); -> LIBERO's observations of
+    the last wait step."""
     from envs_mjx.libero_env import WAIT_ACTION
 
     while drive.resets < episode:
         drive.reset(drive.resets)
     drive.reset(episode)
+    if executed is not None:
+        executed.extend([WAIT_ACTION] * WAIT_STEPS)
     for _ in range(WAIT_STEPS - 1):
         drive.step(WAIT_ACTION)
     return drive.step_observed(WAIT_ACTION)[2]
 
 
-def run_episode(drive, policy, episode: int, prompt: str, max_steps: int, replan: int = REPLAN) -> dict:
+def run_episode(
+    drive, policy, episode: int, prompt: str, max_steps: int, replan: int = REPLAN, executed: list | None = None
+) -> dict:
     """One openpi episode on `drive` (a `reference.Drive`, its resets made up to `episode`):
-    {"success", "steps" (after the wait), "first_success_step" (or None), "policy_calls"}.
+    {"success", "steps" (after the wait), "first_success_step" (or None), "policy_calls"}; every
+    action executed from the initial state, the wait's included, is appended to `executed`.
     Raises `PolicyError` from the policy."""
     from corrector.policy import validate_actions
 
-    obs = start_episode(drive, episode)
+    executed = [] if executed is None else executed
+    obs = start_episode(drive, episode, executed)
     success, plan, calls, steps = False, [], 0, 0  # openpi does not look at success in the wait
     while not success and steps < max_steps:
         if not plan:
             chunk = validate_actions(policy.infer(observation(obs, prompt))["actions"], replan)
             plan, calls = list(chunk[:replan]), calls + 1
         action = plan.pop(0)
+        executed.append(action)
         if not plan and steps + 1 < max_steps:  # the next step queries the policy: observe this one
             success, _, obs = drive.step_observed(action)
         else:
@@ -228,9 +240,9 @@ def main(argv=None) -> int:
                 prompt = libero_data.task_language(libero_data.task_order(args.suite)[task])
                 with reference.Drive(args.suite, task) as drive:
                     for init in mine:
-                        t0 = time.time()
+                        t0, executed = time.time(), []
                         try:
-                            r = run_episode(drive, policy, init, prompt, max_steps, args.replan)
+                            r = run_episode(drive, policy, init, prompt, max_steps, args.replan, executed)
                         except PolicyError as e:
                             failed.append(f"task {task} init {init}: {e}")
                             bar.update(1)
@@ -242,6 +254,10 @@ def main(argv=None) -> int:
                             **r,
                             "seconds": round(time.time() - t0, 1),
                         }
+                        (out / ACTIONS).mkdir(exist_ok=True)
+                        cli.save_npy(
+                            out / ACTIONS / f"{args.suite}_{task}_{init}.npy", np.asarray(executed, np.float32)
+                        )
                         log.write(json.dumps(rec) + "\n")
                         log.flush()
                         os.fsync(log.fileno())

@@ -74,7 +74,9 @@ class FakePolicy:
 
 def test_an_episode_is_openpis_loop():
     drive, policy = FakeDrive(), FakePolicy()
-    r = ref_eval.run_episode(drive, policy, 3, PROMPT, max_steps=12, replan=5)
+    executed = []
+    r = ref_eval.run_episode(drive, policy, 3, PROMPT, max_steps=12, replan=5, executed=executed)
+    np.testing.assert_array_equal(np.array(executed), np.array(drive.actions))  # the wait's included
     assert drive.reset_calls == [0, 1, 2, 3]  # openpi's episodes 0-2's resets first: episode 3's fixture poses
     wait, rest = drive.actions[:10], np.array(drive.actions[10:])
     assert all(np.array_equal(a, WAIT_ACTION) for a in wait) and len(rest) == 12
@@ -133,6 +135,11 @@ def test_the_command_appends_episodes_resumes_and_refuses_other_settings(tmp_pat
     assert result["tasks"]["0"]["failed_inits"] == [0, 1] and result["tasks"]["1"]["mean_steps"] == 4.0
     lines = (out / ref_eval.EPISODES).read_text().splitlines()
     assert [(json.loads(x)["task"], json.loads(x)["init"]) for x in lines] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    saved = sorted(p.name for p in (out / ref_eval.ACTIONS).iterdir())
+    assert saved == [f"libero_object_{t}_{i}.npy" for t in (0, 1) for i in (0, 1)]
+    a = np.load(out / ref_eval.ACTIONS / "libero_object_1_0.npy")
+    assert a.shape == (10 + 4, 7) and a.dtype == np.float32  # the wait, then the steps up to success
+    np.testing.assert_array_equal(a, np.array(drives[1].actions[:14], np.float32))  # task 1's env, its first episode
     # A crash mid-write: the cut line goes, that episode runs again, nothing else does.
     (out / ref_eval.EPISODES).write_text("\n".join(lines[:3]) + "\n" + lines[3][:20])
     drives.clear()
