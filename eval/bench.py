@@ -425,7 +425,7 @@ def bench_bc_train(batch: int, image_size: int, steps: int, warmup: int, model_c
             "actions": actions[f],
             "mask": np.ones((batch, bcfg.chunk), np.float32),
         }
-        return train_step(key, b, shift, cfg.gripper_weight)
+        return train_step(key, b, shift, cfg.gripper_weight, cfg.photometric)
 
     t0 = time.perf_counter()
     key, m = step(0, key)

@@ -149,6 +149,26 @@ def test_model_shapes_bounds_and_language_conditioning():
     np.testing.assert_allclose(z, [[-1.0, 0.0, 1.0, 0.5, 1.0, 1.0]], atol=1e-6)
 
 
+def test_photometric_jitter_is_per_image_bounded_and_off_at_zero():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (64, 8, 8, 3), dtype=np.uint8)
+    key = jax.random.PRNGKey(3)
+    assert train_policy.random_photometric(key, images, 0.0) is images
+    out = np.asarray(train_policy.random_photometric(key, images, 0.1))
+    assert out.dtype == np.uint8 and out.shape == images.shape
+    # Each image is an affine map of itself, its own: fit gain and offset per image and channel.
+    x, y = images.reshape(64, -1, 3).astype(float), out.reshape(64, -1, 3).astype(float)
+    inside = (y > 0) & (y < 255)  # the clipped pixels say nothing of the map
+    gains = np.array(
+        [[np.polyfit(x[i, inside[i, :, c], c], y[i, inside[i, :, c], c], 1)[0] for c in range(3)] for i in range(64)]
+    )
+    assert np.all(np.abs(gains - 1) < 0.1 + 0.02) and gains.std(axis=0).min() > 0.02  # within 1 +- 0.1, varied
+    assert not np.array_equal(gains[:, 0], gains[:, 1])  # a gain per channel
+    np.testing.assert_array_equal(out, np.asarray(train_policy.random_photometric(key, images, 0.1)))  # keyed
+    with pytest.raises(ValueError, match=r"--photometric must be in \[0, 1\)"):
+        train_policy.check(dataclasses.replace(train_policy.TrainConfig(suite="libero_object"), photometric=1.5))
+
+
 def test_default_config_fits_the_size_limit():
     model = nnx.eval_shape(lambda: bc.BCModel(bc.BCConfig(), 130, rngs=nnx.Rngs(0)))
     n = sum(x.size for x in jax.tree.leaves(nnx.state(model)))

@@ -2,8 +2,8 @@
 
     python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object
         [--steps 30000] [--batch 64] [--lr 3e-4] [--weight-decay 1e-4] [--warmup 500] [--seed 0]
-        [--save-every 1000] [--eval-every 1000] [--val-fraction 0.1] [--shift 8] [--time-limit 540]
-        [--model-config '{"hidden": 256}']
+        [--save-every 1000] [--eval-every 1000] [--val-fraction 0.1] [--shift 8] [--photometric 0.1]
+        [--time-limit 540] [--model-config '{"hidden": 256}']
 
 then `--policy bc:runs/policy_object` (eval.run, train.collect, the server). One policy per suite,
 conditioned on the instruction; the suite's vocabulary (`Tokenizer.for_suite`) plus every word of
@@ -37,7 +37,10 @@ held in host memory (~300 KB per step for the two views at 224 px, ~75 KB at 112
 Training: episode-disjoint split (`--val-fraction` of the episodes held out with all their demos, seeded); every training
 step is a sample of `--batch` steps of the training demos (a seeded permutation per epoch, a pure
 function of seed and step), each with its chunk of the next 10 actions (masked past the episode's
-end); random shifts of both views by up to `--shift` px at 224 (DrQ-style, 0 disables; half that on 112 px data); AdamW with gradient
+end); random shifts of both views by up to `--shift` px at 224 (DrQ-style, 0 disables; half that on 112 px data), then
+each view's gain per channel jittered by up to `--photometric` and its level by half that x 255 (0
+disables), so that what another renderer of the same scene changes (the original LIBERO's OpenGL
+against MJX-Warp's: RMSE 6-15 of 255 per view) is not a cue; AdamW with gradient
 clipping and a warmup + cosine schedule over `--steps`. Every `--eval-every` steps the held-out demos'
 loss (up to 1024 steps of them) is logged; every `--save-every` steps the training state (model,
 optimizer, step, rng, data position and the log) is saved atomically with Orbax, so rerunning the
@@ -220,7 +223,9 @@ def read_demos(folder: str, suite: str, progress: bool = False) -> Demos:
         for shard, info in manifest["shards"].items():
             path = os.path.join(where, shard)
             if not os.path.isfile(path):
-                raise DemoError(f"{path} is listed in {MANIFEST} but missing; restore it or remove it from the manifest")
+                raise DemoError(
+                    f"{path} is listed in {MANIFEST} but missing; restore it or remove it from the manifest"
+                )
             with h5py.File(path, "r") as f:
                 for name in info["demos"]:
                     if f"data/{name}" not in f:
@@ -300,7 +305,9 @@ def _check_shapes(g, where: str) -> tuple[int, int]:
     Views are square uint8 (T, S, S, 3), both of one size: 224 px as the policy receives them, or
     its working resolution (`bc.pooled_views`)."""
     want = {"obs/state": ((STATE_DIM,), "f"), "actions": ((ACTION_DIM,), "f")}
-    size = g[f"obs/{VIEWS[0]}"].shape[1] if f"obs/{VIEWS[0]}" in g and g[f"obs/{VIEWS[0]}"].ndim == 4 else IMAGE_SHAPE[0]
+    size = (
+        g[f"obs/{VIEWS[0]}"].shape[1] if f"obs/{VIEWS[0]}" in g and g[f"obs/{VIEWS[0]}"].ndim == 4 else IMAGE_SHAPE[0]
+    )
     for view in VIEWS:
         want[f"obs/{view}"] = ((size, size, 3), "uint8")
     lengths = {}
@@ -389,14 +396,27 @@ def random_shift(key, images, pad: int):
     return jax.vmap(crop)(padded, offsets)
 
 
-@nnx.jit(static_argnames=("shift", "gripper_weight"))
-def train_step(model, optimizer, rng, batch, shift: int, gripper_weight: float):
+def random_photometric(key, images, strength: float):
+    """(B, H, W, 3) uint8 -> each image's channels scaled by a gain in [1 - s, 1 + s] (one per
+    channel: brightness and white balance) and offset by one draw in [-s/2, s/2] x 255 (all
+    channels), rounded and clipped: the kind of difference two renderers of one scene make."""
+    if strength <= 0:
+        return images
+    kg, ko = jax.random.split(key)
+    b = images.shape[0]
+    gain = jax.random.uniform(kg, (b, 1, 1, 3), minval=1.0 - strength, maxval=1.0 + strength)
+    offset = jax.random.uniform(ko, (b, 1, 1, 1), minval=-strength / 2, maxval=strength / 2) * 255.0
+    return jnp.clip(jnp.round(images.astype(jnp.float32) * gain + offset), 0, 255).astype(jnp.uint8)
+
+
+@nnx.jit(static_argnames=("shift", "gripper_weight", "photometric"))
+def train_step(model, optimizer, rng, batch, shift: int, gripper_weight: float, photometric: float = 0.0):
     """One AdamW step -> (next rng, metrics)."""
-    rng, ka, kw = jax.random.split(rng, 3)
+    rng, ka, kw, kpa, kpw = jax.random.split(rng, 5)
     batch = {
         **batch,
-        "images_agent": random_shift(ka, batch["images_agent"], shift),
-        "images_wrist": random_shift(kw, batch["images_wrist"], shift),
+        "images_agent": random_photometric(kpa, random_shift(ka, batch["images_agent"], shift), photometric),
+        "images_wrist": random_photometric(kpw, random_shift(kw, batch["images_wrist"], shift), photometric),
     }
     grad_fn = nnx.value_and_grad(lambda m: bc_loss(m, batch, gripper_weight), has_aux=True)
     (_, metrics), grads = grad_fn(model)
@@ -405,7 +425,8 @@ def train_step(model, optimizer, rng, batch, shift: int, gripper_weight: float):
 
 
 def stepper(model, optimizer):
-    """`train_step` with the model and optimizer bound: (rng, batch, shift, gripper_weight) -> (rng,
+    """`train_step` with the model and optimizer bound: (rng, batch, shift, gripper_weight[,
+    photometric]) -> (rng,
     metrics), updating both in place. `nnx.cached_partial` walks their object graph once instead of
     on every call (nnx.jit's per-call walk took ~29 ms of host time per step on the GPU machine,
     more than the step's device time)."""
@@ -433,6 +454,7 @@ class TrainConfig:
     seed: int = 0  # split, initialisation, batches and augmentation
     val_fraction: float = 0.1  # demos held out
     shift: int = 8  # random-shift augmentation, px at 224 (4 px at the 112 px working resolution)
+    photometric: float = 0.1  # per-image gain / offset jitter (random_photometric; 0 disables)
     gripper_weight: float = 1.0  # gripper BCE relative to the arm L1
     model_config: str = "{}"  # JSON of BCConfig fields to change
     save_every: int = 1000
@@ -475,6 +497,8 @@ def check(cfg: TrainConfig) -> None:
             "need --steps, --batch, --save-every, --eval-every >= 1, --lr > 0 and --weight-decay, --warmup, "
             f"--shift, --time-limit >= 0; got {', '.join(bad) or 'the others out of range'}"
         )
+    if not 0 <= cfg.photometric < 1:
+        raise ValueError(f"--photometric must be in [0, 1) (a gain of 1 +- it), got {cfg.photometric}")
     if not 0.0 <= cfg.val_fraction < 1.0:
         raise ValueError(f"--val-fraction {cfg.val_fraction}: pass a fraction in [0, 1)")
     model_config(cfg)
@@ -486,7 +510,9 @@ def check_views(d: Demos, bcfg: BCConfig) -> None:
     try:
         bc.view_pool(d.agent.shape[1], bcfg.image_size, bcfg.pool)
     except ValueError as e:
-        raise DemoError(f"the demos' {e}; regenerate them (train.demos --image-size) or change --model-config") from None
+        raise DemoError(
+            f"the demos' {e}; regenerate them (train.demos --image-size) or change --model-config"
+        ) from None
 
 
 def tokenizer_for(suite: str, prompts: list[str]) -> Tokenizer:
@@ -653,7 +679,7 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
     while step < cfg.steps:
         frames = tr.frames[batch_positions(cfg.seed, step, cfg.batch, n)]
         batch = make_batch(d, tr, frames, tokens, bcfg.chunk)
-        rng, m = step_fn(rng, batch, shift, cfg.gripper_weight)
+        rng, m = step_fn(rng, batch, shift, cfg.gripper_weight, cfg.photometric)
         pending.append(m)  # fetched in groups: a fetch per step would stall the device on the host
         step += 1
         bar.update(1)
