@@ -161,7 +161,7 @@ def test_bad_input_exits_2_with_a_message(tmp_path, capsys, change, message):
 @pytest.mark.needs_assets
 def test_a_folder_of_other_settings_or_another_writer_is_refused_untouched(tmp_path, capsys):
     out = tmp_path / "d"
-    cfg, _ = demos.parse_args(ARGS + ["--out", str(out)])
+    cfg, _, _ = demos.parse_args(ARGS + ["--out", str(out)])
     demos.open_folder(str(out), cfg)  # a new folder: its manifest records the settings
     before = (out / "manifest.json").read_bytes()
     assert demos.main(ARGS + ["--dart", "0.3", "--out", str(out)], progress=False) == 2
@@ -278,7 +278,7 @@ def test_labels_are_the_experts_clean_actions_and_the_env_executed_them_plus_the
     # throughout, world 0 up to its target shift (the replay does not shift it). The replay is
     # another program, whose float32 rounding lets it drift from the recording (0.1 mm by step
     # 13): labels are compared where the replayed state is still the recorded one.
-    cfg, _ = demos.parse_args(argv)
+    cfg, _, _ = demos.parse_args(argv)
     gen = demos.generator(cfg, 0)
     assert eps[0][0][0]["outcome"] == "applied"
     events = np.concatenate([r["labels/failure"] for _, r in eps[0]])
@@ -385,3 +385,12 @@ def test_train_policy_trains_on_them(generated, tmp_path, capsys):
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["complete"] and result["steps"] == 2 and np.isfinite(result["final"]["val_loss"])
     assert (tmp_path / "run" / "checkpoint").is_dir()
+
+
+def test_shards_group_by_count_and_flush_by_time():
+    ticks = iter(range(0, 1000, 10))  # a clock that advances 10 s per read
+    assert [g for g, _ in demos.groups(range(7), 3)] == [[0, 1, 2], [3, 4, 5], [6]]
+    got = list(demos.groups(range(7), 100, flush_s=15, clock=lambda: next(ticks)))
+    assert [g for g, _ in got] == [[0, 1], [2, 3], [4, 5], [6]]  # each group once 15 s have passed since the last
+    assert all(s >= 0 for _, s in got)
+    assert list(demos.groups([], 3)) == []

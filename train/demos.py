@@ -4,7 +4,7 @@ LIBERO's scenes, streamed through a batch of worlds, with DART noise and recover
     python -m train.demos --suite libero_object --out data/demos/object
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
         [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
-        [--seed 0] [--max-steps N] [--keep-failed]
+        [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S]
 
 then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
 
@@ -72,7 +72,10 @@ way. `train.policy` keeps one prompt per demo, so an episode is written as one d
 with one prompt (attrs `episode`, `segment`, `t0` tie them together).
 
 Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
-ended, and one for its rest, written atomically, then the manifest):
+ended, and one for its rest, written atomically, then the manifest; `--flush-seconds S` also
+writes one of the episodes ended so far at the first to end S seconds after the last shard, so a
+job cut by a time limit keeps what it made; which shard holds an episode does not change the
+episode):
 
     <out>/manifest.json  {"format", "suite", "generator": {settings}, "shards": {"task03_part0000.hdf5":
                           {"demos", "steps", "task", "episodes", "success", "kept", "episode_steps", "kinds",
@@ -86,7 +89,7 @@ ended, and one for its rest, written atomically, then the manifest):
         executed_actions (T, 7) float32   labels/stage (T,) int8, labels/failure (T,) int8: the
         teacher's stage and event after each step's action   labels/t (T,) int32: step in the episode
 
-A shard holds the next `--worlds` episodes to end, its entry lists them in the task's order
+A shard holds the next `--worlds` episodes to end (or fewer, flushed), its entry lists them in the task's order
 (`seconds`: the stream's time since the task's previous shard). Images are gzip-compressed one
 frame per chunk (write_demos): at 224 px ~171 KB per step for both views (of 301 KB raw;
 LIBERO-Object task 0: the floor's wood texture leaves gzip little to take), at 112 px a quarter of
@@ -633,7 +636,7 @@ def summarize(out: str, manifest: dict) -> dict:
 
 
 def parse_args(argv) -> tuple[DemoConfig, str]:
-    """The command line -> (DemoConfig, --out); UsageError (exit 2) for what cannot work, before any
+    """The command line -> (DemoConfig, --out, --flush-seconds); UsageError (exit 2) for what cannot work, before any
     scene is built."""
     d = DemoConfig()
     ap = cli.parser(__doc__)
@@ -658,6 +661,13 @@ def parse_args(argv) -> tuple[DemoConfig, str]:
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--max-steps", type=int, default=None, help="step cap of every episode (default: openpi's)")
     ap.add_argument("--keep-failed", action="store_true", help="write episodes that did not succeed too")
+    ap.add_argument(
+        "--flush-seconds",
+        type=float,
+        default=0.0,
+        help="also write a shard of the episodes ended so far every S seconds (a time-boxed job keeps "
+        "them; the data do not change); default: a shard per --worlds episodes only",
+    )
     args = ap.parse_args(argv)
     with cli.bad_input():
         if args.suite not in suites.LIBERO_SUITES:
@@ -681,22 +691,28 @@ def parse_args(argv) -> tuple[DemoConfig, str]:
             raise ValueError(f"--recovery-fraction {args.recovery_fraction} is not a fraction in [0, 1]")
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps {args.max_steps}: pass a step cap >= 1")
+        if not (math.isfinite(args.flush_seconds) and args.flush_seconds >= 0):
+            raise ValueError(f"--flush-seconds {args.flush_seconds}: pass seconds >= 0 (0: per --worlds episodes)")
         replay.check_assets(args.suite, tasks[0])
-    return DemoConfig(
-        suite=args.suite,
-        tasks=tasks,
-        inits=tuple(inits),
-        repeats=args.repeats,
-        placements=args.placements,
-        worlds=args.worlds,
-        image_size=args.image_size,
-        dart=args.dart,
-        recovery_fraction=args.recovery_fraction,
-        kinds=tuple(k for k in KINDS if k in kinds),
-        seed=args.seed,
-        max_steps=args.max_steps,
-        keep_failed=args.keep_failed,
-    ), args.out
+    return (
+        DemoConfig(
+            suite=args.suite,
+            tasks=tasks,
+            inits=tuple(inits),
+            repeats=args.repeats,
+            placements=args.placements,
+            worlds=args.worlds,
+            image_size=args.image_size,
+            dart=args.dart,
+            recovery_fraction=args.recovery_fraction,
+            kinds=tuple(k for k in KINDS if k in kinds),
+            seed=args.seed,
+            max_steps=args.max_steps,
+            keep_failed=args.keep_failed,
+        ),
+        args.out,
+        args.flush_seconds,
+    )
 
 
 def plan(cfg: DemoConfig) -> list[int]:
@@ -732,10 +748,25 @@ def generator(cfg: DemoConfig, task: int) -> Generator:
     return gen
 
 
-def generate(cfg: DemoConfig, task: int, positions, episodes, bar=None):
+def groups(stream, size: int, flush_s: float = 0.0, clock=time.monotonic):
+    """Items of `stream` in groups of `size`, and the rest at the end; with `flush_s` > 0 also a
+    group of what has come whenever `flush_s` seconds have passed since the last group (checked as
+    each item comes). Yields (items, seconds since the last group)."""
+    t0, items = clock(), []
+    for item in stream:
+        items.append(item)
+        if len(items) == size or (flush_s > 0 and clock() - t0 >= flush_s):
+            yield items, clock() - t0
+            t0, items = clock(), []
+    if items:
+        yield items, clock() - t0
+
+
+def generate(cfg: DemoConfig, task: int, positions, episodes, bar=None, flush_s: float = 0.0):
     """Streams the task's `episodes` (at `positions` in its list) through `cfg.worlds` worlds;
     yields (demos to write, the shard's manifest entry) each time `cfg.worlds` of them have
-    ended, and once for the rest at the end."""
+    ended (or, with `flush_s` > 0, at the first episode to end `flush_s` seconds after the last
+    shard), and once for the rest at the end."""
     gen = generator(cfg, task)
     env = gen.env
     draws = draw(cfg, task, positions, episodes, gen.kinds(cfg.kinds))
@@ -743,14 +774,8 @@ def generate(cfg: DemoConfig, task: int, positions, episodes, bar=None):
     base = env.max_steps if cfg.max_steps is None else cfg.max_steps
     extra = cfg.horizon if cfg.max_steps is None else 0
     caps = np.where(draws.kind != NOMINAL, base + extra, base)
-    t0, ended = time.time(), []
-    for j, ep in run_stream(gen, episodes, draws, keys, caps, bar):
-        ended.append((j, ep))
-        if len(ended) == cfg.worlds:
-            yield shard(gen, task, episodes, draws, sorted(ended, key=lambda x: x[0]), round(time.time() - t0, 1))
-            t0, ended = time.time(), []
-    if ended:
-        yield shard(gen, task, episodes, draws, sorted(ended, key=lambda x: x[0]), round(time.time() - t0, 1))
+    for ended, seconds in groups(run_stream(gen, episodes, draws, keys, caps, bar), cfg.worlds, flush_s):
+        yield shard(gen, task, episodes, draws, sorted(ended, key=lambda x: x[0]), round(seconds, 1))
 
 
 def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, seconds: float) -> tuple[list, dict]:
@@ -803,7 +828,7 @@ def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, second
 @cli.command
 def main(argv=None, progress: bool = True) -> int:
     """`python -m train.demos`; `progress` False hides the bar (tests)."""
-    cfg, out = parse_args(argv)
+    cfg, out, flush_s = parse_args(argv)
     manifest = open_folder(out, cfg)
     episodes = plan(cfg)
     todo = {}
@@ -816,7 +841,7 @@ def main(argv=None, progress: bool = True) -> int:
     for task, (positions, part) in todo.items():
         if not positions:
             continue
-        for demos, info in generate(cfg, task, positions, [episodes[j] for j in positions], bar):
+        for demos, info in generate(cfg, task, positions, [episodes[j] for j in positions], bar, flush_s):
             write_demos(out, demos, cfg.suite, shard=shard_name(task, part), info=info)
             part += 1
             count += len(info["episodes"])
