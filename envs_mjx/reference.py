@@ -145,6 +145,12 @@ def resolve_init(suite: str, stem: str, init: int) -> int:
     return init
 
 
+def actions_path(folder: str | os.PathLike, suite: str, task: int, init: int) -> pathlib.Path:
+    """Where an episode's executed actions are kept: ``folder/<suite>_<task>_<init>.npy`` (what
+    ``eval.expert --save-actions`` and ``eval.reference`` write, ``load_actions`` reads)."""
+    return pathlib.Path(folder) / f"{suite}_{task}_{init}.npy"
+
+
 def load_actions(path: str | os.PathLike) -> np.ndarray:
     """The actions of a ``.npy`` file as (T, 7) float64, 1 <= T <= 1000, every value finite.
 

@@ -165,7 +165,7 @@ def libero_main(args) -> int:
             continue
         if out_dir is not None:
             for w, init in enumerate(inits):
-                cli.save_npy(out_dir / f"{args.suite}_{i}_{init}.npy", executed[w])
+                cli.save_npy(reference.actions_path(out_dir, args.suite, i, init), executed[w])
         total, solved = total + len(inits), solved + int(ok.sum())
         result["tasks"][str(i)] = {
             "name": names[i],

@@ -169,11 +169,11 @@ def summary(records: list[dict], suite: str, tasks: list[int], inits: tuple[int,
 
 def first_requests(suite: str, task: int, inits: tuple[int, ...]) -> dict:
     """The policy's first request at `inits` on the port and in the original (`--first-request`)."""
-    from envs_mjx import libero_env, reference
+    from envs_mjx import libero_env, reference, sheet
 
     env = libero_env.LiberoEnv(suite, task, len(inits))
     port = env.observe(env.reset(np.asarray(inits)), images="policy")
-    rmse = lambda a, b: round(float(np.sqrt(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2))), 2)  # noqa: E731
+    rmse = lambda a, b: round(sheet.rmse(a, b), 2)  # noqa: E731
     rows = []
     with reference.Drive(suite, task) as drive:
         for k, e in enumerate(inits):
@@ -202,19 +202,18 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="steps after the wait (default: openpi's cap)")
     ap.add_argument("--out", default=None, help="results folder (created; a rerun continues it)")
     args = ap.parse_args(argv)
-    if args.first_request:
-        with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
-            tasks = suites.task_list("libero", args.suite, None if args.tasks == "all" else args.tasks)
-            inits = libero_data.parse_inits(args.init_states)
-            reference.ensure_venv()
-        for task in tasks:
-            cli.emit(first_requests(args.suite, task, inits))
-        return 0
-    if args.policy is None or args.out is None:
+    if not args.first_request and (args.policy is None or args.out is None):
         ap.error("--policy and --out are needed (or --first-request)")
     with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
         tasks = suites.task_list("libero", args.suite, None if args.tasks == "all" else args.tasks)
         inits = libero_data.parse_inits(args.init_states)
+    if args.first_request:
+        with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
+            reference.ensure_venv()
+        for task in tasks:
+            cli.emit(first_requests(args.suite, task, inits))
+        return 0
+    with cli.bad_input(ValueError, FileNotFoundError, reference.ReferenceEnvError):
         max_steps = suites.openpi_step_cap(args.suite) if args.max_steps is None else args.max_steps
         if max_steps < 1 or args.replan < 1:
             raise ValueError(f"--max-steps and --replan must be >= 1, got {max_steps} and {args.replan}")
@@ -228,6 +227,7 @@ def main(argv=None) -> int:
 
     from corrector.policy import PolicyError
 
+    (out / ACTIONS).mkdir(exist_ok=True)
     done = {(r["task"], r["init"]) for r in records}
     todo = [(t, i) for t in tasks for i in sorted(set(inits)) if (t, i) not in done]
     failed = []
@@ -254,10 +254,8 @@ def main(argv=None) -> int:
                             **r,
                             "seconds": round(time.time() - t0, 1),
                         }
-                        (out / ACTIONS).mkdir(exist_ok=True)
-                        cli.save_npy(
-                            out / ACTIONS / f"{args.suite}_{task}_{init}.npy", np.asarray(executed, np.float32)
-                        )
+                        path = reference.actions_path(out / ACTIONS, args.suite, task, init)
+                        cli.save_npy(path, np.asarray(executed, np.float32))
                         log.write(json.dumps(rec) + "\n")
                         log.flush()
                         os.fsync(log.fileno())

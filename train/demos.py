@@ -635,7 +635,7 @@ def summarize(out: str, manifest: dict) -> dict:
 # ---- command line --------------------------------------------------------------------------------
 
 
-def parse_args(argv) -> tuple[DemoConfig, str]:
+def parse_args(argv) -> tuple[DemoConfig, str, float]:
     """The command line -> (DemoConfig, --out, --flush-seconds); UsageError (exit 2) for what cannot work, before any
     scene is built."""
     d = DemoConfig()

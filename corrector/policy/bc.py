@@ -454,7 +454,7 @@ def load(directory: str, suite: str | None = None) -> tuple[BCModel, Tokenizer, 
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise ValueError(f"checkpoint at {directory!r}: its weights cannot be read ({e}); retrain it") from None
     try:
-        set_flat_state(model, _flatten(stored))
+        set_flat_state(model, _by_path(stored))
     except ValueError as e:
         raise ValueError(f"checkpoint at {directory!r}: its weights do not fit its config ({e}); retrain it") from None
     return model, tokenizer, meta
@@ -479,22 +479,22 @@ def _key(path) -> str:
     return "/".join(parts[:-1] if parts and parts[-1] == "value" else parts)
 
 
-def _flatten(tree) -> dict[str, np.ndarray]:
-    return {_key(path): np.asarray(leaf) for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
+def _by_path(tree) -> dict:
+    """{`_key` of each leaf's path: leaf}."""
+    return {_key(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(tree)}
 
 
 def flat_state(model: nnx.Module) -> dict[str, jax.Array]:
     """The model's arrays keyed by their path ('agent/blocks/0/conv1/kernel'): the checkpoint's layout,
     the same under every Flax version (nnx.State's own tree is not)."""
-    return {_key(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(model))}
+    return _by_path(nnx.state(model))
 
 
 def set_flat_state(model: nnx.Module, arrays: dict[str, np.ndarray]) -> None:
     """Puts `arrays` (as `flat_state` keys them) into the model; ValueError naming the missing, the
     unexpected and the misshapen ones."""
     state = nnx.state(model)
-    paths = jax.tree_util.tree_leaves_with_path(state)
-    want = {_key(path): leaf for path, leaf in paths}
+    want = _by_path(state)  # in the tree's leaf order
     missing, extra = sorted(set(want) - set(arrays)), sorted(set(arrays) - set(want))
     shape = [k for k in want if k in arrays and tuple(arrays[k].shape) != tuple(want[k].shape)]
     if missing or extra or shape:
@@ -502,7 +502,7 @@ def set_flat_state(model: nnx.Module, arrays: dict[str, np.ndarray]) -> None:
             f"missing {missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected {extra[:5]}"
             f"{'...' if len(extra) > 5 else ''}, other shapes {shape[:5]}"
         )
-    leaves = [jnp.asarray(arrays[_key(path)], dtype=leaf.dtype) for path, leaf in paths]
+    leaves = [jnp.asarray(arrays[k], dtype=leaf.dtype) for k, leaf in want.items()]
     nnx.update(model, jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(state), leaves))
 
 
