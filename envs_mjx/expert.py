@@ -54,6 +54,12 @@ class ExpertConfig:
     # close as it gets. 0: fixed tolerances.
     tol_growth: int = 10
     close_steps: int = 10  # gripper full swing takes 8 steps
+    # End CLOSE at the first step both fingers touch the target (after `min_close_steps`) rather
+    # than after `close_steps`: the fingers stop at contact, and a hand that then stands still and
+    # closed for the rest of the count looks the same as at the lift's first step, so a policy
+    # learning from the expert sees one state labelled both "wait" and "lift" (and stalls there).
+    close_on_grip: bool = False
+    min_close_steps: int = 3
     release_steps: int = 8
     lift_clearance: float = 0.04  # m between the carried object's bottom and the goal's top
     place_clearance: float = 0.012  # m above the goal surface when releasing
@@ -248,6 +254,10 @@ def act_one(p: Privileged, s: ExpertState, k: TaskConsts, cfg: ExpertConfig, see
     )
     nxt = jnp.where(sees & (phase == Phase.DESCEND) & ((dist < descend_tol) | timeout), Phase.CLOSE, nxt)
     closed = timer >= cfg.close_steps
+    if cfg.close_on_grip:
+        left = p.touching.shape[-1] - 2  # tracked bodies: ..., left finger, right finger
+        gripped = p.touching[k.target, left] & p.touching[k.target, left + 1]
+        closed = closed | (gripped & (timer >= cfg.min_close_steps))
     empty = closed & (gap < cfg.empty_gap)
     nxt = jnp.where((phase == Phase.CLOSE) & closed & ~empty, Phase.LIFT, nxt)
     if cfg.check_grasp:  # judged on what is seen: a planner's finger model always closes fully

@@ -94,7 +94,7 @@ HAND_GRID = (7, 3, 3)
 #: box's edge and 18 mm below its top (LIBERO's bowls are compound boxes; at the primitive scenes'
 #: 4 mm and 12 mm one finger missed the wall of a bowl on the stove, and a bowl lifted off a
 #: ramekin slipped out).
-CONFIG = expert.ExpertConfig(rim_inset=0.010, rim_below_top=0.018)
+CONFIG = expert.ExpertConfig(rim_inset=0.010, rim_below_top=0.018, close_on_grip=True)
 
 
 class UnsupportedGoal(ValueError):
@@ -694,7 +694,10 @@ def act_skill(
         SkillPhase.CLOSE,
         nxt,
     )
-    nxt = jnp.where((phase == SkillPhase.CLOSE) & (timer >= cfg.close_steps), SkillPhase.WORK, nxt)
+    closed = timer >= cfg.close_steps
+    if cfg.close_on_grip and p.handle_touch is not None:  # both fingers on the moving part
+        closed = closed | (jnp.all(p.handle_touch) & (timer >= cfg.min_close_steps))
+    nxt = jnp.where((phase == SkillPhase.CLOSE) & closed, SkillPhase.WORK, nxt)
     nxt = jnp.where((phase == SkillPhase.WORK) & reached, SkillPhase.RELEASE, nxt)
     nxt = jnp.where((phase == SkillPhase.WORK) & ~reached & timeout, SkillPhase.APPROACH, nxt)  # slipped: again
     nxt = jnp.where((phase == SkillPhase.RELEASE) & (timer >= cfg.release_steps), SkillPhase.RETREAT, nxt)

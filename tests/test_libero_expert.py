@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -208,6 +209,36 @@ def test_a_carried_object_is_given_up_only_when_it_left_the_fingers():
     one_finger[0, k.target, left + 1] = one_finger[0, left + 1, k.target] = False
     gone = libero_expert._still_held(t, k, p.replace(touching=one_finger), state, lost)
     assert int(gone.phase[0]) == expert.Phase.APPROACH
+
+
+def test_the_close_ends_when_both_fingers_touch_the_target():
+    """On LIBERO's scenes CLOSE ends at the first step both fingers touch the target (after
+    min_close_steps), not after close_steps of a hand standing still and closed; one finger, or
+    too early, it goes on closing; the primitive scenes' expert keeps the fixed count."""
+    _, t, task, d = _object0()
+    k = task.consts
+    p = _priv(t, task, d)
+    left = len(t.objects) + len(t.fixtures)
+    both = np.zeros(p.touching.shape, bool)
+    both[0, k.target, [left, left + 1]] = both[0, [left, left + 1], k.target] = True
+    one = both.copy()
+    one[0, k.target, left + 1] = one[0, left + 1, k.target] = False
+    cfg = libero_expert.CONFIG
+    assert cfg.close_on_grip and not expert.ExpertConfig().close_on_grip
+
+    def next_phase(touching, timer, c=cfg):
+        s = expert.ExpertState(
+            phase=np.array([expert.Phase.CLOSE]), timer=np.array([timer]), offset=np.zeros((1, 3)), grasp_z=np.zeros(1)
+        )
+        one_world = jax.tree.map(lambda x: x[0], p.replace(touching=touching))
+        _, new = expert.act_one(one_world, jax.tree.map(lambda x: x[0], s), k, c)
+        return int(new.phase)
+
+    m = cfg.min_close_steps
+    assert next_phase(both, m) == expert.Phase.LIFT
+    assert next_phase(both, m - 1) == expert.Phase.CLOSE
+    assert next_phase(one, m) == expert.Phase.CLOSE
+    assert next_phase(both, m, dataclasses.replace(cfg, close_on_grip=False)) == expert.Phase.CLOSE
 
 
 def _tilted_bowl(angle_deg: float):
