@@ -355,14 +355,15 @@ def bench_policy(policy: str, transport: str, batch: int, iters: int, connection
         }
         for _ in range(batch)
     ]
-    if registry.make(policy).metadata.get("needs_privileged"):
+    embedded = registry.from_spec(policy)
+    if embedded.metadata.get("needs_privileged"):
         _add_privileged(obs, rng)
     with contextlib.ExitStack() as stack:
         if transport == "websocket":
-            server = stack.enter_context(serve(registry.make(policy), "127.0.0.1", 0))
+            server = stack.enter_context(serve(embedded, "127.0.0.1", 0))
             pol = stack.enter_context(WebsocketPolicy(port=server.port, connections=connections))
         else:
-            pol = registry.make(policy)
+            pol = embedded
         pol.infer_batch(obs)
         lat, failed = [], 0
         for it in range(iters):
@@ -563,7 +564,7 @@ def main(argv=None):
     c.add_argument("--worlds", type=int, default=16)
     c.add_argument("--steps", type=int, default=40)
     p = sub.add_parser("policy", help="frozen-policy infer_batch throughput, in-process or over websocket")
-    p.add_argument("--policy", default="noop", help="registered embedded policy")
+    p.add_argument("--policy", default="noop", help="embedded policy spec: noop, scripted, bc:RUN_OR_CHECKPOINT")
     p.add_argument("--transport", default="inprocess", choices=["inprocess", "websocket"])
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--iters", type=int, default=20)
