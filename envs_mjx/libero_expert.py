@@ -694,10 +694,9 @@ def act_skill(
         SkillPhase.CLOSE,
         nxt,
     )
-    closed = timer >= cfg.close_steps
-    if cfg.close_on_grip and p.handle_touch is not None:  # both fingers on the moving part
-        closed = closed | (jnp.all(p.handle_touch) & (timer >= cfg.min_close_steps))
-    nxt = jnp.where((phase == SkillPhase.CLOSE) & closed, SkillPhase.WORK, nxt)
+    # The full count (not cfg.close_on_grip): fingers touching a handle bar on both sides still
+    # slip off it under the pull until they have closed on it for longer (LIBERO-Goal 0, state 1).
+    nxt = jnp.where((phase == SkillPhase.CLOSE) & (timer >= cfg.close_steps), SkillPhase.WORK, nxt)
     nxt = jnp.where((phase == SkillPhase.WORK) & reached, SkillPhase.RELEASE, nxt)
     nxt = jnp.where((phase == SkillPhase.WORK) & ~reached & timeout, SkillPhase.APPROACH, nxt)  # slipped: again
     nxt = jnp.where((phase == SkillPhase.RELEASE) & (timer >= cfg.release_steps), SkillPhase.RETREAT, nxt)
