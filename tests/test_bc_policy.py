@@ -5,6 +5,8 @@ import dataclasses
 import json
 import os
 import shutil
+import time
+import types
 
 import jax
 import numpy as np
@@ -311,6 +313,23 @@ def test_bare_bc_serves_each_prompt_by_its_suites_shipped_checkpoint(trained, tm
     with pytest.raises(PolicyError, match="none of LIBERO's instructions"):
         router.infer({**obs(KETCHUP), "prompt": drawer})
     assert router.infer(obs(MILK))["actions"].shape == (10, 7)
+
+
+def test_the_time_limit_counts_the_reading_of_the_data(trained, tmp_path, monkeypatch):
+    """A job boxed by --time-limit must end within its box: a read of the demonstrations that takes
+    longer than the limit leaves one step, saved, not a run killed from outside with nothing."""
+    clock = {"offset": 0.0}
+    monkeypatch.setattr(train_policy, "time", types.SimpleNamespace(time=lambda: time.time() + clock["offset"]))
+    read = train_policy.read_demos
+
+    def slow_read(*a, **k):
+        clock["offset"] += 1000.0  # the read took 1000 s
+        return read(*a, **k)
+
+    monkeypatch.setattr(train_policy, "read_demos", slow_read)
+    out = tmp_path / "boxed"
+    assert train_policy.main(args(trained / "demos", out, *RUN, "--time-limit", "500"), progress=False) == 3
+    assert json.loads((out / "checkpoint" / bc.META).read_text())["train"]["steps"] == 1
 
 
 def test_stopped_and_killed_run_resumes_to_the_uninterrupted_one(trained):

@@ -44,7 +44,7 @@ against MJX-Warp's: RMSE 6-15 of 255 per view) is not a cue; AdamW with gradient
 clipping and a warmup + cosine schedule over `--steps`. Every `--eval-every` steps the held-out demos'
 loss (up to 1024 steps of them) is logged; every `--save-every` steps the training state (model,
 optimizer, step, rng, data position and the log) is saved atomically with Orbax, so rerunning the
-same command resumes exactly where it stopped. `--time-limit S` saves and stops after S seconds
+same command resumes exactly where it stopped. `--time-limit S` saves and stops S seconds after the command started (reading the data counts)
 (exit 3: incomplete, rerun to continue), so a run can go on in time-boxed jobs.
 
 Writes to --out: run.json (the arguments and the data's fingerprint a rerun must match),
@@ -610,12 +610,16 @@ def folder_mb(path: str) -> float:
     return round(total / 2**20, 3)
 
 
-def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) -> tuple[dict, bool]:
+def train(
+    cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None, started: float | None = None
+) -> tuple[dict, bool]:
     """Trains (or resumes) the run in cfg.out -> (metrics, complete). `after_step(step)` is called
-    after each step's bookkeeping (tests use it to interrupt a run)."""
+    after each step's bookkeeping (tests use it to interrupt a run). `--time-limit` counts from
+    `started` (time.time(); default: now), so that main's reading of the data counts too."""
     import orbax.checkpoint as ocp
 
     t_call = time.time()
+    t_limit = t_call if started is None else started
     bcfg = model_config(cfg)
     tr, val, held = split_demos(d, cfg.val_fraction, cfg.seed)
     tokenizer = tokenizer_for(cfg.suite, d.prompts)
@@ -701,7 +705,7 @@ def train(cfg: TrainConfig, d: Demos, progress: bool = True, after_step=None) ->
                         else ""
                     )
                 )
-        out_of_time = cfg.time_limit > 0 and time.time() - t_call > cfg.time_limit and step < cfg.steps
+        out_of_time = cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit and step < cfg.steps
         if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
             flush()
             save(step)
@@ -778,6 +782,7 @@ def parse_args(argv) -> TrainConfig:
 @cli.command
 def main(argv=None, progress: bool = True, after_step=None) -> int:
     """`python -m train.policy`; `progress` False hides the bars (tests); `after_step(step)`: a test hook."""
+    started = time.time()
     cfg = parse_args(argv)
     with cli.bad_input():
         check(cfg)
@@ -785,7 +790,7 @@ def main(argv=None, progress: bool = True, after_step=None) -> int:
         check_views(demos, model_config(cfg))
         tokenizer_for(cfg.suite, demos.prompts).encode_batch(demos.prompts, model_config(cfg).max_tokens)  # fit?
         open_run(cfg, demos.fingerprint)
-    metrics, complete = train(cfg, demos, progress, after_step)
+    metrics, complete = train(cfg, demos, progress, after_step, started)
     cli.emit(
         {
             "out": cfg.out,
