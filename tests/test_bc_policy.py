@@ -5,6 +5,7 @@ import dataclasses
 import json
 import os
 import shutil
+import threading
 import time
 import types
 
@@ -454,6 +455,26 @@ def test_demo_round_trip_and_chunk_targets(tmp_path):
     pos = np.concatenate([train_policy.batch_positions(0, s, 4, 15) for s in range(15)])
     assert all(sorted(pos[e * 15 : (e + 1) * 15]) == list(range(15)) for e in range(4))
     assert (train_policy.batch_positions(0, 7, 4, 15) == pos[28:32]).all()
+
+
+def test_batches_are_built_ahead_in_order_and_errors_reach_the_loop():
+    made = []
+
+    def make(step):
+        made.append(step)
+        if step == 7:
+            raise ValueError("bad step 7")
+        return step * 10
+
+    got = [(s, b) for s, b in train_policy.prefetched(make, range(3, 6))]
+    assert got == [(3, 30), (4, 40), (5, 50)]
+    with pytest.raises(ValueError, match="bad step 7"):
+        list(train_policy.prefetched(make, range(6, 10)))
+    made.clear()
+    gen = train_policy.prefetched(make, range(100), depth=2)
+    assert next(gen) == (0, 0)
+    gen.close()  # stops the thread: it builds no more than the queue's depth past what was taken
+    assert len(made) <= 4 and threading.active_count() < 50
 
 
 def test_registry_takes_a_bare_path_only_where_declared():

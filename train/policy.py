@@ -55,12 +55,15 @@ checkpoint size). Prints one JSON line last.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
 import json
 import os
+import queue
 import sys
+import threading
 import time
 from collections.abc import Iterable
 
@@ -364,8 +367,52 @@ def batch_positions(seed: int, step: int, batch: int, n: int) -> np.ndarray:
     out = np.empty(batch, np.int64)
     for e in np.unique(epoch):
         sel = epoch == e
-        out[sel] = np.random.default_rng([seed, int(e)]).permutation(n)[within[sel]]
+        out[sel] = _permutation(seed, int(e), n)[within[sel]]
     return out
+
+
+@functools.lru_cache(maxsize=2)
+def _permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    """Epoch `epoch`'s order of the n training steps (drawn once: a step of a 200k-step epoch would
+    otherwise spend milliseconds redrawing it)."""
+    out = np.random.default_rng([seed, epoch]).permutation(n)
+    out.flags.writeable = False
+    return out
+
+
+def prefetched(make, steps: range, depth: int = 2):
+    """make(step) for each step of `steps`, built `depth` ahead on a thread: the host gathers the
+    next batches while the device runs this one. Yields (step, batch) in order; an error in `make`
+    is raised here; closing the generator stops the thread."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work():
+        for step in steps:
+            try:
+                item = (step, make(step), None)
+            except BaseException as e:  # handed to the consumer, raised there
+                item = (step, None, e)
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if stop.is_set() or item[2] is not None:
+                return
+
+    thread = threading.Thread(target=work, daemon=True)
+    thread.start()
+    try:
+        for _ in steps:
+            step, batch, err = q.get()
+            if err is not None:
+                raise err
+            yield step, batch
+    finally:
+        stop.set()
+        thread.join()
 
 
 def make_batch(d: Demos, split: Split, frames: np.ndarray, tokens: np.ndarray, chunk: int) -> dict:
@@ -680,40 +727,43 @@ def train(
 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"bc {cfg.suite}", unit="step", disable=not progress)
     stopped = False
-    while step < cfg.steps:
-        frames = tr.frames[batch_positions(cfg.seed, step, cfg.batch, n)]
-        batch = make_batch(d, tr, frames, tokens, bcfg.chunk)
-        rng, m = step_fn(rng, batch, shift, cfg.gripper_weight, cfg.photometric)
-        pending.append(m)  # fetched in groups: a fetch per step would stall the device on the host
-        step += 1
-        bar.update(1)
-        if step % FETCH_EVERY == 0:
-            bar.set_postfix(loss=f"{flush():.4f}")
-        if step % cfg.eval_every == 0 or step == cfg.steps:
-            flush()
-            row = {"step": step, **{f"train_{k}": v / log["window_steps"] for k, v in log["window"].items()}}
-            row.update(evaluate(model, d, val, tokens, cfg, bcfg.chunk))
-            row["seconds"] = seconds()
-            log["history"].append(row)
-            log["window"], log["window_steps"] = {}, 0
-            if progress:
-                tqdm.write(
-                    f"step {step}: train loss {row['train_loss']:.4f}"
-                    + (
-                        f", val loss {row['val_loss']:.4f}, val arm L1 {row['val_arm_l1_units']:.4f}"
-                        if "val_loss" in row
-                        else ""
+    batches = prefetched(
+        lambda at: make_batch(d, tr, tr.frames[batch_positions(cfg.seed, at, cfg.batch, n)], tokens, bcfg.chunk),
+        range(step, cfg.steps),
+    )
+    with contextlib.closing(batches):
+        for _, batch in batches:
+            rng, m = step_fn(rng, batch, shift, cfg.gripper_weight, cfg.photometric)
+            pending.append(m)  # fetched in groups: a fetch per step would stall the device on the host
+            step += 1
+            bar.update(1)
+            if step % FETCH_EVERY == 0:
+                bar.set_postfix(loss=f"{flush():.4f}")
+            if step % cfg.eval_every == 0 or step == cfg.steps:
+                flush()
+                row = {"step": step, **{f"train_{k}": v / log["window_steps"] for k, v in log["window"].items()}}
+                row.update(evaluate(model, d, val, tokens, cfg, bcfg.chunk))
+                row["seconds"] = seconds()
+                log["history"].append(row)
+                log["window"], log["window_steps"] = {}, 0
+                if progress:
+                    tqdm.write(
+                        f"step {step}: train loss {row['train_loss']:.4f}"
+                        + (
+                            f", val loss {row['val_loss']:.4f}, val arm L1 {row['val_arm_l1_units']:.4f}"
+                            if "val_loss" in row
+                            else ""
+                        )
                     )
-                )
-        out_of_time = cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit and step < cfg.steps
-        if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
-            flush()
-            save(step)
-        if after_step is not None:
-            after_step(step)
-        if out_of_time:
-            stopped = True
-            break
+            out_of_time = cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit and step < cfg.steps
+            if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
+                flush()
+                save(step)
+            if after_step is not None:
+                after_step(step)
+            if out_of_time:
+                stopped = True
+                break
     bar.close()
     if mgr.latest_step() != step:  # a rerun of a finished run saves nothing new
         save(step)
