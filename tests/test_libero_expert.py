@@ -189,15 +189,23 @@ def test_turn_on_the_stove_is_a_twist_of_its_lever():
     assert sk.approach_z > scene.model.geom_aabb[sk.geom, 5]
 
 
+def _finger_touches(t, k, p):
+    """(both, one): `p.touching` with both fingers on the target, and with the left one only."""
+    left = len(t.objects) + len(t.fixtures)
+    both = np.zeros(p.touching.shape, bool)
+    both[0, k.target, [left, left + 1]] = both[0, [left, left + 1], k.target] = True
+    one = both.copy()
+    one[0, k.target, left + 1] = one[0, left + 1, k.target] = False
+    return both, one
+
+
 def test_a_carried_object_is_given_up_only_when_it_left_the_fingers():
     """expert.act_one gives a carried object up once it moved lost_dist in the hand; a bowl pinched
     by its wall swings that far while both fingers still hold it: the carry goes on, re-anchored."""
     _, t, task, d = _object0()
     k = task.consts
     p = _priv(t, task, d)
-    left = len(t.objects) + len(t.fixtures)
-    held = np.zeros(p.touching.shape, bool)
-    held[0, k.target, [left, left + 1]] = held[0, [left, left + 1], k.target] = True
+    held, one_finger = _finger_touches(t, k, p)
     state = expert.ExpertState(
         phase=np.array([expert.Phase.MOVE]), timer=np.array([5]), offset=np.zeros((1, 3)), grasp_z=np.zeros(1)
     )
@@ -205,8 +213,6 @@ def test_a_carried_object_is_given_up_only_when_it_left_the_fingers():
     kept = libero_expert._still_held(t, k, p.replace(touching=held), state, lost)
     assert int(kept.phase[0]) == expert.Phase.MOVE and int(kept.timer[0]) == 6
     np.testing.assert_allclose(np.asarray(kept.offset[0]), np.asarray(p.obj_pos[0, k.target] - p.eef_pos[0]), atol=1e-6)
-    one_finger = held.copy()
-    one_finger[0, k.target, left + 1] = one_finger[0, left + 1, k.target] = False
     gone = libero_expert._still_held(t, k, p.replace(touching=one_finger), state, lost)
     assert int(gone.phase[0]) == expert.Phase.APPROACH
 
@@ -218,11 +224,7 @@ def test_the_close_ends_when_both_fingers_touch_the_target():
     _, t, task, d = _object0()
     k = task.consts
     p = _priv(t, task, d)
-    left = len(t.objects) + len(t.fixtures)
-    both = np.zeros(p.touching.shape, bool)
-    both[0, k.target, [left, left + 1]] = both[0, [left, left + 1], k.target] = True
-    one = both.copy()
-    one[0, k.target, left + 1] = one[0, left + 1, k.target] = False
+    both, one = _finger_touches(t, k, p)
     cfg = libero_expert.CONFIG
     assert cfg.close_on_grip and not expert.ExpertConfig().close_on_grip
 
