@@ -170,6 +170,8 @@ def test_photometric_jitter_is_per_image_bounded_and_off_at_zero():
     np.testing.assert_array_equal(out, np.asarray(train_policy.random_photometric(key, images, 0.1)))  # keyed
     with pytest.raises(ValueError, match=r"--photometric must be in \[0, 1\)"):
         train_policy.check(dataclasses.replace(train_policy.TrainConfig(suite="libero_object"), photometric=1.5))
+    with pytest.raises(ValueError, match=r"--time-limit, --until >= 0; got"):
+        train_policy.check(dataclasses.replace(train_policy.TrainConfig(suite="libero_object"), until=-1))
 
 
 def test_default_config_fits_the_size_limit():
@@ -344,6 +346,9 @@ def test_stopped_and_killed_run_resumes_to_the_uninterrupted_one(trained):
     assert train_policy.main(args(trained / "demos", resumed, *RUN, "--time-limit", "1e-9"), progress=False) == 3
     meta = json.loads((resumed / "checkpoint" / bc.META).read_text())
     assert meta["train"]["steps"] == 1 and not meta["train"]["complete"]
+    # --until: stops after that step of the same schedule, its policy written.
+    assert train_policy.main(args(trained / "demos", resumed, *RUN, "--until", "2"), progress=False) == 3
+    assert json.loads((resumed / "checkpoint" / bc.META).read_text())["train"]["steps"] == 2
     assert (
         train_policy.main(
             args(trained / "demos", resumed, *RUN, "--save-every", "3"), progress=False, after_step=kill_at_4

@@ -3,7 +3,7 @@
     python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object
         [--steps 30000] [--batch 64] [--lr 3e-4] [--weight-decay 1e-4] [--warmup 500] [--seed 0]
         [--save-every 1000] [--eval-every 1000] [--val-fraction 0.1] [--shift 8] [--photometric 0.1]
-        [--time-limit 540] [--model-config '{"hidden": 256}']
+        [--time-limit 540] [--until N] [--model-config '{"hidden": 256}']
 
 then `--policy bc:runs/policy_object` (eval.run, train.collect, the server). One policy per suite,
 conditioned on the instruction; the suite's vocabulary (`Tokenizer.for_suite`) plus every word of
@@ -44,8 +44,10 @@ against MJX-Warp's: RMSE 6-15 of 255 per view) is not a cue; AdamW with gradient
 clipping and a warmup + cosine schedule over `--steps`. Every `--eval-every` steps the held-out demos'
 loss (up to 1024 steps of them) is logged; every `--save-every` steps the training state (model,
 optimizer, step, rng, data position and the log) is saved atomically with Orbax, so rerunning the
-same command resumes exactly where it stopped. `--time-limit S` saves and stops S seconds after the command started (reading the data counts)
-(exit 3: incomplete, rerun to continue), so a run can go on in time-boxed jobs.
+same command resumes exactly where it stopped. `--time-limit S` saves and stops S seconds after
+the command started (reading the data counts), `--until N` after step N of the `--steps` schedule
+(exit 3 for both: incomplete, rerun to continue; the policy of that step is written), so a run can
+go on in time-boxed jobs, and a policy can be taken from part way through a schedule.
 
 Writes to --out: run.json (the arguments and the data's fingerprint a rerun must match),
 train_state/ (Orbax CheckpointManager), checkpoint/ (the policy: what `--policy bc:OUT` loads; at
@@ -507,10 +509,11 @@ class TrainConfig:
     save_every: int = 1000
     eval_every: int = 1000
     time_limit: float = 0.0  # seconds; 0: none
+    until: int = 0  # stop after this step of the --steps schedule (saved; rerun with a later one to go on); 0: none
 
     def identity(self) -> dict:
         """What a rerun must repeat to resume (the rest only schedules saving, logging and stopping)."""
-        skip = {"out", "save_every", "eval_every", "time_limit"}
+        skip = {"out", "save_every", "eval_every", "time_limit", "until"}
         return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
 
 
@@ -539,10 +542,18 @@ def check(cfg: TrainConfig) -> None:
         "--eval-every": cfg.eval_every,
     }
     bad = [f"{k} {v}" for k, v in positive.items() if v < 1]
-    if bad or cfg.lr <= 0 or cfg.weight_decay < 0 or cfg.warmup < 0 or cfg.shift < 0 or cfg.time_limit < 0:
+    if (
+        bad
+        or cfg.lr <= 0
+        or cfg.weight_decay < 0
+        or cfg.warmup < 0
+        or cfg.shift < 0
+        or cfg.time_limit < 0
+        or cfg.until < 0
+    ):
         raise ValueError(
             "need --steps, --batch, --save-every, --eval-every >= 1, --lr > 0 and --weight-decay, --warmup, "
-            f"--shift, --time-limit >= 0; got {', '.join(bad) or 'the others out of range'}"
+            f"--shift, --time-limit, --until >= 0; got {', '.join(bad) or 'the others out of range'}"
         )
     if not 0 <= cfg.photometric < 1:
         raise ValueError(f"--photometric must be in [0, 1) (a gain of 1 +- it), got {cfg.photometric}")
@@ -729,7 +740,7 @@ def train(
     stopped = False
     batches = prefetched(
         lambda at: make_batch(d, tr, tr.frames[batch_positions(cfg.seed, at, cfg.batch, n)], tokens, bcfg.chunk),
-        range(step, cfg.steps),
+        range(step, min(cfg.steps, cfg.until) if cfg.until else cfg.steps),
     )
     with contextlib.closing(batches):
         for _, batch in batches:
@@ -755,7 +766,9 @@ def train(
                             else ""
                         )
                     )
-            out_of_time = cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit and step < cfg.steps
+            out_of_time = step < cfg.steps and (
+                (cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit) or step == cfg.until
+            )
             if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
                 flush()
                 save(step)
