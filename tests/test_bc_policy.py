@@ -441,6 +441,25 @@ def test_pooled_views_give_the_full_views_outputs_and_several_folders_read_as_on
         read_demos(f"{tmp_path / 'a'},{tmp_path / 'a'}", SUITE)
 
 
+def test_every_compression_reads_back_the_same_demos(tmp_path):
+    import h5py
+
+    a, b = demo(KETCHUP, t=3), demo(MILK, t=5, seed=1)
+    for c in train_policy.COMPRESSIONS:
+        write_demos(tmp_path / c, [a], SUITE, compression=c)
+        write_demos(tmp_path / "mixed", [b if c == "lzf" else a], SUITE, compression=c)  # one folder, three kinds
+        with h5py.File(tmp_path / c / "shard_00000.hdf5") as f:
+            assert f[f"data/demo_0/obs/{train_policy.VIEWS[0]}"].compression == (None if c == "none" else c)
+        d = read_demos(str(tmp_path / c), SUITE)
+        np.testing.assert_array_equal(d.agent, a.agentview)
+        np.testing.assert_array_equal(d.wrist, a.wrist)
+    mixed = read_demos(str(tmp_path / "mixed"), SUITE)
+    assert mixed.offsets.tolist() == [0, 3, 8, 11] and mixed.prompts == [KETCHUP, MILK, KETCHUP]
+    np.testing.assert_array_equal(mixed.agent[3:8], b.agentview)
+    with pytest.raises(ValueError, match="compression 'zstd': pass one of gzip, lzf, none"):
+        write_demos(tmp_path / "x", [a], SUITE, compression="zstd")
+
+
 def test_demo_round_trip_and_chunk_targets(tmp_path):
     a, b = demo(KETCHUP, t=3), demo(MILK, t=12, seed=1)
     b.attrs = {"task": 4, "success": True}

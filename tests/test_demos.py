@@ -31,7 +31,8 @@ TINY = {"pool": 14, "channels": [8, 8], "strides": [2, 2], "groups": 4, "keypoin
 STEPS = 40  # the expert's reach on task 0 takes ~20 steps: a shift and the re-approach fit
 # Episodes 0 and 2 get a target shift (positions 0 and 2: (j x golden ratio) mod 1 < 0.5), 1 none.
 ARGS = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:3", "--worlds", "2", "--max-steps", str(STEPS),
-        "--kinds", "target_shift", "--recovery-fraction", "0.5", "--keep-failed"]  # fmt: skip
+        "--kinds", "target_shift", "--recovery-fraction", "0.5", "--keep-failed",
+        "--compression", "lzf"]  # fmt: skip
 FIRST, SECOND = "task00_part0000.hdf5", "task00_part0001.hdf5"
 
 
@@ -161,7 +162,7 @@ def test_bad_input_exits_2_with_a_message(tmp_path, capsys, change, message):
 @pytest.mark.needs_assets
 def test_a_folder_of_other_settings_or_another_writer_is_refused_untouched(tmp_path, capsys):
     out = tmp_path / "d"
-    cfg, _, _ = demos.parse_args(ARGS + ["--out", str(out)])
+    cfg, *_ = demos.parse_args(ARGS + ["--out", str(out)])
     demos.open_folder(str(out), cfg)  # a new folder: its manifest records the settings
     before = (out / "manifest.json").read_bytes()
     assert demos.main(ARGS + ["--dart", "0.3", "--out", str(out)], progress=False) == 2
@@ -192,11 +193,11 @@ def generated(tmp_path_factory):
     argv = ARGS + ["--out", str(out)]
     write, shards = demos.write_demos, []
 
-    def killed_at_second(folder, shard_demos, suite, shard=None, info=None):
+    def killed_at_second(folder, shard_demos, suite, shard=None, info=None, compression="gzip"):
         shards.append(shard)
         if len(shards) == 1:
-            return write(folder, shard_demos, suite, shard=shard, info=info)
-        write(str(side), shard_demos, suite, shard=shard, info=info)
+            return write(folder, shard_demos, suite, shard=shard, info=info, compression=compression)
+        write(str(side), shard_demos, suite, shard=shard, info=info, compression=compression)
         raise KeyboardInterrupt
 
     with pytest.MonkeyPatch.context() as mp:
@@ -245,6 +246,8 @@ def test_generated_demos_are_what_train_policy_reads(generated):
         and man["generator"]["image_size"] == 112
     )
     assert sorted(man["shards"]) == [FIRST, SECOND]  # one per --worlds (2) episodes ended, one for the rest
+    with h5py.File(out / FIRST) as f:  # --compression lzf
+        assert f[f"data/demo_0/obs/{train_policy.VIEWS[0]}"].compression == "lzf"
     first, second = man["shards"][FIRST], man["shards"][SECOND]
     assert first["episodes"] == [0, 1] and first["kinds"] == ["target_shift", "nominal"]
     assert second["episodes"] == [2] and second["kinds"] == ["target_shift"] and second["episode_steps"] == [STEPS]
@@ -278,7 +281,7 @@ def test_labels_are_the_experts_clean_actions_and_the_env_executed_them_plus_the
     # throughout, world 0 up to its target shift (the replay does not shift it). The replay is
     # another program, whose float32 rounding lets it drift from the recording (0.1 mm by step
     # 13): labels are compared where the replayed state is still the recorded one.
-    cfg, _, _ = demos.parse_args(argv)
+    cfg, *_ = demos.parse_args(argv)
     gen = demos.generator(cfg, 0)
     assert eps[0][0][0]["outcome"] == "applied"
     events = np.concatenate([r["labels/failure"] for _, r in eps[0]])

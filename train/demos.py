@@ -4,7 +4,7 @@ LIBERO's scenes, streamed through a batch of worlds, with DART noise and recover
     python -m train.demos --suite libero_object --out data/demos/object
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
         [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
-        [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S]
+        [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S] [--compression gzip|lzf|none]
 
 then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
 
@@ -91,9 +91,10 @@ episode):
 
 A shard holds the next `--worlds` episodes to end (or fewer, flushed), its entry lists them in the task's order
 (`seconds`: the stream's time since the task's previous shard). Images are gzip-compressed one
-frame per chunk (write_demos): at 224 px ~171 KB per step for both views (of 301 KB raw;
+frame per chunk by default (write_demos): at 224 px ~171 KB per step for both views (of 301 KB raw;
 LIBERO-Object task 0: the floor's wood texture leaves gzip little to take), at 112 px a quarter of
-that.
+that. `--compression lzf` (h5py's filter) or `none` (contiguous, the raw size) write and read
+faster: for a GPU job whose disk holds the data, where reading 8 GB of gzip shards took ~150 s.
 
 Resume. A rerun of the same command reads the manifest and streams only the episodes of each task
 that no shard of it lists, numbering its shards on from the task's last: no name is reused and no
@@ -126,7 +127,7 @@ from corrector.stages import Stage
 from corrector.teacher import Failure, observable_events
 from envs_mjx import cli, expert, libero_data, libero_env, libero_expert, perturb, replay, suites, warp_graphs
 from envs_mjx.env import select_worlds
-from train.policy import FORMAT, MANIFEST, Demo, write_demos
+from train.policy import COMPRESSIONS, FORMAT, MANIFEST, Demo, write_demos
 
 KINDS = ("nominal", "target_shift", "grasp_shift", "drop", "goal_shift")
 NOMINAL, TARGET_SHIFT, GRASP_SHIFT, DROP, GOAL_SHIFT = range(len(KINDS))
@@ -635,8 +636,8 @@ def summarize(out: str, manifest: dict) -> dict:
 # ---- command line --------------------------------------------------------------------------------
 
 
-def parse_args(argv) -> tuple[DemoConfig, str, float]:
-    """The command line -> (DemoConfig, --out, --flush-seconds); UsageError (exit 2) for what cannot work, before any
+def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
+    """The command line -> (DemoConfig, --out, --flush-seconds, --compression); UsageError (exit 2) for what cannot work, before any
     scene is built."""
     d = DemoConfig()
     ap = cli.parser(__doc__)
@@ -667,6 +668,13 @@ def parse_args(argv) -> tuple[DemoConfig, str, float]:
         default=0.0,
         help="also write a shard of the episodes ended so far every S seconds (a time-boxed job keeps "
         "them; the data do not change); default: a shard per --worlds episodes only",
+    )
+    ap.add_argument(
+        "--compression",
+        choices=COMPRESSIONS,
+        default="gzip",
+        help="how shards store the views: gzip (smallest), lzf (faster), none (fastest to write and read, "
+        "~1.6x gzip's size); readers need not know, shards of one folder may differ",
     )
     args = ap.parse_args(argv)
     with cli.bad_input():
@@ -712,6 +720,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float]:
         ),
         args.out,
         args.flush_seconds,
+        args.compression,
     )
 
 
@@ -828,7 +837,7 @@ def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, second
 @cli.command
 def main(argv=None, progress: bool = True) -> int:
     """`python -m train.demos`; `progress` False hides the bar (tests)."""
-    cfg, out, flush_s = parse_args(argv)
+    cfg, out, flush_s, compression = parse_args(argv)
     manifest = open_folder(out, cfg)
     episodes = plan(cfg)
     todo = {}
@@ -842,7 +851,7 @@ def main(argv=None, progress: bool = True) -> int:
         if not positions:
             continue
         for demos, info in generate(cfg, task, positions, [episodes[j] for j in positions], bar, flush_s):
-            write_demos(out, demos, cfg.suite, shard=shard_name(task, part), info=info)
+            write_demos(out, demos, cfg.suite, shard=shard_name(task, part), info=info, compression=compression)
             part += 1
             count += len(info["episodes"])
     bar.close()

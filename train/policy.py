@@ -111,15 +111,28 @@ class Demo:
     extra: dict = dataclasses.field(default_factory=dict)  # more datasets of the demo: path -> (T, ...) array
 
 
+#: How a shard stores the views: gzip (level 1, the smallest), lzf (h5py's own filter: faster to
+#: write and read), none (contiguous: the fastest; ~1.6x gzip's size on LIBERO's renders).
+COMPRESSIONS = ("gzip", "lzf", "none")
+
+
 def write_demos(
-    folder: str, demos: Iterable[Demo], suite: str, shard: str | None = None, info: dict | None = None
+    folder: str,
+    demos: Iterable[Demo],
+    suite: str,
+    shard: str | None = None,
+    info: dict | None = None,
+    compression: str = "gzip",
 ) -> str:
     """Adds one shard holding `demos` to `folder` (created) and lists it in the manifest, with the
     keys of `info` in its entry (what made the shard); both are written to a temporary name and
     renamed, so a killed writer leaves no half-written file. Demos are numbered on from the
-    folder's last. -> the shard's path."""
+    folder's last. `compression`: one of COMPRESSIONS, for the views (readers need nothing to
+    know it). -> the shard's path."""
     import h5py
 
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression {compression!r}: pass one of {', '.join(COMPRESSIONS)}")
     demos = list(demos)
     os.makedirs(folder, exist_ok=True)
     path = os.path.join(folder, MANIFEST)
@@ -144,12 +157,12 @@ def write_demos(
             obs = g.create_group("obs")
             for key, images in zip(VIEWS, (d.agentview, d.wrist)):
                 images = np.asarray(images)
-                chunked = len(images) > 0 and images.ndim == 4
+                chunked = len(images) > 0 and images.ndim == 4 and compression != "none"
                 obs.create_dataset(
                     key,
                     data=images,
-                    compression="gzip" if chunked else None,
-                    compression_opts=1 if chunked else None,
+                    compression=compression if chunked else None,
+                    compression_opts=1 if chunked and compression == "gzip" else None,
                     chunks=(1, *images.shape[1:]) if chunked else None,  # one frame per chunk: random access
                 )
             obs.create_dataset("state", data=np.asarray(d.state, np.float32))
