@@ -309,18 +309,16 @@ def test_cli_serves_with_policy_args():
         "-m",
         "corrector.policy.server",
         "--policy",
-        "noop",
+        "noop:horizon=6",
         "--port",
         "0",
-        "--policy-arg",
-        "horizon=6",
         "--max-frame-bytes",
         "200000",
     ]  # below one observation's two 224 px views (301,056 bytes)
     with subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True) as proc:
         try:
             line = proc.stdout.readline()
-            uri = re.fullmatch(r"serving noop on (ws://127\.0\.0\.1:\d+)\n", line).group(1)
+            uri = re.fullmatch(r"serving noop:horizon=6 on (ws://127\.0\.0\.1:\d+)\n", line).group(1)
             with WebsocketPolicy.from_uri(uri, connections=2) as client:
                 assert client.metadata == {"policy": "noop", "action_horizon": 6}
                 assert client.infer_batch([{}] * 3).shape == (3, 6, 7)
@@ -328,6 +326,17 @@ def test_cli_serves_with_policy_args():
                     client.infer(libero_obs(0))
         finally:
             proc.terminate()
+
+
+def test_cli_takes_a_policy_spec_and_refuses_a_knob_given_twice(capsys):
+    from corrector.policy import server
+
+    assert server.main(["--policy", "noop:horizon=6", "--policy-arg", "horizon=5", "--port", "0"]) == 2
+    assert "horizon given in --policy and --policy-arg; give each once" in capsys.readouterr().err
+    assert server.main(["--policy", "ws://127.0.0.1:1", "--port", "0"]) == 2
+    assert "serves an embedded policy, not another server" in capsys.readouterr().err
+    assert server.main(["--policy", "noop:horizon=0", "--port", "0"]) == 2
+    assert "horizon must be an integer >= 1" in capsys.readouterr().err
 
 
 # --- client against a well-behaved server -------------------------------------------------------------

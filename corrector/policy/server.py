@@ -1,6 +1,6 @@
 """Serve a registered embedded policy over openpi's websocket protocol.
 
-    python -m corrector.policy.server --policy noop [--host 127.0.0.1] [--port 8000] [--api-key K] \
+    python -m corrector.policy.server --policy noop|scripted|bc[:RUN] [--host 127.0.0.1] [--port 8000] [--api-key K] \
         [--policy-arg horizon=10 ...] [--max-frame-bytes N]
 
 The protocol is that of openpi's `WebsocketPolicyServer`, so our `client.WebsocketPolicy` and openpi's
@@ -255,7 +255,12 @@ def _parse_policy_arg(item: str) -> tuple[str, int | float | bool | str]:
 @cli.command
 def main(argv: list[str] | None = None) -> int:
     ap = cli.parser(__doc__)
-    ap.add_argument("--policy", default="noop", help=f"registered policy name ({', '.join(registry.names())})")
+    ap.add_argument(
+        "--policy",
+        default="noop",
+        help=f"registered policy ({', '.join(registry.names())}), with factory arguments after a colon "
+        "as the other commands take them (bc:RUN_OR_CHECKPOINT, scripted:notice_prob=0.6)",
+    )
     ap.add_argument(
         "--policy-arg",
         action="append",
@@ -280,7 +285,15 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--max-frame-bytes must be >= 1, got {args.max_frame_bytes}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     with cli.bad_input():
-        policy = registry.make(args.policy, **dict(args.policy_arg))
+        if args.policy.startswith("ws://"):
+            raise ValueError(f"--policy {args.policy!r}: the server serves an embedded policy, not another server")
+        name, kwargs = registry.parse_spec(args.policy)
+        extra = dict(args.policy_arg)
+        if set(kwargs) & set(extra):
+            raise ValueError(
+                f"{', '.join(sorted(set(kwargs) & set(extra)))} given in --policy and --policy-arg; give each once"
+            )
+        policy = registry.make(name, **kwargs, **extra)
     try:
         server = serve(policy, args.host, args.port, args.api_key, max_frame_bytes=args.max_frame_bytes)
     except OSError as e:  # the port is taken, the address is not this machine's, ...
