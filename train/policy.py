@@ -753,7 +753,7 @@ def train(
     stopped = False
     batches = prefetched(
         lambda at: make_batch(d, tr, tr.frames[batch_positions(cfg.seed, at, cfg.batch, n)], tokens, bcfg.chunk),
-        range(step, min(cfg.steps, cfg.until) if cfg.until else cfg.steps),
+        range(step, min(cfg.steps, cfg.until or cfg.steps)),
     )
     with contextlib.closing(batches):
         for _, batch in batches:
@@ -779,9 +779,7 @@ def train(
                             else ""
                         )
                     )
-            out_of_time = step < cfg.steps and (
-                (cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit) or step == cfg.until
-            )
+            out_of_time = cfg.time_limit > 0 and time.time() - t_limit > cfg.time_limit and step < cfg.steps
             if step % cfg.save_every == 0 or step == cfg.steps or out_of_time:
                 flush()
                 save(step)
@@ -791,7 +789,8 @@ def train(
                 stopped = True
                 break
     bar.close()
-    if mgr.latest_step() != step:  # a rerun of a finished run saves nothing new
+    if mgr.latest_step() != step:  # stopped by --until; a rerun of a finished run saves nothing new
+        flush()
         save(step)
     mgr.close()
     complete = step >= cfg.steps and not stopped
