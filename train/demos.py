@@ -94,7 +94,7 @@ A shard holds the next `--worlds` episodes to end (or fewer, flushed), its entry
 frame per chunk by default (write_demos): at 224 px ~171 KB per step for both views (of 301 KB raw;
 LIBERO-Object task 0: the floor's wood texture leaves gzip little to take), at 112 px a quarter of
 that. `--compression lzf` (h5py's filter) or `none` (contiguous, the raw size) write and read
-faster: for a GPU job whose disk holds the data, where reading 8 GB of gzip shards took ~150 s.
+faster: for a GPU job whose disk holds the data (a suite's 8 GB of gzip shards read in ~150 s).
 
 Resume. A rerun of the same command reads the manifest and streams only the episodes of each task
 that no shard of it lists, numbering its shards on from the task's last: no name is reused and no
