@@ -35,6 +35,7 @@ outcomes (`eval.run` leaves them out); rows of an older store that carry a `poli
 counted as done, so a rerun runs them again and replaces them.
 
     python -m eval.store merge results/ALL results/host0 results/host1   # pool folders of one protocol
+    python -m eval.store merge results/ALL results/task0 ... results/task9   # or of one per task
 """
 
 from __future__ import annotations
@@ -153,7 +154,9 @@ class Store:
                 raise
         return store
 
-    def _agree(self, protocol: dict) -> None:
+    def check(self, protocol: dict) -> None:
+        """Raise ProtocolMismatch, naming the settings, where `protocol` disagrees with the stored one
+        (the check `open` makes before it writes anything)."""
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
         for key, late in LATE_SETTINGS.items():
@@ -172,6 +175,11 @@ class Store:
                 f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
                 f"use a new --out folder, or rerun with the stored settings to resume"
             )
+
+    def _agree(self, protocol: dict) -> None:
+        self.check(protocol)
+        want = {"schema_version": SCHEMA_VERSION, **protocol}
+        have = self.protocol()
         new = {k: v for k, v in want.items() if k not in have or k in INFO_KEYS}
         new.update({k: want[k] for k in GROW_KEYS if k in have and k in want and want[k] > have[k]})
         with self.conn:
@@ -396,11 +404,33 @@ def merge(out: str, folders: list[str]) -> int:
     protocol must agree with `out`'s (ProtocolMismatch names what differs); an episode already in
     `out` is skipped if its record is the same and refused (ValueError) if not (a late column
     one of them did not record is not compared; `out`'s row is kept). One transaction per folder.
-    -> episodes added."""
-    added = 0
+
+    Folders may also split the tasks (one process per task, `--tasks 3 --episodes-per-condition
+    50`): where their --tasks differ, `out` is bound to the union, its episodes per condition to
+    the seeds per task times the union's size, as if one run of `--tasks 0,...,9
+    --episodes-per-condition 500` had made them; every folder must give each of its tasks the same
+    seeds (`pooled_tasks`). -> episodes added."""
+    protos = {}
     for folder in folders:
         with Store.open(folder) as src:
-            proto = {k: v for k, v in src.protocol().items() if k != "schema_version"}
+            protos[folder] = {k: v for k, v in src.protocol().items() if k != "schema_version"}
+    if os.path.exists(os.path.join(out, FILENAME)):
+        with Store.open(out) as dst:
+            protos[out] = {k: v for k, v in dst.protocol().items() if k != "schema_version"}
+    pooled = pooled_tasks(protos)
+    if pooled and out in protos and protos[out].get("tasks") != pooled["tasks"]:
+        with Store.open(out) as dst, dst.writer():  # rebind out to the union, once every folder agrees
+            for folder in folders:
+                dst.check({**protos[folder], **pooled, "tasks": protos[out]["tasks"]})
+            with dst.conn:
+                dst.conn.executemany(
+                    "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+                    [(k, _canonical(v)) for k, v in pooled.items()],
+                )
+    added = 0
+    for folder in folders:
+        proto = {**protos[folder], **pooled}
+        with Store.open(folder) as src:
             rows = [
                 dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {_select(src.conn)} FROM episodes")
             ]
@@ -426,6 +456,40 @@ def merge(out: str, folders: list[str]) -> int:
             dst.insert(new)
             added += len(new)
     return added
+
+
+def pooled_tasks(protocols: dict[str, dict]) -> dict:
+    """{"tasks", "episodes_per_condition"} binding a merge of folders (name -> protocol) whose
+    --tasks differ, or {} where they agree. Each --tasks must list task indices ("0,3"; "all" or
+    BDDL stems name no fixed set) and each folder give its tasks the same seeds per task
+    (episodes per condition / tasks); the union's tasks are listed in order. ProtocolMismatch
+    otherwise, naming the folders."""
+    named = {f: p["tasks"] for f, p in protocols.items() if "tasks" in p}
+    if len(set(named.values())) <= 1:
+        return {}
+    union, per_task = set(), {}
+    for folder, text in named.items():
+        tokens = [t.strip() for t in str(text).split(",") if t.strip()]
+        if not tokens or not all(t.isdigit() for t in tokens):
+            raise ProtocolMismatch(
+                f"{folder} ran --tasks {text!r}, the others other tasks; folders of different --tasks pool "
+                "only when each lists task indices (e.g. --tasks 3); rerun with indices or merge into separate folders"
+            )
+        episodes = protocols[folder].get("episodes_per_condition")
+        if not isinstance(episodes, int) or episodes % len(tokens):
+            raise ProtocolMismatch(
+                f"{folder}: {episodes} episodes per condition over tasks {text!r} is no whole seed count"
+            )
+        per_task[folder] = episodes // len(tokens)
+        union.update(int(t) for t in tokens)
+    if len(set(per_task.values())) > 1:
+        listing = ", ".join(f"{f}: {n}" for f, n in per_task.items())
+        raise ProtocolMismatch(
+            f"the folders give their tasks different seed counts ({listing} seeds per task); a pooled table "
+            "would weight the tasks unequally: rerun them with one --episodes-per-condition per task"
+        )
+    tasks = sorted(union)
+    return {"tasks": ",".join(map(str, tasks)), "episodes_per_condition": next(iter(per_task.values())) * len(tasks)}
 
 
 @cli.command

@@ -189,3 +189,49 @@ def test_a_protocol_entry_written_before_a_late_setting_resumes(tmp_path):
     Store.open(str(tmp_path / "r"), {"teacher": current}).close()
     with pytest.raises(store_mod.ProtocolMismatch, match="handle_dist"):
         Store.open(str(tmp_path / "r"), {"teacher": {**current, "handle_dist": 0.2}})
+
+
+def task_store(folder, tasks: str, episodes: int, task_seeds: dict[int, list[int]]) -> str:
+    with Store.open(str(folder), {**PROTOCOL, "tasks": tasks, "episodes_per_condition": episodes}) as s:
+        s.insert(
+            [
+                store_mod.row("libero_object", t, "no_assist", seed, record(seed))
+                for t, ss in task_seeds.items()
+                for seed in ss
+            ]
+        )
+    return str(folder)
+
+
+def test_folders_of_one_task_each_merge_into_the_run_of_all(tmp_path):
+    """One folder per task (`--tasks T --episodes-per-condition 2`) pools into a store bound to
+    the union (tasks "0,1,2", 6 episodes per condition, as one run of the three would be); a later
+    folder of a fourth task extends it; other seed counts per task, overlapping "all" or a folder
+    that disagrees elsewhere are refused, and a refused merge leaves the pooled store as it was."""
+    a = task_store(tmp_path / "t0", "0", 2, {0: [0, 1]})
+    b = task_store(tmp_path / "t2", "2", 2, {2: [0, 1]})
+    c = task_store(tmp_path / "t1", "1", 2, {1: [0, 1]})
+    out = str(tmp_path / "all")
+    assert store_mod.merge(out, [a, b, c]) == 6
+    with Store.open(out) as s:
+        assert s.protocol()["tasks"] == "0,1,2" and s.protocol()["episodes_per_condition"] == 6
+        assert {k[1] for k in s.done_keys()} == {0, 1, 2}
+    with Store.open(out, {**PROTOCOL, "tasks": "0,1,2", "episodes_per_condition": 6}):
+        pass  # eval.run --tasks 0,1,2 --episodes-per-condition 6 resumes in it
+    d = task_store(tmp_path / "t3", "3", 2, {3: [0, 1]})
+    assert store_mod.merge(out, [d]) == 2
+    with Store.open(out) as s:
+        assert s.protocol()["tasks"] == "0,1,2,3" and s.protocol()["episodes_per_condition"] == 8
+
+    before = open(os.path.join(out, store_mod.FILENAME), "rb").read()
+    three = task_store(tmp_path / "t4", "4", 3, {4: [0, 1, 2]})
+    with pytest.raises(store_mod.ProtocolMismatch, match="seeds per task"):
+        store_mod.merge(out, [three])
+    every = task_store(tmp_path / "every", "all", 20, {5: [0, 1]})
+    with pytest.raises(store_mod.ProtocolMismatch, match="task indices"):
+        store_mod.merge(out, [every])
+    with Store.open(str(tmp_path / "t5"), {"policy": "noop", "tasks": "5", "episodes_per_condition": 2}) as s:
+        s.insert([store_mod.row("libero_object", 5, "no_assist", 0, record(0))])
+    with pytest.raises(store_mod.ProtocolMismatch, match="policy"):
+        store_mod.merge(out, [str(tmp_path / "t5")])
+    assert open(os.path.join(out, store_mod.FILENAME), "rb").read() == before
