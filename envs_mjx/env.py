@@ -640,7 +640,7 @@ def make(
 ):
     """The batched env of one task: ``Env`` over the primitive scene (``scene_config``: an
     ``envs_mjx.scene.SceneConfig``, None the default) or ``libero_env.LiberoEnv`` over LIBERO's own
-    (``scenes="libero"``; ``init_states`` "libero" or "sampled"). Both give the closed loop the same
+    (``scenes="libero"``; ``init_states`` "libero", "sampled" or "mixed"). Both give the closed loop the same
     surface (``Env``'s docstring)."""
     from envs_mjx import suites
 

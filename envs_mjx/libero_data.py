@@ -488,7 +488,8 @@ def parse_inits(text: str, count: int = 50) -> tuple[int, ...]:
             ) from None
     bad = [i for i in out if not 0 <= i < count]
     if bad:
-        raise ValueError(f"--init-states {text!r}: LIBERO has initial states 0..{count - 1} per task; got {bad[:3]}")
+        what = "LIBERO has" if count == 50 else "these placements have"
+        raise ValueError(f"--init-states {text!r}: {what} initial states 0..{count - 1} per task; got {bad[:3]}")
     return tuple(out)
 
 

@@ -55,6 +55,11 @@ images raises ValueError there.
 ``libero_place.reset_draws``), the robot as LIBERO's initial state 0 holds it, objects at rest where
 the samplers put them (the waits let them settle): more variety than the benchmark's 50 states,
 for training data.
+
+``init_states="mixed"``: both tables, one after the other: episodes 0..49 are LIBERO's initial
+states as ``"libero"`` gives them (fixture poses included), episode 50 + j is seeded placement j as
+``"sampled"`` gives it, so ``env.episodes`` is 50 + ``cfg.sampled_episodes``. In every mode episode
+e runs row ``e mod env.episodes`` of its table.
 """
 
 from __future__ import annotations
@@ -97,6 +102,7 @@ __all__ = [
     "place_static_geoms",
     "skill_privileged",
     "skill_tables",
+    "table_size",
 ]
 
 #: openpi's LIBERO_DUMMY_ACTION: no motion, gripper open.
@@ -114,13 +120,21 @@ class LiberoConfig:
     wait_steps: int = 10  # num_steps_wait: no-op steps after set_init_state, before the policy
     wait_action: tuple[float, ...] = WAIT_ACTION
     seed: int = libero_place.OPENPI_SEED  # env.seed(7): which fixture poses each episode gets
-    sampled_episodes: int = 1000  # init_states="sampled": draws made (episode e >= this repeats e mod it)
-    sampled_seed: int = 0  # init_states="sampled": episode e is the reset after env.seed(sampled_seed + e)
+    sampled_episodes: int = 1000  # init_states "sampled" / "mixed": seeded placements drawn
+    sampled_seed: int = 0  # placement j is the reset after env.seed(sampled_seed + j)
     naconmax: int = NACONMAX  # contacts per world (MJX-Warp's buffer is NACONMAX x worlds)
     njmax: int = NJMAX  # constraint rows per world
     box_box: str = BOX_BOX[0]  # MJX-Warp's box-box contacts: C MuJoCo's ("primitive") or GJK ("convex")
     osc: osc.OSCConfig = osc.OSCConfig()
     obs: libero_obs.ObsConfig = libero_obs.ObsConfig()
+
+
+def table_size(init_states: str, cfg: LiberoConfig = LiberoConfig()) -> int:
+    """Rows of the initial-state table of ``LiberoEnv(..., init_states=init_states, cfg=cfg)``
+    (its ``episodes``): 50, ``cfg.sampled_episodes``, or both for "mixed"."""
+    if init_states not in INIT_MODES:
+        raise ValueError(f"init_states={init_states!r}; expected one of {', '.join(INIT_MODES)}")
+    return {"libero": EPISODES, "sampled": cfg.sampled_episodes, "mixed": EPISODES + cfg.sampled_episodes}[init_states]
 
 
 def place_static_geoms(m: mujoco.MjModel, d: mjx.Data) -> mjx.Data:
@@ -240,13 +254,14 @@ class LiberoEnv:
         task: index in LIBERO's order, or the BDDL stem.
         nworld: worlds per batch (a multiple of the device count).
         devices: None (the default device) or the devices to split the worlds over.
-        init_states: ``"libero"`` (LIBERO's 50 initial states) or ``"sampled"`` (seeded placements
-            as LIBERO's samplers draw them, ``sampled_tables``; ``cfg.sampled_episodes`` of them).
+        init_states: ``"libero"`` (LIBERO's 50 initial states), ``"sampled"`` (seeded placements
+            as LIBERO's samplers draw them, ``sampled_tables``; ``cfg.sampled_episodes`` of them)
+            or ``"mixed"`` (the 50, then the placements; ``table_size``).
         cfg: :class:`LiberoConfig`.
 
     Raises:
         ValueError: unknown suite or task, a scene the port does not build, a bad nworld /
-            devices split, an init mode other than ``"libero"``.
+            devices split, an init mode not in ``INIT_MODES``.
         FileNotFoundError: LIBERO's assets or robosuite's models are not cached (what to fetch).
     """
 
@@ -276,13 +291,12 @@ class LiberoEnv:
         libero_states = libero_data.init_states(suite, stem)  # (50, 1 + nq + nv) float64
         if libero_states.shape[0] != EPISODES:
             raise ValueError(f"{suite} task {stem}: {libero_states.shape[0]} initial states; expected {EPISODES}")
-        if init_states == "libero":
-            body_pos, body_quat = fixture_tables(compiled, seed=cfg.seed)
-            self._init_states = libero_states
-        else:
-            self._init_states, body_pos, body_quat = sampled_tables(
-                compiled, cfg.sampled_episodes, libero_states[0], cfg.sampled_seed
-            )
+        parts = []  # (init_states, body_pos, body_quat) of each part of the table, in episode order
+        if init_states in ("libero", "mixed"):
+            parts.append((libero_states, *fixture_tables(compiled, seed=cfg.seed)))
+        if init_states in ("sampled", "mixed"):
+            parts.append(sampled_tables(compiled, cfg.sampled_episodes, libero_states[0], cfg.sampled_seed))
+        self._init_states, body_pos, body_quat = (np.concatenate(rows) for rows in zip(*parts))
         self.init_mode, self.episodes = init_states, len(self._init_states)
         m = compiled.model  # a fresh model of this build: placed in place as episode 0's (libero_place.place)
         m.body_pos[:], m.body_quat[:] = body_pos[0], body_quat[0]
@@ -327,7 +341,8 @@ class LiberoEnv:
 
     # --- pure functions over one device's worlds ----------------------------------------------
     def _model(self, episode: jax.Array):
-        """The model with each world's fixture poses (episode mod 50): batched body_pos / body_quat."""
+        """The model with each world's fixture poses (episode mod ``self.episodes``): batched
+        body_pos / body_quat."""
         e = episode % self.episodes
         return self.mx.tree_replace({
             "body_pos": jnp.asarray(self._body_pos)[e],

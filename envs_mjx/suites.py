@@ -34,8 +34,9 @@ class Suite:
 #: Which scenes an env is built over: the LIBERO-like primitive scenes (``envs_mjx.scene``) or
 #: LIBERO's own (``envs_mjx.libero_scene``, ``envs_mjx.libero_env``); ``envs_mjx.env.make``.
 SCENES = ("primitive", "libero")
-#: Where an episode of LIBERO's scenes starts: LIBERO's initial state e mod 50, or a seeded placement.
-INIT_STATES = ("libero", "sampled")
+#: Where an episode of LIBERO's scenes starts: LIBERO's initial state e mod 50, a seeded placement, or
+#: the 50 then the placements (``libero_env.table_size``).
+INIT_STATES = ("libero", "sampled", "mixed")
 
 
 def add_scene_arguments(parser) -> None:
@@ -50,7 +51,8 @@ def add_scene_arguments(parser) -> None:
         "--init-states",
         default="libero",
         choices=INIT_STATES,
-        help="--scenes libero: episode e from LIBERO's initial state e mod 50, or a seeded placement (more variety)",
+        help="--scenes libero: episode e from LIBERO's initial state e mod 50 (libero), a seeded placement "
+        "(sampled: more variety), or row e of the 50 followed by the placements (mixed)",
     )
 
 

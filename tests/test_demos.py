@@ -145,6 +145,7 @@ def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
         (["--tasks", "10"], "libero_object has tasks 0..9; got 10"),
         (["--init-states", "5:3"], "expected A:B"),
         (["--init-states", "0:60"], "initial states 0..49"),
+        (["--placements", "mixed", "--init-states", "1049:1051"], "initial states 0..1049"),  # 50 + 1000 placements
         (["--recovery-fraction", "1.5"], "not a fraction"),
         (["--dart", "-0.1"], "noise sigma >= 0"),
         (["--kinds", "target_shift,teleport"], "pass some of target_shift"),
@@ -167,7 +168,13 @@ def test_a_folder_of_other_settings_or_another_writer_is_refused_untouched(tmp_p
     before = (out / "manifest.json").read_bytes()
     assert demos.main(ARGS + ["--dart", "0.3", "--out", str(out)], progress=False) == 2
     assert "other settings (dart differ)" in capsys.readouterr().err
+    assert demos.main(ARGS + ["--placements", "mixed", "--out", str(out)], progress=False) == 2
+    assert "other settings (placements differ)" in capsys.readouterr().err
     assert (out / "manifest.json").read_bytes() == before
+    mixed, *_ = demos.parse_args(
+        ARGS + ["--placements", "mixed", "--init-states", "49:51", "--repeats", "2", "--out", str(out)]
+    )
+    assert mixed.placements == "mixed" and demos.plan(mixed) == [49, 50, 1099, 1100]  # rows of a 1050-row table
     other = tmp_path / "o"
     train_policy.write_demos(str(other), [], SUITE)  # a folder train.demos did not make
     assert demos.main(ARGS + ["--out", str(other)], progress=False) == 2

@@ -183,7 +183,7 @@ def test_unknown_suite_or_task_is_refused_before_anything_compiles(args, says):
 
 
 def test_bad_init_modes_and_device_splits_are_refused():
-    with pytest.raises(ValueError, match="expected one of libero, sampled"):
+    with pytest.raises(ValueError, match="expected one of libero, sampled, mixed"):
         libero_env.LiberoEnv(SUITE, TASK, nworld=2, init_states="random")
     with pytest.raises(ValueError, match="does not split evenly over 3 devices"):
         libero_env.LiberoEnv(SUITE, TASK, nworld=2, devices=[None] * 3)
@@ -289,6 +289,29 @@ def test_sampled_placements_are_seeded_in_the_regions_and_clear_of_each_other(su
     if sc.fixtures:
         fid = m.body(f"{sc.fixtures[0]}_main").id
         assert np.ptp(body_pos[:, fid, :2], axis=0).max() > 1e-3  # fixtures are drawn per episode too
+
+
+@pytest.mark.slow  # three envs built (mjx.put_model); reset and step are not compiled
+@pytest.mark.needs_assets
+def test_mixed_episodes_are_liberos_50_then_the_sampled_placements():
+    import jax.numpy as jnp
+
+    cfg = libero_env.LiberoConfig(sampled_episodes=2)
+    envs = {
+        mode: libero_env.LiberoEnv("libero_spatial", 0, nworld=2, init_states=mode, cfg=cfg)
+        for mode in libero_env.INIT_MODES
+    }
+    mixed = envs["mixed"]
+    assert mixed.episodes == libero_env.table_size("mixed", cfg) == 52
+    for table in ("_init_states", "_body_pos", "_body_quat"):
+        want = np.concatenate([getattr(envs["libero"], table), getattr(envs["sampled"], table)])
+        np.testing.assert_array_equal(getattr(mixed, table), want, err_msg=table)
+    assert np.abs(mixed._init_states[50] - mixed._init_states[0]).max() > 1e-3  # the parts differ
+    fid = mixed.scene.model.body(f"{mixed.scene.fixtures[0]}_main").id
+    assert np.abs(mixed._body_pos[50, fid] - mixed._body_pos[0, fid]).max() > 1e-3
+    # episode e takes row e mod 52: 50 and 102 are sampled placement 0, 51 placement 1
+    pos = np.asarray(mixed._model(jnp.asarray([0, 49, 50, 51, 102], jnp.int32)).body_pos)
+    np.testing.assert_array_equal(pos, mixed._body_pos[[0, 49, 50, 51, 50]])
 
 
 @pytest.mark.slow

@@ -12,7 +12,9 @@ Episodes. Episode e of task T starts from LIBERO's initial state e mod 50 as `Li
 it (its fixture poses, openpi's 10 wait steps); `--init-states A:B` picks the states, `--repeats R`
 runs each R times (episode i + 50 r: the same state, other noise and perturbation draws);
 `--placements sampled` starts from seeded placements as LIBERO's samplers draw them instead
-(`LiberoEnv(init_states="sampled")`: --init-states indexes those, 0..999, and repeats add 1000).
+(`LiberoEnv(init_states="sampled")`: --init-states indexes those, 0..999, and repeats add 1000);
+`--placements mixed` from both (`init_states="mixed"`: 0..49 LIBERO's states, 50..1049 the
+placements, repeats add 1050). The demos' `init_state` is the row of that table.
 One device: `LiberoEnv` renders on one (run several processes on disjoint --tasks, one --out each,
 for several GPUs). The expert
 (`libero_expert.make_policy`) acts on ground truth every step; an episode ends at the step LIBERO's
@@ -150,9 +152,9 @@ class DemoConfig:
 
     suite: str = "libero_object"
     tasks: tuple[int, ...] = ()
-    inits: tuple[int, ...] = tuple(range(50))  # LIBERO's initial states (or sampled placements)
+    inits: tuple[int, ...] = tuple(range(50))  # rows of the placements' table (libero_env.table_size)
     repeats: int = 1  # episodes per initial state (other noise and perturbation draws)
-    placements: str = "libero"  # "libero": LIBERO's initial states; "sampled": seeded placements
+    placements: str = "libero"  # "libero": LIBERO's initial states; "sampled": seeded placements; "mixed": both
     worlds: int = 64  # worlds in flight; episodes per shard
     image_size: int = 112  # stored views [px]: 224 as sent, or the policy's working resolution
     dart: float = 0.1  # sigma of the arm noise [action units]; the protocol's action noise is 0.1
@@ -685,7 +687,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
         tasks = tuple(suites.task_list("libero", args.suite, args.tasks))
         if not tasks:
             raise ValueError(f"--tasks {args.tasks!r} names no task")
-        count = libero_env.EPISODES if args.placements == "libero" else libero_env.LiberoConfig().sampled_episodes
+        count = libero_env.table_size(args.placements)
         inits = libero_data.parse_inits(args.init_states, count)
         kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
         bad = [k for k in kinds if k not in KINDS[1:]]
@@ -726,7 +728,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
 
 def plan(cfg: DemoConfig) -> list[int]:
     """Every task's episodes in the order they stream: the initial states, once per repeat."""
-    count = libero_env.EPISODES if cfg.placements == "libero" else libero_env.LiberoConfig().sampled_episodes
+    count = libero_env.table_size(cfg.placements)
     return [i + count * r for r in range(cfg.repeats) for i in cfg.inits]
 
 
