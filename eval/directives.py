@@ -4,6 +4,7 @@
     python -m eval.directives --suite libero_object --tasks all --episodes-per-condition 100 \\
         --policy bc:runs/policy_object --out results/directives_object [--scenes libero]
     python -m eval.directives --max-steps 20 --recovery-budget 10 --out results/directives_smoke
+    python -m eval.directives merge results/directives_object results/dir_3 results/dir_7   # pool per-task folders
 
 When the rule teacher triggers, the method appends a stage directive to the frozen policy's
 instruction (`corrector.prompts.recovery_prompt`). A policy trained on recovery segments under
@@ -345,6 +346,17 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 @cli.command
 def main(argv=None, after_task=None) -> int:
     """`after_task(task)` is called after each task's records are written (tests simulate a kill there)."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["merge"]:
+        mp = cli.parser(
+            "Pool eval.directives folders (one per task, say) into OUT: python -m eval.directives merge OUT DIR ..."
+        )
+        mp.add_argument("out")
+        mp.add_argument("folders", nargs="+")
+        margs = mp.parse_args(argv[1:])
+        with cli.bad_input(run.ConfigError, store_mod.StoreError):
+            cli.emit(merge(margs.out, margs.folders))
+        return 0
     ap = cli.parser(__doc__)
     add_arguments(ap)
     args = ap.parse_args(argv)
@@ -525,28 +537,9 @@ def _run(args, job: Job, policy, after_task) -> int:
             records += recs
             if after_task is not None:
                 after_task(task)
-    tab = table(records, job.conditions)
-    acc = acceptance(tab)
-    done = [t for t in job.tasks if t not in failed]
-    title = f"Directive gain: {job.suite}, tasks {','.join(map(str, done))}, policy {job.settings['policy']}"
-    md = markdown(tab, acc, title)
     complete = not failed
-    cli.write_json(
-        os.path.join(args.out, JSON_NAME),
-        {
-            "settings": job.settings,
-            "complete": complete,
-            "tasks_done": done,
-            "table": tab,
-            "acceptance": acc,
-            "records": records,
-        },
-    )
-    tmp = os.path.join(args.out, MD_NAME + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(md)
-    os.replace(tmp, os.path.join(args.out, MD_NAME))
-    print(md)
+    done = [t for t in job.tasks if t not in failed]
+    tab, acc = write_table(args.out, job.settings, job.suite, done, records, complete)
     if failed:
         first = next(iter(failed.values()))[1]
         print(
@@ -577,6 +570,112 @@ def _run(args, job: Job, policy, after_task) -> int:
         }
     )
     return 0 if complete else cli.EXIT_INCOMPLETE
+
+
+def write_table(
+    out: str, settings: dict, suite: str, done: list[int], records: list[dict], complete: bool
+) -> tuple[dict, dict]:
+    """The table over `records` (the tasks `done`; `complete`: every task of the settings) into
+    OUT/directives.json and OUT/directives.md (atomic writes), printed; -> (table, acceptance)."""
+    tab = table(records, settings["conditions"])
+    acc = acceptance(tab)
+    md = markdown(tab, acc, f"Directive gain: {suite}, tasks {','.join(map(str, done))}, policy {settings['policy']}")
+    cli.write_json(
+        os.path.join(out, JSON_NAME),
+        {
+            "settings": settings,
+            "complete": complete,
+            "tasks_done": done,
+            "table": tab,
+            "acceptance": acc,
+            "records": records,
+        },
+    )
+    tmp = os.path.join(out, MD_NAME + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(md)
+    os.replace(tmp, os.path.join(out, MD_NAME))
+    print(md)
+    return tab, acc
+
+
+def _task_ids(settings: dict, suite: str) -> list[int]:
+    """The tasks a folder's settings name (its --tasks text, "all" included)."""
+    spec = None if settings["tasks"] == "all" else str(settings["tasks"])
+    return suites_mod.task_list(settings.get("scenes", "primitive"), suite, spec)
+
+
+def merge(out: str, folders: list[str]) -> dict:
+    """Pool eval.directives folders run side by side (e.g. one per task: `--tasks 3
+    --episodes-per-condition 8`, `--tasks 7 ...`) into `out`, as one run of their tasks would have
+    written it: `out` bound to the union of their tasks and the seeds per task times its size
+    (`eval.store.pooled_tasks`: each folder must give its tasks the same seeds), their finished
+    task files copied, the table over all their records written. Settings that differ otherwise, a
+    folder that is not one, or a task two folders hold with different records: run.ConfigError,
+    nothing written. A later `eval.directives` of the union's command into `out` reuses every
+    task it holds. -> the summary line's fields."""
+    if not folders:
+        raise run.ConfigError("merge takes the folders to pool after OUT")
+    settings = {}
+    for folder in folders:
+        path = os.path.join(folder, SETTINGS_NAME)
+        try:
+            with open(path) as f:
+                settings[folder] = json.load(f)
+        except (OSError, ValueError) as e:
+            raise run.ConfigError(f"{path} is not readable ({e}); pass eval.directives output folders") from None
+    try:
+        pooled = store_mod.pooled_tasks(settings)
+    except store_mod.ProtocolMismatch as e:
+        raise run.ConfigError(str(e)) from None
+    first = folders[0]
+    free = ("tasks", "episodes_per_condition")
+    for folder in folders[1:]:
+        a, b = settings[first], settings[folder]
+        diff = [line for k in sorted(set(a) | set(b)) if k not in free for line in _differences(k, a.get(k), b.get(k))]
+        if diff:
+            raise run.ConfigError(f"{folder} ran other settings than {first}:\n  " + "\n  ".join(diff))
+    merged = {**settings[first], **pooled}
+    suite = merged["suite"]
+    held: dict[int, list] = {}
+    for folder in folders:
+        tasks_dir = os.path.join(folder, TASKS_DIR)
+        for name in sorted(os.listdir(tasks_dir)) if os.path.isdir(tasks_dir) else []:
+            path = os.path.join(tasks_dir, name)
+            try:
+                with open(path) as f:
+                    data = json.load(f)
+                task, records = int(data["task"]), data["records"]
+                mine = _canonical(data["settings"]) == _canonical(settings[folder])
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise run.ConfigError(f"{path} is not a readable task file ({e})") from None
+            if not mine:
+                raise run.ConfigError(f"{path} was written under other settings than its folder's {SETTINGS_NAME}")
+            if task in held and _canonical(held[task]) != _canonical(records):
+                raise run.ConfigError(f"two folders hold different records of task {task}; they were not run alike")
+            held[task] = records
+    check_folder(out, merged)
+    with store_mod.writer_lock(out):
+        os.makedirs(os.path.join(out, TASKS_DIR), exist_ok=True)
+        cli.write_json(os.path.join(out, SETTINGS_NAME), merged)
+        for task, records in sorted(held.items()):
+            cli.write_json(_task_path(out, task), {"settings": merged, "task": task, "records": records})
+        done = sorted(held)
+        records = [r for t in done for r in held[t]]
+        complete = done == sorted(_task_ids(merged, suite))
+        tab, acc = write_table(out, merged, suite, done, records, complete)
+    row = tab["failed"][ALL]
+    return {
+        "out": out,
+        "suite": suite,
+        "tasks": done,
+        "episodes": len(records),
+        "complete": complete,
+        "failed_states": row["states"],
+        "matched_gain": row["matched_gain"]["points"],
+        "mismatched_gain": row["mismatched_gain"]["points"],
+        "passes": acc["passes"],
+    }
 
 
 def _run_task(job: Job, policy, task: int, cfg, pcfg, bar) -> list[dict]:

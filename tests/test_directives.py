@@ -325,3 +325,60 @@ def test_the_arms_are_eval_runs_episodes_and_the_mismatched_one_triggers_alike(r
         assert [s for s in mism["onsets"] if s <= cut] == [s for s in matched["onsets"] if s <= cut]
         assert [s for s in matched["onsets"] if s < cut] == [s for s in none["onsets"] if s < cut]
         assert mism["perturbation"] == none["perturbation"]
+
+
+def _task_folder(path, tasks: str, seeds: int, fail_seed: int | None = None) -> str:
+    """An eval.directives folder of `tasks` (one task file each, records made by hand: every arm
+    fails at seed 0 but the matched one, which succeeds; `fail_seed` flips that)."""
+    argv = ["--suite", "libero_object", "--episodes-per-condition", str(seeds * len(tasks.split(",")))]
+    argv += ["--tasks", tasks, *PROTOCOL[2:]]
+    job = _prepared(argv)
+    os.makedirs(path / directives.TASKS_DIR)
+    cli.write_json(str(path / directives.SETTINGS_NAME), job.settings)
+    for task in job.tasks:
+        recs = [
+            {"task": task, "arm": arm, "condition": c, "seed": s, "success": arm == "matched" and s != fail_seed}
+            for arm, c, s in job.keys()
+        ]
+        cli.write_json(
+            directives._task_path(str(path), task), {"settings": job.settings, "task": task, "records": recs}
+        )
+    return str(path)
+
+
+def test_folders_of_one_task_each_merge_into_the_table_of_both(no_envs, tmp_path, capsys):
+    """`eval.directives merge OUT A B` over one folder per task gives the folder one run of both
+    tasks would write (settings bound to tasks "0,1", 4 episodes per condition; the table over both
+    tasks' records), which that run's command then reuses without running anything; other seed
+    counts, other settings or two different records of one task are refused, nothing written."""
+    a = _task_folder(tmp_path / "t0", "0", 2)
+    b = _task_folder(tmp_path / "t1", "1", 2)
+    out = tmp_path / "both"
+    assert directives.main(["merge", str(out), a, b]) == 0
+    summary = last_json(capsys)
+    assert summary["tasks"] == [0, 1] and summary["episodes"] == 12 and summary["complete"]
+    with open(out / directives.JSON_NAME) as f:
+        result = json.load(f)
+    assert result["settings"]["tasks"] == "0,1" and result["settings"]["episodes_per_condition"] == 4
+    failed = result["table"]["failed"][directives.ALL]
+    assert failed["states"] == 4 and failed["matched"]["rate"] == 100.0 and failed["mismatched"]["rate"] == 0.0
+    both = ["--suite", "libero_object", "--episodes-per-condition", "4", "--tasks", "0,1", *PROTOCOL[2:]]
+    assert directives.main(both + ["--out", str(out)]) == 0  # reuses both tasks: no env is built (no_envs)
+    again = last_json(capsys)
+    assert again["episodes_run"] == 0 and again["tasks_reused"] == 2 and again["failed_states"] == 4
+
+    three = _task_folder(tmp_path / "t2", "2", 3)
+    assert directives.main(["merge", str(tmp_path / "x"), a, three]) == 2
+    assert "seeds per task" in capsys.readouterr().err
+    longer = tmp_path / "long"
+    _task_folder(longer, "2", 2)
+    with open(longer / directives.SETTINGS_NAME) as f:
+        other = json.load(f)
+    other["loop"]["recovery_budget"] = 50
+    cli.write_json(str(longer / directives.SETTINGS_NAME), other)
+    assert directives.main(["merge", str(tmp_path / "y"), a, str(longer)]) == 2
+    assert "recovery_budget" in capsys.readouterr().err
+    clash = _task_folder(tmp_path / "clash", "0", 2, fail_seed=0)
+    assert directives.main(["merge", str(tmp_path / "z"), a, clash]) == 2
+    assert "different records of task 0" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in ("x", "y", "z"))
