@@ -39,7 +39,7 @@ FIRST, SECOND = "task00_part0000.hdf5", "task00_part0001.hdf5"
 # ---- labels, draws, noise (no simulation) ---------------------------------------------------------
 
 
-def test_a_segment_runs_from_the_step_after_an_event_until_the_stage_passes_its_recovery():
+def test_a_segment_runs_from_the_step_after_an_event_for_the_budget_or_until_the_stage_passes():
     n = 40
     failure, stage, rec = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
     stage[4:] = Stage.ALIGN
@@ -49,7 +49,7 @@ def test_a_segment_runs_from_the_step_after_an_event_until_the_stage_passes_its_
     failure[20], rec[20], stage[20:30] = Failure.EMPTY_GRASP, Stage.GRASP, Stage.APPROACH
     failure[24], rec[24] = Failure.TARGET_MOVED, Stage.APPROACH  # a new event takes over with its stage
     stage[30:] = Stage.ALIGN
-    segs = demos.segments(failure, stage, rec, horizon=100)
+    segs = demos.segments(failure, stage, rec, horizon=100, span="stage")
     # Row t is after action t: the event of row 6 labels observations 7 on; stage ALIGN at row 10
     # (observation 11) has passed APPROACH.
     assert segs == [
@@ -61,9 +61,24 @@ def test_a_segment_runs_from_the_step_after_an_event_until_the_stage_passes_its_
         demos.Segment(31, 40, -1, 0),
     ]
     # At most `horizon` steps after the event; SUCCESS closes any.
-    assert demos.segments(failure, stage, rec, horizon=2)[1] == demos.Segment(7, 9, Stage.APPROACH, 1)
+    assert demos.segments(failure, stage, rec, horizon=2, span="stage")[1] == demos.Segment(7, 9, Stage.APPROACH, 1)
+    # As the loop sends it (the default span): for the horizon whatever the stage, a new event
+    # restarting it with its own stage (the TIMEOUT at 14 does not).
+    assert demos.segments(failure, stage, rec, horizon=100) == [
+        demos.Segment(0, 7, -1, 0),
+        demos.Segment(7, 21, Stage.APPROACH, Failure.TARGET_MOVED),
+        demos.Segment(21, 25, Stage.GRASP, Failure.EMPTY_GRASP),
+        demos.Segment(25, 40, Stage.APPROACH, Failure.TARGET_MOVED),
+    ]
+    assert demos.segments(failure[:20], stage[:20], rec[:20], horizon=5) == [
+        demos.Segment(0, 7, -1, 0),
+        demos.Segment(7, 12, Stage.APPROACH, Failure.TARGET_MOVED),
+        demos.Segment(12, 20, -1, 0),
+    ]
+    with pytest.raises(ValueError, match="directive span"):
+        demos.segments(failure, stage, rec, horizon=5, span="forever")
     stage[8:] = Stage.SUCCESS
-    assert demos.segments(failure[:12], stage[:12], rec[:12], 100)[1:] == [
+    assert demos.segments(failure[:12], stage[:12], rec[:12], 100, span="stage")[1:] == [
         demos.Segment(7, 9, Stage.APPROACH, 1),
         demos.Segment(9, 12, -1, 0),
     ]
@@ -84,6 +99,22 @@ def test_draws_are_a_function_of_the_episode_and_spread_the_fraction():
         np.testing.assert_array_equal(getattr(again, field), getattr(d, field)[[7, 3]])
     assert (demos.draw(cfg, 2, range(50), range(50), ()).kind == demos.NOMINAL).all()  # a task without any
     assert (demos.draw(demos.DemoConfig(recovery_fraction=0.0), 2, range(9), range(9), allowed).kind == 0).all()
+
+
+def test_kind_weights_repeat_a_kind_and_draw_it_that_much_more_often():
+    assert demos.parse_kinds("drop,target_shift:3") == ("target_shift",) * 3 + ("drop",)
+    assert demos.parse_kinds("goal_shift,goal_shift") == ("goal_shift", "goal_shift")
+    for bad in ("target_shift:0", "target_shift:x", "teleport", ",", "drop:1.5"):
+        with pytest.raises(ValueError, match="pass some of"):
+            demos.parse_kinds(bad)
+    gen = object.__new__(demos.Generator)
+    gen.allowed = ("target_shift", "drop")  # what a task allows, in its order
+    assert gen.kinds(demos.parse_kinds("target_shift:3,drop,goal_shift")) == ("target_shift",) * 3 + ("drop",)
+    assert gen.kinds(demos.KINDS[1:]) == ("target_shift", "drop")  # unweighted: as before
+    cfg = demos.DemoConfig(recovery_fraction=1.0)
+    d = demos.draw(cfg, 0, range(400), range(400), gen.kinds(demos.parse_kinds("target_shift:3,drop")))
+    share = (d.kind == demos.TARGET_SHIFT).mean()
+    assert 0.68 < share < 0.82 and set(d.kind) == {demos.TARGET_SHIFT, demos.DROP}
 
 
 def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
@@ -323,10 +354,9 @@ def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(ge
         assert attrs["failure"] == event.name.lower() and attrs["recovery_stage"] == stage.name.lower()
         record = prompts.RecoveryRecord(stage, "alphabet soup", "basket")
         assert prompt[(e, k)] == prompts.recovery_prompt(INSTRUCTION, record)
-        # It lasts while the teacher's stage has not passed the recovery stage (rows before its last).
-        assert (rows["labels/stage"][:-1] <= stage).all()
-        if k + 1 < len(eps[e]) and not eps[e][k + 1][0]["failure"]:
-            assert rows["labels/stage"][-1] > stage  # closed by progress, not by the horizon
+        # It lasts the loop's recovery budget whatever the stage (the horizon, 100 steps, outlasts these
+        # 40-step episodes): to the episode's end or the next event.
+        assert k + 1 == len(eps[e]) or eps[e][k + 1][0]["failure"]
     for e in (0, 2):
         assert eps[e][1][0]["failure"] == "target_moved" and eps[e][1][0]["recovery_stage"] == "approach"
 

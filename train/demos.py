@@ -5,6 +5,7 @@ LIBERO's scenes, streamed through a batch of worlds, with DART noise and recover
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
         [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
         [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S] [--compression gzip|lzf|none]
+        [--directive-span budget|stage]
 
 then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
 
@@ -45,7 +46,8 @@ the env executed is stored beside it (`executed_actions`).
 
 Recovery episodes. A fraction `--recovery-fraction` of each task's episodes (the j-th of the
 task's list when ((j + T) x golden ratio) mod 1 < F: evenly spread, the same for a rerun) get one
-perturbation, of a kind drawn per episode from `--kinds` that the task allows, at a moment drawn
+perturbation, of a kind drawn per episode from `--kinds` that the task allows (uniformly; `NAME:W`
+weighs one W times: `--kinds target_shift:3,grasp_shift,drop,goal_shift`), at a moment drawn
 per episode (a shift: a share of the reach or the carry, `DemoConfig.share`, as perturb's "stage"
 timing measures them; a drop: a height):
 
@@ -65,11 +67,14 @@ articulation goal none (its episodes are all nominal).
 Labels. The privileged rule teacher (`corrector.teacher.Teacher.for_env`) runs beside every step.
 From the step after an observable failure event (any but TIMEOUT, which a timer raises: the expert
 does nothing different after it) the observations are labelled with prompt
-`prompts.recovery_prompt(instruction, RecoveryRecord(RECOVERY_STAGE[event], object, goal))` until
-the teacher's stage passes that recovery stage (re-approach: ALIGN reached; re-grasp: MOVE; re-carry
-after a drop: PLACE; re-place: SUCCESS), or for at most `DemoConfig.horizon` steps (100:
-`corrector.loop`'s recovery budget, the span a directive is sent for); every other step carries the
-bare instruction. Events in nominal episodes (a grasp missed under the noise) are labelled the same
+`prompts.recovery_prompt(instruction, RecoveryRecord(RECOVERY_STAGE[event], object, goal))` for
+`DemoConfig.horizon` steps (100: `corrector.loop`'s recovery budget; the episode may end sooner, at
+success), as the loop sends a directive: for its whole budget, whatever the stage, so the policy
+learns to act on it through the re-approach and what follows (`--directive-span budget`). With
+`--directive-span stage` the label ends once the teacher's stage passes that recovery stage
+(re-approach: ALIGN reached; re-grasp: MOVE; re-carry after a drop: PLACE; re-place: SUCCESS), so
+that the rest of a deployed directive's budget falls on states the policy saw only under the bare
+instruction. Every other step carries the bare instruction. Events in nominal episodes (a grasp missed under the noise) are labelled the same
 way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
 with one prompt (attrs `episode`, `segment`, `t0` tie them together).
 
@@ -133,6 +138,7 @@ from train.policy import COMPRESSIONS, FORMAT, MANIFEST, Demo, write_demos
 
 KINDS = ("nominal", "target_shift", "grasp_shift", "drop", "goal_shift")
 NOMINAL, TARGET_SHIFT, GRASP_SHIFT, DROP, GOAL_SHIFT = range(len(KINDS))
+SPANS = ("budget", "stage")  # DemoConfig.directive_span
 GOLDEN = 0.6180339887  # low-discrepancy sequence: which of a task's episodes get a perturbation
 NEVER = 2**30  # a perturb schedule step that never comes
 # perturb's condition of each of KINDS: the shifts are perturb's, the drop is this module's own
@@ -159,11 +165,14 @@ class DemoConfig:
     image_size: int = 112  # stored views [px]: 224 as sent, or the policy's working resolution
     dart: float = 0.1  # sigma of the arm noise [action units]; the protocol's action noise is 0.1
     recovery_fraction: float = 0.3
-    kinds: tuple[str, ...] = KINDS[1:]  # perturbations a recovery episode draws from
+    kinds: tuple[str, ...] = KINDS[1:]  # perturbations a recovery episode draws from, uniformly (a repeat: weight)
     seed: int = 0
     max_steps: int | None = None  # None: openpi's cap (+ horizon for recovery episodes)
     keep_failed: bool = False
     horizon: int = 100  # steps at most labelled after an event: corrector.loop.LoopConfig.recovery_budget
+    # how long a directive labels the steps after an event (`segments`): "budget", the horizon (or the
+    # episode's end), as the loop sends it; "stage", until the teacher's stage passes its recovery stage
+    directive_span: str = "budget"
     drop_steps: int = 8  # gripper forced open [steps]: the gripper's full swing takes 8
     share: tuple[float, float] = (0.2, 0.8)  # share of the reach / carry covered when a shift fires
     # drop: the target this high above its resting height in the hand (a slid one: this far along the
@@ -250,12 +259,16 @@ class Segment(NamedTuple):
     failure: int  # corrector.teacher.Failure of the event that opened it; 0: none
 
 
-def segments(failure, stage, recovery, horizon: int) -> list[Segment]:
+def segments(failure, stage, recovery, horizon: int, span: str = "budget") -> list[Segment]:
     """An episode's prompt runs from the teacher's outputs (T,) after each step's action (row t:
     after action t, so an event there labels observations t + 1 on): a segment opens at an
-    observable event (`teacher.observable_events`) with its recovery stage and closes once the
-    teacher's stage passes it (or reaches SUCCESS), or after `horizon` steps; a new event reopens it
-    with its own stage. Consecutive steps with the same prompt form one segment."""
+    observable event (`teacher.observable_events`) with its recovery stage and closes after
+    `horizon` steps (the episode ends at SUCCESS), as `corrector.loop` sends a directive for its
+    recovery budget whatever the stage; with `span="stage"` also once the teacher's stage passes its
+    recovery stage (or reaches SUCCESS). A new event reopens it with its own stage. Consecutive
+    steps with the same prompt form one segment."""
+    if span not in SPANS:
+        raise ValueError(f"directive span {span!r}; expected one of {', '.join(SPANS)}")
     failure, stage, recovery = (np.asarray(x) for x in (failure, stage, recovery))
     seen = observable_events(failure)
     n = len(failure)
@@ -266,7 +279,7 @@ def segments(failure, stage, recovery, horizon: int) -> list[Segment]:
         k = t - 1
         if seen[k]:
             cur, why, since = int(recovery[k]), int(failure[k]), t
-        elif cur >= 0 and (stage[k] > cur or stage[k] == Stage.SUCCESS or t - since >= horizon):
+        elif cur >= 0 and (t - since >= horizon or span == "stage" and (stage[k] > cur or stage[k] == Stage.SUCCESS)):
             cur, why = -1, 0
         label[t], cause[t] = cur, why
     out: list[Segment] = []
@@ -316,8 +329,9 @@ class Generator:
         self.store = jax.jit(lambda v: bc.pooled_views(v, factor)) if factor > 1 else (lambda v: v)
 
     def kinds(self, wanted: tuple[str, ...]) -> tuple[str, ...]:
-        """The perturbation kinds of `wanted` this task allows."""
-        return tuple(k for k in self.allowed if k in wanted)
+        """The perturbation kinds of `wanted` this task allows, each as often as `wanted` lists it
+        (its weight)."""
+        return tuple(k for k in self.allowed for _ in range(wanted.count(k)))
 
     def _begin(self, state, kind, share, close_at, height, keys):
         """The carry of worlds that start episodes from `state` (env.reset's), their draws (N,)
@@ -528,7 +542,7 @@ def outcome(kind: int, marks, i: int) -> str:
 def episode_demos(gen: Generator, ep: Episode, attrs: dict) -> list:
     """An episode's demos (`train.policy.Demo`), one per prompt segment (`segments`)."""
     out = []
-    for k, seg in enumerate(segments(ep.failure, ep.stage, ep.recovery, gen.cfg.horizon)):
+    for k, seg in enumerate(segments(ep.failure, ep.stage, ep.recovery, gen.cfg.horizon, gen.cfg.directive_span)):
         sl = slice(seg.start, seg.stop)
         if seg.stage < 0:
             prompt, failure, stage = gen.env.prompt, "", ""
@@ -660,10 +674,21 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
     )
     ap.add_argument("--dart", type=float, default=d.dart, help="sigma of the arm noise [action units]")
     ap.add_argument("--recovery-fraction", type=float, default=d.recovery_fraction)
-    ap.add_argument("--kinds", default=",".join(d.kinds), help=f"perturbations: some of {', '.join(KINDS[1:])}")
+    ap.add_argument(
+        "--kinds",
+        default=",".join(d.kinds),
+        help=f"perturbations: some of {', '.join(KINDS[1:])}, each NAME or NAME:W (drawn W times as often)",
+    )
     ap.add_argument("--seed", type=int, default=d.seed)
     ap.add_argument("--max-steps", type=int, default=None, help="step cap of every episode (default: openpi's)")
     ap.add_argument("--keep-failed", action="store_true", help="write episodes that did not succeed too")
+    ap.add_argument(
+        "--directive-span",
+        choices=SPANS,
+        default=d.directive_span,
+        help="budget: a directive labels the horizon's steps after an event, as the loop sends it; stage: "
+        "until the teacher's stage passes the recovery stage",
+    )
     ap.add_argument(
         "--flush-seconds",
         type=float,
@@ -689,10 +714,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
             raise ValueError(f"--tasks {args.tasks!r} names no task")
         count = libero_env.table_size(args.placements)
         inits = libero_data.parse_inits(args.init_states, count)
-        kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
-        bad = [k for k in kinds if k not in KINDS[1:]]
-        if bad or not kinds:
-            raise ValueError(f"--kinds {args.kinds!r}: pass some of {', '.join(KINDS[1:])}")
+        kinds = parse_kinds(args.kinds)
         if args.worlds < 1 or args.repeats < 1:
             raise ValueError(f"--worlds and --repeats must be >= 1; got {args.worlds}, {args.repeats}")
         if not (math.isfinite(args.dart) and args.dart >= 0):
@@ -715,15 +737,35 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
             image_size=args.image_size,
             dart=args.dart,
             recovery_fraction=args.recovery_fraction,
-            kinds=tuple(k for k in KINDS if k in kinds),
+            kinds=kinds,
             seed=args.seed,
             max_steps=args.max_steps,
             keep_failed=args.keep_failed,
+            directive_span=args.directive_span,
         ),
         args.out,
         args.flush_seconds,
         args.compression,
     )
+
+
+def parse_kinds(text: str) -> tuple[str, ...]:
+    """--kinds "target_shift:3,drop" -> the kinds a recovery episode draws from, uniformly, each
+    repeated by its weight, in KINDS order: ("target_shift",) * 3 + ("drop",). ValueError naming
+    what to pass."""
+    counts = dict.fromkeys(KINDS[1:], 0)
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        name, _, weight = part.partition(":")
+        if name not in counts or weight and not (weight.isdigit() and int(weight) >= 1):
+            raise ValueError(
+                f"--kinds {text!r}: pass some of {', '.join(KINDS[1:])}, each NAME or NAME:W with a whole weight W >= 1"
+            )
+        counts[name] += int(weight or 1)
+    if not any(counts.values()):
+        raise ValueError(f"--kinds {text!r}: pass some of {', '.join(KINDS[1:])}")
+    return tuple(k for k in KINDS[1:] for _ in range(counts[k]))
 
 
 def plan(cfg: DemoConfig) -> list[int]:
