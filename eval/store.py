@@ -472,8 +472,8 @@ def pooled_tasks(protocols: dict[str, dict]) -> dict:
         tokens = [t.strip() for t in str(text).split(",") if t.strip()]
         if not tokens or not all(t.isdigit() for t in tokens):
             raise ProtocolMismatch(
-                f"{folder} ran --tasks {text!r}, the others other tasks; folders of different --tasks pool "
-                "only when each lists task indices (e.g. --tasks 3); rerun with indices or merge into separate folders"
+                f"{folder} ran --tasks {text!r} and the other folders other tasks; folders of different --tasks "
+                "pool only when each lists task indices (e.g. --tasks 3): rerun with indices, or merge into separate folders"
             )
         episodes = protocols[folder].get("episodes_per_condition")
         if not isinstance(episodes, int) or episodes % len(tokens):
