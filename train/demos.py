@@ -15,7 +15,9 @@ runs each R times (episode i + 50 r: the same state, other noise and perturbatio
 `--placements sampled` starts from seeded placements as LIBERO's samplers draw them instead
 (`LiberoEnv(init_states="sampled")`: --init-states indexes those, 0..999, and repeats add 1000);
 `--placements mixed` from both (`init_states="mixed"`: 0..49 LIBERO's states, 50..1049 the
-placements, repeats add 1050). The demos' `init_state` is the row of that table.
+placements, repeats add 1050). The demos' `init_state` is the row of that table. LIBERO's placement
+regions are a few centimetres wide, so seeded placements lie close to one of the 50 states: the
+perturbations are what put a target or a goal elsewhere (a 10 cm shift), and `--kinds` weighs them.
 One device: `LiberoEnv` renders on one (run several processes on disjoint --tasks, one --out each,
 for several GPUs). The expert
 (`libero_expert.make_policy`) acts on ground truth every step; an episode ends at the step LIBERO's
