@@ -74,10 +74,10 @@ does nothing different after it) the observations are labelled with prompt
 success), as the loop sends a directive: for its whole budget, whatever the stage, so the policy
 learns to act on it through the re-approach and what follows (`--directive-span budget`). With
 `--directive-span stage` the label ends once the teacher's stage passes that recovery stage
-(re-approach: ALIGN reached; re-grasp: MOVE; re-carry after a drop: PLACE; re-place: SUCCESS), so
-that the rest of a deployed directive's budget falls on states the policy saw only under the bare
-instruction. Every other step carries the bare instruction. Events in nominal episodes (a grasp missed under the noise) are labelled the same
-way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
+(re-approach: ALIGN reached; re-grasp: MOVE; re-carry after a drop: PLACE; re-place: SUCCESS);
+the rest of a deployed directive's budget then falls on states the policy saw only under the bare
+instruction. Every other step carries the bare instruction. Events in nominal episodes (a grasp
+missed under the noise) are labelled the same way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
 with one prompt (attrs `episode`, `segment`, `t0` tie them together).
 
 Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
@@ -281,7 +281,7 @@ def segments(failure, stage, recovery, horizon: int, span: str = "budget") -> li
         k = t - 1
         if seen[k]:
             cur, why, since = int(recovery[k]), int(failure[k]), t
-        elif cur >= 0 and (t - since >= horizon or span == "stage" and (stage[k] > cur or stage[k] == Stage.SUCCESS)):
+        elif cur >= 0 and (t - since >= horizon or (span == "stage" and (stage[k] > cur or stage[k] == Stage.SUCCESS))):
             cur, why = -1, 0
         label[t], cause[t] = cur, why
     out: list[Segment] = []
