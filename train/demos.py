@@ -77,8 +77,9 @@ learns to act on it through the re-approach and what follows (`--directive-span 
 (re-approach: ALIGN reached; re-grasp: MOVE; re-carry after a drop: PLACE; re-place: SUCCESS);
 the rest of a deployed directive's budget then falls on states the policy saw only under the bare
 instruction. Every other step carries the bare instruction. Events in nominal episodes (a grasp
-missed under the noise) are labelled the same way. `train.policy` keeps one prompt per demo, so an episode is written as one demo per run of steps
-with one prompt (attrs `episode`, `segment`, `t0` tie them together).
+missed under the noise) are labelled the same way. `train.policy` keeps one prompt per demo, so an
+episode is written as one demo per run of steps with one prompt (attrs `episode`, `segment`, `t0`
+tie them together).
 
 Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
 ended, and one for its rest, written atomically, then the manifest; `--flush-seconds S` also
