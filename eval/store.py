@@ -154,9 +154,9 @@ class Store:
                 raise
         return store
 
-    def check(self, protocol: dict) -> None:
+    def check(self, protocol: dict) -> tuple[dict, dict]:
         """Raise ProtocolMismatch, naming the settings, where `protocol` disagrees with the stored one
-        (the check `open` makes before it writes anything)."""
+        (the check `open` makes before it writes anything). -> (wanted, stored) protocols."""
         want = {"schema_version": SCHEMA_VERSION, **protocol}
         have = self.protocol()
         for key, late in LATE_SETTINGS.items():
@@ -175,11 +175,10 @@ class Store:
                 f"{self.folder} holds results of another protocol; these settings differ:\n{lines}\n"
                 f"use a new --out folder, or rerun with the stored settings to resume"
             )
+        return want, have
 
     def _agree(self, protocol: dict) -> None:
-        self.check(protocol)
-        want = {"schema_version": SCHEMA_VERSION, **protocol}
-        have = self.protocol()
+        want, have = self.check(protocol)
         new = {k: v for k, v in want.items() if k not in have or k in INFO_KEYS}
         new.update({k: want[k] for k in GROW_KEYS if k in have and k in want and want[k] > have[k]})
         with self.conn:
@@ -410,10 +409,13 @@ def merge(out: str, folders: list[str]) -> int:
     the seeds per task times the union's size, as if one run of `--tasks 0,...,9
     --episodes-per-condition 500` had made them; every folder must give each of its tasks the same
     seeds (`pooled_tasks`). -> episodes added."""
-    protos = {}
+    protos, rows_of = {}, {}
     for folder in folders:
         with Store.open(folder) as src:
             protos[folder] = {k: v for k, v in src.protocol().items() if k != "schema_version"}
+            rows_of[folder] = [
+                dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {_select(src.conn)} FROM episodes")
+            ]
     if os.path.exists(os.path.join(out, FILENAME)):
         with Store.open(out) as dst:
             protos[out] = {k: v for k, v in dst.protocol().items() if k != "schema_version"}
@@ -429,11 +431,7 @@ def merge(out: str, folders: list[str]) -> int:
                 )
     added = 0
     for folder in folders:
-        proto = {**protos[folder], **pooled}
-        with Store.open(folder) as src:
-            rows = [
-                dict(zip(COLUMNS, values)) for values in src.conn.execute(f"SELECT {_select(src.conn)} FROM episodes")
-            ]
+        proto, rows = {**protos[folder], **pooled}, rows_of[folder]
         with Store.open(out, proto) as dst, dst.writer():
             have = {
                 tuple(r[c] for c in KEY): r
