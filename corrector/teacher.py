@@ -84,8 +84,8 @@ class Failure(enum.IntEnum):
 
 def observable_events(failure) -> np.ndarray:
     """(T,) or (N,) teacher failure events -> bool of the same shape: an observable failure onset
-    (any event but TIMEOUT, which a timer raises)."""
-    f = np.asarray(failure)
+    (any event but TIMEOUT, which a timer raises). A JAX array (also traced) gives a JAX array."""
+    f = failure if isinstance(failure, jax.Array) else np.asarray(failure)
     return (f != Failure.NONE) & (f != Failure.TIMEOUT)
 
 

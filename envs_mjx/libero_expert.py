@@ -1015,9 +1015,21 @@ class _Data(NamedTuple):
     qvel: np.ndarray
 
 
+def pretend_held(k: expert.TaskConsts, priv: Privileged, state: expert.ExpertState, held) -> Privileged:
+    """``priv`` with the target, in worlds ``held`` (N,) bool, where it would be in the hand: at the
+    grip site plus the offset of the last grasp (``state.offset``). The expert then carries, lowers
+    and releases as if it held it (``train.demos``' commanded place: it goes through the motions of
+    a place whatever the hand holds) and sees nothing lost to retry for."""
+    pos = priv.obj_pos[:, k.target]
+    fake = jnp.where(held[:, None], priv.eef_pos + state.offset, pos)
+    return priv.replace(obj_pos=priv.obj_pos.at[:, k.target].set(fake))
+
+
 def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     """``act(d, contacts, expert_state) -> (actions (N, 7), expert_state)``, jitted. A chained task's
-    phase runs through :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`."""
+    phase runs through :class:`SkillPhase`, then ``expert.Phase`` + :data:`CHAIN_PHASE`. A
+    pick-and-place that is no slide also takes ``held`` (N,) bool: those worlds act as if the target
+    were in the hand (:func:`pretend_held`)."""
     k = task.consts
     place = jax.vmap(lambda p, s: expert.act_one(p, s, k, cfg))
     if task.slide is not None:
@@ -1098,8 +1110,10 @@ def make_policy(t: Tables, task: Task, cfg: expert.ExpertConfig = CONFIG):
     if task.skill is None:
 
         @jax.jit
-        def act(d, contacts, state: expert.ExpertState):
+        def act(d, contacts, state: expert.ExpertState, held=None):
             priv = goal_position(task, d, privileged(t, d, contacts), t, cfg, carrying(state.phase))
+            if held is not None:
+                priv = pretend_held(k, priv, state, held)
             return pick_and_place(d, priv, state)
 
         return act

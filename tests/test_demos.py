@@ -5,7 +5,8 @@ nominal, killed while writing its second shard and rerun): the files train.polic
 that are the expert's clean actions on the executed (noised) trajectory, recovery segments with the
 teacher's directive, an episode refilled into a world equal to it run from the batch's start, a
 resume that streams only the episodes missing, a rerun that adds nothing, and train.policy on the
-result."""
+result; and one 45-step episode with every event's directive the other side's (--counterfactual 1),
+which the expert follows. Fast also: the counterfactual draws and the expert told to follow them."""
 
 import contextlib
 import io
@@ -117,6 +118,29 @@ def test_kind_weights_repeat_a_kind_and_draw_it_that_much_more_often():
     assert 0.68 < share < 0.82 and set(d.kind) == {demos.TARGET_SHIFT, demos.DROP}
 
 
+def test_a_counterfactual_directive_is_the_other_sides_drawn_per_episode_and_step():
+    import jax.numpy as jnp
+
+    n = 600
+    keys, t, fired = demos.episode_keys(0, 2, np.arange(n)), np.full(n, 9), np.ones(n, bool)
+
+    def draw(stage, p, step=t, on=fired):
+        c, s = demos.counter_directive(keys, jnp.asarray(step), jnp.full(n, int(stage), jnp.int32), jnp.asarray(on), p)
+        return np.asarray(c), np.asarray(s)
+
+    c, s = draw(Stage.APPROACH, 0.3)
+    assert 0.24 < c.mean() < 0.36  # the share asked for
+    assert (s[c] == Stage.PLACE).all() and (s[~c] == Stage.APPROACH).all()  # a pick-side event: the place's
+    c2, s2 = draw(Stage.PLACE, 0.3)
+    assert (c2 == c).all()  # the same draw, whatever the stage: a function of (episode, step)
+    assert set(s2[c2].tolist()) == {int(x) for x in demos.PICK_SIDE} and (s2[~c2] == Stage.PLACE).all()
+    assert (draw(Stage.APPROACH, 0.3, step=t + 1)[0] != c).any()  # another step, another draw
+    assert draw(Stage.GRASP, 1.0)[0].all() and not draw(Stage.GRASP, 0.0)[0].any()
+    assert not draw(Stage.APPROACH, 1.0, on=~fired)[0].any()  # no event, no directive
+    cu, su = draw(Stage.UNKNOWN_FAILURE, 1.0)  # names no side: keeps its own
+    assert not cu.any() and (su == Stage.UNKNOWN_FAILURE).all()
+
+
 def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
     keys = demos.episode_keys(0, 1, np.arange(400))
     t = np.full(400, 5)
@@ -126,6 +150,61 @@ def test_dart_noise_is_seeded_per_episode_and_step_and_spares_the_gripper():
     np.testing.assert_array_equal(eps, np.asarray(demos.dart_noise(keys, t, 0.1)))
     assert not np.allclose(eps, np.asarray(demos.dart_noise(keys, t + 1, 0.1)))  # another step, other noise
     assert not np.allclose(eps, np.asarray(demos.dart_noise(demos.episode_keys(1, 1, np.arange(400)), t, 0.1)))
+
+
+def _triggers(n, kind, placing=None):
+    """Triggers of n worlds of one kind, none fired: a 5 cm drop height, rest at z 0.9."""
+    import jax.numpy as jnp
+
+    f = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
+    return demos.Triggers(
+        kind=jnp.full(n, kind, jnp.int32),
+        share=f([0.5] * n),
+        close_at=jnp.ones(n, jnp.int32),
+        height=f([0.05] * n),
+        rest=f([[0.0, 0.0, 0.9]] * n),
+        reach0=f([0.3] * n),
+        carry0=f([-1.0] * n),
+        fired_at=jnp.full(n, -1, jnp.int32),
+        open_left=jnp.zeros(n, jnp.int32),
+        placing=jnp.zeros(n, bool) if placing is None else jnp.asarray(placing),
+    )
+
+
+def test_the_expert_follows_a_counterfactual_directive_then_takes_the_task_up_again():
+    """Generator._follow (no simulation), every event counterfactual (p = 1). Worlds: a goal shift
+    while carrying (carry side: told to start the pick over); a target shift (pick side: told to
+    place); a commanded place whose retreat has ended; one still retreating; a nominal world at
+    DONE; a timer's TIMEOUT (no event)."""
+    import types
+
+    import jax.numpy as jnp
+
+    from envs_mjx import expert
+
+    P = expert.Phase
+    gen = object.__new__(demos.Generator)
+    gen.place_offset = 0
+    phase = [P.MOVE, P.APPROACH, P.DONE, P.RETREAT, P.DONE, P.LIFT]
+    es = expert.init_state(6).replace(phase=jnp.asarray(phase, jnp.int32), timer=jnp.full(6, 5, jnp.int32))
+    trig = _triggers(6, demos.NOMINAL, placing=[False, False, True, True, False, False])
+    F = Failure
+    failure = [F.GOAL_MOVED, F.TARGET_MOVED, F.NONE, F.NONE, F.NONE, F.TIMEOUT]
+    stage = [RECOVERY_STAGE.get(f, Stage.APPROACH) for f in failure]
+    out = types.SimpleNamespace(failure=jnp.asarray(failure, jnp.int32), recovery_stage=jnp.asarray(stage, jnp.int32))
+    keys = demos.episode_keys(0, 0, np.arange(6))
+    es2, trig2, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 1.0)
+    assert np.asarray(commanded).tolist() == [True, True, False, False, False, False]
+    directive = np.asarray(directive)
+    assert directive[0] in [int(s) for s in demos.PICK_SIDE] and directive[1] == Stage.PLACE
+    assert np.asarray(es2.phase).tolist() == [P.APPROACH, P.MOVE, P.APPROACH, P.RETREAT, P.DONE, P.LIFT]
+    assert np.asarray(es2.timer).tolist() == [0, 0, 0, 5, 5, 5]
+    assert np.asarray(trig2.placing).tolist() == [False, True, False, True, False, False]
+    # An event that keeps its own directive (p = 0) ends a commanded place: the expert is itself again.
+    trig = _triggers(6, demos.NOMINAL, placing=[True] * 6)
+    es3, trig3, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
+    assert not np.asarray(commanded).any() and (np.asarray(directive) == np.asarray(stage)).all()
+    assert np.asarray(trig3.placing).tolist() == [False, False, False, True, False, True]
 
 
 def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
@@ -142,17 +221,7 @@ def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
         gen.cfg, gen.target, gen.place_offset = demos.DemoConfig(), 0, 0
         gen.task = types.SimpleNamespace(slide=slide)
         f = lambda x: jnp.asarray(np.asarray(x, np.float32))  # noqa: E731
-        trig = demos.Triggers(
-            kind=jnp.full(3, demos.DROP, jnp.int32),
-            share=f([0.5] * 3),
-            close_at=jnp.ones(3, jnp.int32),
-            height=f([0.05] * 3),
-            rest=f([[0.0, 0.0, 0.9]] * 3),
-            reach0=f([0.3] * 3),
-            carry0=f([-1.0] * 3),
-            fired_at=jnp.full(3, -1, jnp.int32),
-            open_left=jnp.zeros(3, jnp.int32),
-        )
+        trig = _triggers(3, demos.DROP)
         es = expert.init_state(3).replace(phase=jnp.full(3, int(expert.Phase.LIFT), jnp.int32))
         priv = types.SimpleNamespace(obj_pos=f(obj)[:, None], eef_pos=f(obj), goal_pos=f([[0.5, 0.5, 0.9]] * 3))
         trig, _, _ = gen._due(trig, es, priv, jnp.full(3, 7, jnp.int32), jnp.ones(3, bool))
@@ -178,6 +247,7 @@ def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
         (["--init-states", "0:60"], "initial states 0..49"),
         (["--placements", "mixed", "--init-states", "1049:1051"], "initial states 0..1049"),  # 50 + 1000 placements
         (["--recovery-fraction", "1.5"], "not a fraction"),
+        (["--counterfactual", "-0.2"], "--counterfactual -0.2 is not a fraction"),
         (["--dart", "-0.1"], "noise sigma >= 0"),
         (["--kinds", "target_shift,teleport"], "pass some of target_shift"),
         (["--worlds", "0"], "must be >= 1"),
@@ -352,6 +422,7 @@ def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(ge
         event = Failure(int(before["labels/failure"][-1]))  # the teacher's event after the step before
         stage = RECOVERY_STAGE[event]
         assert attrs["failure"] == event.name.lower() and attrs["recovery_stage"] == stage.name.lower()
+        assert not attrs["commanded"]  # --counterfactual 0: every event its own directive
         record = prompts.RecoveryRecord(stage, "alphabet soup", "basket")
         assert prompt[(e, k)] == prompts.recovery_prompt(INSTRUCTION, record)
         # It lasts the loop's recovery budget whatever the stage (the horizon, 100 steps, outlasts these
@@ -359,6 +430,37 @@ def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(ge
         assert k + 1 == len(eps[e]) or eps[e][k + 1][0]["failure"]
     for e in (0, 2):
         assert eps[e][1][0]["failure"] == "target_moved" and eps[e][1][0]["recovery_stage"] == "approach"
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_told_to_place_after_a_target_shift_the_expert_carries_to_the_goal_as_if_it_held_the_target(tmp_path):
+    """--counterfactual 1: the target shift's event gets the place's directive (the other side's),
+    and the expert's labels from the event on are a carry to the basket with the gripper closed,
+    not the re-approach its own directive asks for. One world, LIBERO's state 0, 45 steps."""
+    steps = 45
+    argv = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:1", "--worlds", "1", "--max-steps", str(steps),
+            "--kinds", "target_shift", "--recovery-fraction", "1", "--counterfactual", "1", "--keep-failed",
+            "--compression", "lzf", "--out", str(tmp_path / "cf")]  # fmt: skip
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert demos.main(argv, progress=False) == 0
+    assert json.loads(stdout.getvalue().strip().splitlines()[-1])["commanded_segments"] == 1
+    segs = _episodes(tmp_path / "cf")[0]
+    assert [(a["failure"], a["recovery_stage"], a["commanded"]) for a, _ in segs] == [
+        ("", "", False),
+        ("target_moved", "place", True),
+    ]
+    record = prompts.RecoveryRecord(Stage.PLACE, "alphabet soup", "basket")
+    assert segs[1][0]["prompt"] == prompts.recovery_prompt(INSTRUCTION, record)
+    cfg, *_ = demos.parse_args(argv)
+    gen = demos.generator(cfg, 0)  # the run's, cached
+    basket = np.asarray(gen.env.privileged(gen.env.reset(np.array([0]))).goal_pos)[0, :2]
+    rows = segs[1][1]
+    hand = rows["state"][:, :2]  # robot0_eef_pos: the grip site, world frame
+    near = np.linalg.norm(hand - basket, axis=-1)
+    assert (rows["actions"][:, 6] == 1.0).all()  # closed from the event on: a carry (the re-approach opens)
+    assert near[0] - near[-1] > 0.15 and near[-1] < 0.25, near  # ~30 steps of it toward the basket
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ LIBERO's scenes, streamed through a batch of worlds, with DART noise and recover
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
         [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
         [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S] [--compression gzip|lzf|none]
-        [--directive-span budget|stage]
+        [--directive-span budget|stage] [--counterfactual 0.0]
 
 then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
 
@@ -81,6 +81,20 @@ missed under the noise) are labelled the same way. `train.policy` keeps one prom
 episode is written as one demo per run of steps with one prompt (attrs `episode`, `segment`, `t0`
 tie them together).
 
+Counterfactual directives (`--counterfactual P`). With the labels above each kind of state comes
+with one directive only, so nothing in the data ties an action to a directive's words: a policy
+may read any directive as "recover" and take what to do from the images. With P > 0 each
+observable event gets, with probability P (drawn per episode and step, `counter_directive`), the
+other side's directive, and the expert does what it says (`Generator._follow`): after a target
+shift or an empty grasp (pick side: re-approach, re-grasp) it is told to find the goal and place
+the object there, and carries, lowers and releases at the goal whatever it holds
+(`libero_expert.pretend_held`) before it takes the task up again; after a drop, a goal shift or a
+misplacement (carry side: carry it to the goal, re-place) it is told one of the pick side's (reach
+the object again, line up with it, re-grasp it) and starts the pick over, opening the gripper on
+what it carries. The segment is labelled with that directive for the
+budget as any other (attr `commanded` True). Tasks without a pick-and-place that is no slide
+(`Generator.can_command`) get none.
+
 Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
 ended, and one for its rest, written atomically, then the manifest; `--flush-seconds S` also
 writes one of the episodes ended so far at the first to end S seconds after the last shard, so a
@@ -144,6 +158,12 @@ NOMINAL, TARGET_SHIFT, GRASP_SHIFT, DROP, GOAL_SHIFT = range(len(KINDS))
 SPANS = ("budget", "stage")  # DemoConfig.directive_span
 GOLDEN = 0.6180339887  # low-discrepancy sequence: which of a task's episodes get a perturbation
 NEVER = 2**30  # a perturb schedule step that never comes
+# Directives by what they ask of the hand (`counter_directive`): the pick side's (reach the object
+# again, line up with it, re-grasp it) start the pick over; the carry side's (carry it to the goal,
+# place it there) finish the place.
+PICK_SIDE = (Stage.APPROACH, Stage.ALIGN, Stage.GRASP)
+CARRY_SIDE = (Stage.MOVE, Stage.PLACE)
+COUNTER_SALT = 0xC0F  # folded into an episode's key (and the step) for its counterfactual draws
 # perturb's condition of each of KINDS: the shifts are perturb's, the drop is this module's own
 CONDITIONS = ("clean", "target_shift", "target_shift", "clean", "goal_shift")
 # Share of the worlds idle that makes a refill. A refill resets the whole batch (openpi's 10 wait
@@ -183,6 +203,9 @@ class DemoConfig:
     # re-grasps what it can; the rest is not kept)
     drop_height: tuple[float, float] = (0.03, 0.10)
     close_at: tuple[int, int] = (1, 3)  # grasp_shift: steps into the expert's CLOSE, [lo, hi)
+    # share of observable events whose directive is the other side's (`counter_directive`), which
+    # the expert then follows: what ties an action to the directive's words
+    counterfactual: float = 0.0
 
     def record(self) -> dict:
         """The settings as the manifest stores them (JSON types)."""
@@ -203,6 +226,27 @@ def dart_noise(keys, t, sigma):
     N(0, sigma^2) on the six arm dimensions, 0 on the gripper."""
     eps = jax.vmap(lambda k, s: jax.random.normal(jax.random.fold_in(k, s), (6,)))(keys, t)
     return jnp.pad(eps * sigma, ((0, 0), (0, 1))).astype(jnp.float32)
+
+
+def counter_directive(keys, t, recovery, fired, p):
+    """Which of this step's observable events (`fired` (N,) bool, their recovery stages `recovery`
+    (N,)) get the other side's directive instead of their own, with probability `p` each, drawn
+    from the episode's key (N, 2) folded with its step t (N,) and COUNTER_SALT: a pick-side stage
+    gets PLACE's (find the goal and place the object there), a carry-side one one of PICK_SIDE's,
+    drawn uniformly; UNKNOWN_FAILURE's names no side and keeps its own. -> (commanded (N,) bool,
+    the directive's stage (N,) int32: `recovery` where not commanded)."""
+    pick = jnp.isin(recovery, jnp.asarray(PICK_SIDE, jnp.int32))
+    carry = jnp.isin(recovery, jnp.asarray(CARRY_SIDE, jnp.int32))
+
+    def one(key, step):
+        return jax.random.uniform(jax.random.fold_in(jax.random.fold_in(key, step), COUNTER_SALT), (2,))
+
+    u = jax.vmap(one)(keys, t)
+    commanded = fired & (pick | carry) & (u[:, 0] < p)
+    which = jnp.minimum((u[:, 1] * len(PICK_SIDE)).astype(jnp.int32), len(PICK_SIDE) - 1)
+    other = jnp.asarray(PICK_SIDE, jnp.int32)[which]
+    stage = jnp.where(pick, jnp.int32(Stage.PLACE), other)
+    return commanded, jnp.where(commanded, stage, recovery).astype(jnp.int32)
 
 
 class Draws(NamedTuple):
@@ -227,6 +271,7 @@ class Triggers:
     carry0: jax.Array  # (N,) the target's XY distance to the goal when the carry began [m] (-1: not yet)
     fired_at: jax.Array  # (N,) int32 step the perturbation fired (-1: not yet)
     open_left: jax.Array  # (N,) int32 steps the gripper stays forced open
+    placing: jax.Array  # (N,) bool the expert follows a counterfactual place directive (`counter_directive`)
 
 
 def draw(cfg: DemoConfig, task: int, positions, episodes, allowed: tuple[str, ...]) -> Draws:
@@ -318,6 +363,9 @@ class Generator:
             allowed = ["drop"] if self.task.chained else []
         self.allowed = tuple(k for k in KINDS if k in allowed)
         self.object, self.goal = prompts.context_names(env.scene)
+        # Counterfactual directives need a pick-and-place the expert can be told to redo either side
+        # of (a slide's or an articulation's phases differ).
+        self.can_command = self.pert is not None and self.task.slide is None
         # The env and expert states are donated, as libero_expert.rollout's: on a GPU, MJX-Warp replays
         # its captured graphs only on reused buffers. (The teacher's state shares buffers with the
         # privileged view it was made from, so neither is.)
@@ -353,6 +401,7 @@ class Generator:
             carry0=jnp.full(n, -1.0, jnp.float32),
             fired_at=jnp.full(n, -1, jnp.int32),
             open_left=jnp.zeros(n, jnp.int32),
+            placing=jnp.zeros(n, bool),
         )
         sched = ev = None
         if self.pert is not None:
@@ -390,13 +439,44 @@ class Generator:
         )
         return trig, target, goal
 
-    def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma, live):
+    def commands(self) -> bool:
+        """Whether this generator's events may get counterfactual directives."""
+        return self.can_command and self.cfg.counterfactual > 0
+
+    def _follow(self, es_next, trig, keys, t, out, live, p):
+        """The expert told what a directive asks (`counter_directive`): after an event whose
+        directive is the other side's, a pick-side one starts the pick over (the expert's APPROACH:
+        the gripper opens, what it held falls) and PLACE's carries, lowers and releases at the goal
+        as if the target were in the hand (`libero_expert.pretend_held`), after which the expert
+        takes the task up again (APPROACH). An event with its own directive ends a commanded place.
+        -> (es_next, trig, commanded (N,) bool, the directive's stage (N,))."""
+        fired = observable_events(out.failure) & live
+        commanded, stage = counter_directive(keys, t, out.recovery_stage, fired, p)
+        base = self.place_offset
+        done = trig.placing & ~fired & (es_next.phase == expert.Phase.DONE + base)  # the place is over
+        place = commanded & (stage == Stage.PLACE)
+        pick = commanded & ~place
+        phase = jnp.where(pick | done, expert.Phase.APPROACH + base, es_next.phase)
+        phase = jnp.where(place, expert.Phase.MOVE + base, phase)
+        es_next = es_next.replace(
+            phase=phase.astype(jnp.int32), timer=jnp.where(commanded | done, 0, es_next.timer).astype(jnp.int32)
+        )
+        placing = jnp.where(fired, place, trig.placing & ~done)
+        return es_next, trig.replace(placing=placing), commanded, stage
+
+    def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma, live, p):
         """One step of every world: the expert's clean action (the label), DART noise, the
-        perturbations due, the env step, the goal test and the teacher; worlds not `live` (N,)
-        bool (no episode) hold still and fire nothing. -> (state, es, ts, ev, trig, priv,
-        outputs: label, executed (N, 7), success, stage, failure, recovery (N,))."""
+        perturbations due, the env step, the goal test, the teacher and (`commands`) the
+        counterfactual directives (`_follow`; `p` their share); worlds not `live` (N,) bool (no
+        episode) hold still and fire nothing. -> (state, es, ts, ev, trig, priv, outputs: label,
+        executed (N, 7), success, stage, failure, recovery (N,): the directive's stage at an event,
+        commanded (N,) bool)."""
         env, t = self.env, state.t
-        label, es_next = self.act(state.data, libero_expert.mjx_contacts(state.data), es)
+        contacts = libero_expert.mjx_contacts(state.data)
+        if self.commands():
+            label, es_next = self.act(state.data, contacts, es, trig.placing)
+        else:
+            label, es_next = self.act(state.data, contacts, es)
         label = label.astype(jnp.float32)
         executed = jnp.clip(label + dart_noise(keys, t, sigma), -1.0, 1.0)
         if self.allowed:
@@ -417,13 +497,17 @@ class Generator:
         ok = env.success(state)
         priv = env.privileged(state)
         ts, out = self.teacher.step(ts, priv, ok)
+        recovery, commanded = out.recovery_stage, jnp.zeros_like(ok, bool)
+        if self.commands():
+            es_next, trig, commanded, recovery = self._follow(es_next, trig, keys, t, out, live, p)
         outputs = {
             "label": label,
             "executed": executed,
             "success": ok,
             "stage": out.stage,
             "failure": out.failure,
-            "recovery": out.recovery_stage,
+            "recovery": recovery,
+            "commanded": commanded,
         }
         return state, es_next, ts, ev, trig, priv, outputs
 
@@ -438,12 +522,13 @@ class Episode(NamedTuple):
     executed: np.ndarray  # (T, 7) float32
     stage: np.ndarray  # (T,) int8
     failure: np.ndarray  # (T,) int8
-    recovery: np.ndarray  # (T,) int8
+    recovery: np.ndarray  # (T,) int8 the directive's stage at an event
+    commanded: np.ndarray  # (T,) bool the event's directive is a counterfactual one
     success: bool
     outcome: str  # what the perturbation did ("" for none)
 
 
-ROWS = ("agentview", "wrist", "state", "label", "executed", "stage", "failure", "recovery")  # recorded per step
+ROWS = ("agentview", "wrist", "state", "label", "executed", "stage", "failure", "recovery", "commanded")  # per step
 
 
 def run_stream(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: np.ndarray, bar=None):
@@ -459,7 +544,7 @@ def run_stream(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: n
     steps, success = np.zeros(n, np.int64), np.zeros(n, bool)
     buf: list = [None] * n
     carry = sched = keys_d = None
-    sigma = jnp.float32(gen.cfg.dart)
+    sigma, p = jnp.float32(gen.cfg.dart), jnp.float32(gen.cfg.counterfactual)
     started = t = 0
     while True:
         idle = np.flatnonzero(slot < 0)
@@ -488,7 +573,7 @@ def run_stream(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: n
             "wrist": np.asarray(gen.store(obs["wrist"])),
             "state": np.asarray(obs["state"], np.float32),
         }
-        *carry, out = gen.tick(*carry, sched, keys_d, sigma, jnp.asarray(slot >= 0))
+        *carry, out = gen.tick(*carry, sched, keys_d, sigma, jnp.asarray(slot >= 0), p)
         carry = tuple(carry)
         if t == 0:
             warp_graphs.cap()
@@ -523,6 +608,7 @@ def run_stream(gen: Generator, episodes, draws: Draws, keys: np.ndarray, caps: n
                     stage=np.asarray(b["stage"], np.int8),
                     failure=np.asarray(b["failure"], np.int8),
                     recovery=np.asarray(b["recovery"], np.int8),
+                    commanded=np.asarray(b["commanded"], bool),
                     success=bool(success[i]),
                     outcome=outcome(int(draws.kind[j]), marks, i),
                 ),
@@ -547,6 +633,7 @@ def episode_demos(gen: Generator, ep: Episode, attrs: dict) -> list:
     out = []
     for k, seg in enumerate(segments(ep.failure, ep.stage, ep.recovery, gen.cfg.horizon, gen.cfg.directive_span)):
         sl = slice(seg.start, seg.stop)
+        commanded = seg.stage >= 0 and bool(ep.commanded[seg.start - 1])  # the event's row: the step before
         if seg.stage < 0:
             prompt, failure, stage = gen.env.prompt, "", ""
         else:
@@ -560,7 +647,14 @@ def episode_demos(gen: Generator, ep: Episode, attrs: dict) -> list:
                 state=ep.state[sl],
                 actions=ep.label[sl],
                 prompt=prompt,
-                attrs={**attrs, "segment": k, "t0": seg.start, "failure": failure, "recovery_stage": stage},
+                attrs={
+                    **attrs,
+                    "segment": k,
+                    "t0": seg.start,
+                    "failure": failure,
+                    "recovery_stage": stage,
+                    "commanded": commanded,
+                },
                 extra={
                     "executed_actions": ep.executed[sl],
                     "labels/stage": ep.stage[sl],
@@ -646,6 +740,7 @@ def summarize(out: str, manifest: dict) -> dict:
         "steps": steps,
         "recovery_segments": dict(sorted(segs.items())),
         "recovery_steps": sum(s.get("recovery_steps", 0) for s in shards),
+        "commanded_segments": sum(s.get("commanded_segments", 0) for s in shards),
         "kinds": kinds,
         "bytes": size,
         "bytes_per_step": round(size / steps) if steps else None,
@@ -693,6 +788,13 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
         "until the teacher's stage passes the recovery stage",
     )
     ap.add_argument(
+        "--counterfactual",
+        type=float,
+        default=d.counterfactual,
+        help="share of events whose directive is the other side's, which the expert then follows "
+        "(a pick-side stage gets the place's, a carry-side one a pick-side one); default %(default)s",
+    )
+    ap.add_argument(
         "--flush-seconds",
         type=float,
         default=0.0,
@@ -724,6 +826,8 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
             raise ValueError(f"--dart {args.dart}: pass a noise sigma >= 0 in action units (e.g. 0.1)")
         if not 0.0 <= args.recovery_fraction <= 1.0:
             raise ValueError(f"--recovery-fraction {args.recovery_fraction} is not a fraction in [0, 1]")
+        if not 0.0 <= args.counterfactual <= 1.0:
+            raise ValueError(f"--counterfactual {args.counterfactual} is not a fraction in [0, 1]")
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps {args.max_steps}: pass a step cap >= 1")
         if not (math.isfinite(args.flush_seconds) and args.flush_seconds >= 0):
@@ -745,6 +849,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
             max_steps=args.max_steps,
             keep_failed=args.keep_failed,
             directive_span=args.directive_span,
+            counterfactual=args.counterfactual,
         ),
         args.out,
         args.flush_seconds,
@@ -795,7 +900,8 @@ def listed(manifest: dict, task: int) -> tuple[set[int], int]:
 
 def generator(cfg: DemoConfig, task: int) -> Generator:
     """The compiled generator of `task` (one at a time, kept for a rerun)."""
-    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps, cfg.image_size)
+    # (whether events get counterfactual directives changes the traced step; their share does not)
+    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps, cfg.image_size, cfg.counterfactual > 0)
     if key not in _GENERATORS:
         _GENERATORS.clear()
         _GENERATORS[key] = Generator(cfg.suite, task, cfg.worlds, cfg.placements, cfg)
@@ -839,7 +945,7 @@ def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, second
     entry; `seconds`: the stream's time since its last shard)."""
     cfg, env = gen.cfg, gen.env
     demos, segs = [], {}
-    recovery_steps = 0
+    recovery_steps = commanded = 0
     kept = []
     for j, ep in ended:
         keep = ep.success or cfg.keep_failed
@@ -864,6 +970,7 @@ def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, second
             if d.attrs["recovery_stage"]:
                 segs[d.attrs["recovery_stage"]] = segs.get(d.attrs["recovery_stage"], 0) + 1
                 recovery_steps += len(d.actions)
+                commanded += int(d.attrs["commanded"])
     eps = [ep for _, ep in ended]
     info = {
         "task": task,
@@ -876,6 +983,7 @@ def shard(gen: Generator, task: int, episodes, draws: Draws, ended: list, second
         "events": [[Failure(int(f)).name.lower() for f in ep.failure[observable_events(ep.failure)]] for ep in eps],
         "recovery_segments": {s.name.lower(): segs[s.name.lower()] for s in Stage if s.name.lower() in segs},
         "recovery_steps": recovery_steps,
+        "commanded_segments": commanded,
         "seconds": seconds,
     }
     return demos, info
