@@ -46,7 +46,7 @@ import numpy as np
 from corrector import prompts
 from corrector.gate import SAMPLE_EVERY
 from corrector.hooks import Monitor
-from corrector.policy import ACTION_DIM, privileged
+from corrector.policy import ACTION_DIM, bucket, privileged
 from corrector.stages import Stage
 from envs_mjx import perturb
 from envs_mjx.env import Env, select_worlds
@@ -536,15 +536,23 @@ def _step_fn(env: Env, perturb_cfg: perturb.PerturbConfig):
     return step
 
 
+def _rows(x, idx: np.ndarray) -> np.ndarray:
+    """Rows `idx` of a batch's (N, ...) array, gathered where it lies before the copy to the host:
+    a replan asks for the worlds whose chunk ran out, often a few of N (301 KB of views each). The
+    index is padded to a `bucket` so the gather compiles for a handful of sizes."""
+    pad = np.concatenate([idx, np.full(bucket(len(idx)) - len(idx), idx[0], idx.dtype)])
+    return np.asarray(jnp.take(x, jnp.asarray(pad), axis=0))[: len(idx)]
+
+
 def _observations(env, state, idx, prompt, ids, scenario, steps, wants_priv, wants_images) -> list[dict]:
     """openpi LIBERO observations for worlds `idx` (plus privileged keys / images on request)."""
     obs = env.observe(state, images="policy" if wants_images else None)
     st = np.asarray(obs["state"], np.float32)
     out = [{"observation/state": st[i], "prompt": prompt[i]} for i in idx]
     if wants_images:
-        img, wrist = np.asarray(obs["agentview"]), np.asarray(obs["wrist"])
-        for o, i in zip(out, idx):
-            o["observation/image"], o["observation/wrist_image"] = img[i], wrist[i]
+        img, wrist = _rows(obs["agentview"], idx), _rows(obs["wrist"], idx)
+        for o, a, b in zip(out, img, wrist):
+            o["observation/image"], o["observation/wrist_image"] = a, b
     if wants_priv:
         priv = privileged.privileged_obs(env, env.privileged(state), idx)
         for o, p, i in zip(out, priv, idx):

@@ -111,6 +111,20 @@ def test_scripted_policy_without_privileged_state_is_a_clear_error():
         ScriptedPolicy().infer_batch([{"observation/state": np.zeros(8, np.float32), "prompt": "x"}])
 
 
+def test_a_replans_views_are_the_rows_it_asks_for_gathered_in_padded_sizes():
+    import jax.numpy as jnp
+
+    from corrector.policy import bucket
+
+    assert [bucket(n) for n in (0, 1, 2, 3, 8, 9)] == [1, 1, 2, 4, 8, 16] and bucket(3, least=8) == 8
+    views = jnp.asarray(np.random.default_rng(0).integers(0, 255, (13, 4, 4, 3), dtype=np.uint8))
+    for idx in ([5], [0, 12], [1, 2, 3, 7, 9], list(range(13)), [12, 3, 3]):
+        idx = np.asarray(idx)
+        got = loop._rows(views, idx)
+        assert got.dtype == np.uint8 and isinstance(got, np.ndarray)
+        np.testing.assert_array_equal(got, np.asarray(views)[idx])
+
+
 @pytest.mark.slow  # eval.bench's privileged keys come from a built env
 def test_scripted_policy_compiles_once_per_batch_bucket():
     """Batches of 3, 5 and 7 requests share the 8-row bucket (one plan compilation), and a

@@ -27,6 +27,13 @@ import numpy as np
 ACTION_DIM = 7  # LIBERO: 3 translation + 3 axis-angle rotation deltas, 1 gripper command
 
 
+def bucket(n: int, least: int = 1) -> int:
+    """Padded size for a batch of n rows: a power of two (at least `least`), so what runs on it
+    compiles for a handful of sizes, not once per n (the loop's replans desynchronise, so a
+    1500-world batch asks for hundreds of different sizes)."""
+    return max(least, 1 << max(n - 1, 0).bit_length())
+
+
 class PolicyError(RuntimeError):
     """A policy could not produce a valid action chunk (bad reply, server error, connection lost)."""
 

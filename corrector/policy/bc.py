@@ -70,7 +70,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from corrector.policy import ACTION_DIM, PolicyError, registry, validate_actions
+from corrector.policy import ACTION_DIM, PolicyError, bucket, registry, validate_actions
 from corrector.policy.tokenizer import PAD, Tokenizer
 from corrector.verifier import Normalization
 
@@ -522,11 +522,6 @@ def shipped(suite: str) -> pathlib.Path:
 
 
 # ---- the policy ----------------------------------------------------------------------------------
-
-
-def bucket(n: int) -> int:
-    """Padded batch size for n requests: a power of two, so the forward compiles a handful of shapes."""
-    return 1 << max(n - 1, 0).bit_length()
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from corrector import prompts
+from corrector.policy import bucket as policy_bucket
 from corrector.policy import privileged, registry, stack_replies
 from corrector.stages import Stage
 from envs_mjx import expert, robot, rotations
@@ -51,9 +52,8 @@ MIN_BUCKET = 8  # batches are padded to a power of two >= this before planning
 
 
 def bucket(n: int) -> int:
-    """The padded batch size for n requests: the plan compiles once per bucket, not once per n (the
-    loop's replans desynchronise, so a 1500-world batch asks for hundreds of different sizes)."""
-    return max(MIN_BUCKET, 1 << (n - 1).bit_length())
+    """The padded batch size for n requests (`corrector.policy.bucket`, at least MIN_BUCKET)."""
+    return policy_bucket(n, MIN_BUCKET)
 
 
 # Stage of each expert phase, and the phase a recovery directive re-enters.
