@@ -1,9 +1,9 @@
 """train.demos: the expert's demonstrations for train.policy. Fast: the prompt segments from the
 teacher's outputs, the per-episode draws and noise, bad input. Slow (one generation on LIBERO-Object
 task 0: 3 episodes of 40 steps streamed through 2 worlds, two target-shift episodes and one
-nominal, killed while writing its second shard and rerun): the files train.policy reads, labels
-that are the expert's clean actions on the executed (noised) trajectory, recovery segments with the
-teacher's directive, an episode refilled into a world equal to it run from the batch's start, a
+nominal, --look-again, killed while writing its second shard and rerun): the files train.policy
+reads, labels that are the expert's clean actions on the executed (noised) trajectory, recovery
+segments with the teacher's directive, the rise to look again after the shift, an episode refilled into a world equal to it run from the batch's start, a
 resume that streams only the episodes missing, a rerun that adds nothing, and train.policy on the
 result; and one 45-step episode with every event's directive the other side's (--counterfactual 1),
 which the expert follows. Fast also: the counterfactual draws and the expert told to follow them."""
@@ -33,7 +33,7 @@ STEPS = 40  # the expert's reach on task 0 takes ~20 steps: a shift and the re-a
 # Episodes 0 and 2 get a target shift (positions 0 and 2: (j x golden ratio) mod 1 < 0.5), 1 none.
 ARGS = ["--suite", SUITE, "--tasks", "0", "--init-states", "0:3", "--worlds", "2", "--max-steps", str(STEPS),
         "--kinds", "target_shift", "--recovery-fraction", "0.5", "--keep-failed",
-        "--compression", "lzf"]  # fmt: skip
+        "--compression", "lzf", "--look-again"]  # fmt: skip
 FIRST, SECOND = "task00_part0000.hdf5", "task00_part0001.hdf5"
 
 
@@ -168,6 +168,8 @@ def _triggers(n, kind, placing=None):
         fired_at=jnp.full(n, -1, jnp.int32),
         open_left=jnp.zeros(n, jnp.int32),
         placing=jnp.zeros(n, bool) if placing is None else jnp.asarray(placing),
+        looking=jnp.zeros(n, bool),
+        look_z=f([0.25] * n),
     )
 
 
@@ -205,6 +207,31 @@ def test_the_expert_follows_a_counterfactual_directive_then_takes_the_task_up_ag
     es3, trig3, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
     assert not np.asarray(commanded).any() and (np.asarray(directive) == np.asarray(stage)).all()
     assert np.asarray(trig3.placing).tolist() == [False, False, False, True, False, True]
+
+
+def test_looking_again_the_expert_rises_to_its_start_height_then_re_approaches():
+    """Generator._look (no simulation): worlds looking at 5 cm, 24 cm and 0.5 cm below the start
+    height (0.25 m) and one not looking."""
+    import types
+
+    import jax.numpy as jnp
+
+    from envs_mjx import expert
+
+    gen = object.__new__(demos.Generator)
+    trig = _triggers(4, demos.NOMINAL).replace(looking=jnp.asarray([True, True, True, False]))
+    priv = types.SimpleNamespace(eef_pos=jnp.asarray([[0.1, 0.0, z] for z in (0.20, 0.01, 0.245, 0.10)], jnp.float32))
+    label = jnp.full((4, 7), 0.3, jnp.float32)
+    es = expert.init_state(4).replace(timer=jnp.full(4, 7, jnp.int32))
+    es_next = es.replace(phase=jnp.full(4, int(expert.Phase.DESCEND), jnp.int32), timer=jnp.full(4, 8, jnp.int32))
+    label, es_next, trig = gen._look(label, es, es_next, trig, priv)
+    label = np.asarray(label)
+    np.testing.assert_allclose(label[0], [0, 0, 0.8, 0, 0, 0, -1], atol=1e-6)  # 0.8 x 5 cm / 5 cm per unit
+    np.testing.assert_allclose(label[1], [0, 0, 1.0, 0, 0, 0, -1])  # clipped
+    assert (label[2:] == np.float32(0.3)).all()  # within LOOK_TOL: over; not looking: the expert's own
+    assert np.asarray(trig.looking).tolist() == [True, True, False, False]
+    assert np.asarray(es_next.phase).tolist() == [expert.Phase.APPROACH] * 2 + [expert.Phase.DESCEND] * 2
+    assert np.asarray(es_next.timer).tolist() == [0, 0, 8, 8]  # the expert waits, its timers at rest
 
 
 def test_a_drop_fires_at_a_drawn_rise_or_for_a_slid_target_a_drawn_travel():
@@ -430,6 +457,23 @@ def test_recovery_segments_carry_the_directive_of_the_teachers_recovery_stage(ge
         assert k + 1 == len(eps[e]) or eps[e][k + 1][0]["failure"]
     for e in (0, 2):
         assert eps[e][1][0]["failure"] == "target_moved" and eps[e][1][0]["recovery_stage"] == "approach"
+
+
+@pytest.mark.slow
+@pytest.mark.needs_assets
+def test_after_a_target_shift_the_expert_rises_to_look_again_then_re_approaches(generated):
+    eps = _episodes(generated["out"])
+    for e in (0, 2):
+        (_, before), (attrs, rows) = eps[e][0], eps[e][1]
+        assert attrs["failure"] == "target_moved"  # the re-approach directive from here on
+        start = before["state"][0, 2]  # the hand's height at the episode's start
+        z, act = rows["state"][:, 2], rows["actions"]
+        up = np.flatnonzero(z >= start - demos.LOOK_TOL)
+        n = up[0] if len(up) else len(z)  # the first step back at the start height
+        assert 3 <= n < len(z), z  # a rise of a few steps from the event, then over
+        assert (act[:n, 2] > 0).all() and (act[:n, [0, 1, 3, 4, 5]] == 0).all() and (act[:n, 6] == -1).all()
+        assert z[n] > z[0] + 0.05  # it did rise
+        assert (act[n:, [0, 1]] != 0).any()  # then the re-approach moves across
 
 
 @pytest.mark.slow

@@ -5,7 +5,7 @@ LIBERO's scenes, streamed through a batch of worlds, with DART noise and recover
         [--tasks 0,3] [--init-states 0:50] [--repeats 1] [--placements libero] [--worlds 64]
         [--dart 0.1] [--recovery-fraction 0.3] [--kinds target_shift,grasp_shift,drop,goal_shift]
         [--seed 0] [--max-steps N] [--keep-failed] [--flush-seconds S] [--compression gzip|lzf|none]
-        [--directive-span budget|stage] [--counterfactual 0.0]
+        [--directive-span budget|stage] [--counterfactual 0.0] [--look-again]
 
 then `python -m train.policy --suite libero_object --data data/demos/object --out runs/policy_object`.
 
@@ -95,6 +95,14 @@ what it carries. The segment is labelled with that directive for the
 budget as any other (attr `commanded` True). Tasks without a pick-and-place that is no slide
 (`Generator.can_command`) get none.
 
+Looking again (`--look-again`). A target shifted toward the robot leaves the wrist camera's view
+from the hand's reach height (in LIBERO-Object it sits at the view's edge, a few pixels of the
+agent view), and the privileged expert heads for it straight, which a policy that sees only the
+images cannot copy. With the flag, after an event whose directive is the re-approach (find the
+object again where it is now) the expert first rises, straight up with the gripper open, to the
+height its hand started the episode at, from where the wrist view takes in the table around the
+hand as at the start, and re-approaches from there (`Generator._look`).
+
 Layout (`train.policy.write_demos`: one HDF5 shard each time `--worlds` episodes of a task have
 ended, and one for its rest, written atomically, then the manifest; `--flush-seconds S` also
 writes one of the episodes ended so far at the first to end S seconds after the last shard, so a
@@ -149,7 +157,7 @@ from corrector import prompts, teacher
 from corrector.policy import bc
 from corrector.stages import Stage
 from corrector.teacher import Failure, observable_events
-from envs_mjx import cli, expert, libero_data, libero_env, libero_expert, perturb, replay, suites, warp_graphs
+from envs_mjx import cli, expert, libero_data, libero_env, libero_expert, perturb, replay, robot, suites, warp_graphs
 from envs_mjx.env import select_worlds
 from train.policy import COMPRESSIONS, FORMAT, MANIFEST, Demo, write_demos
 
@@ -164,6 +172,7 @@ NEVER = 2**30  # a perturb schedule step that never comes
 PICK_SIDE = (Stage.APPROACH, Stage.ALIGN, Stage.GRASP)
 CARRY_SIDE = (Stage.MOVE, Stage.PLACE)
 COUNTER_SALT = 0xC0F  # folded into an episode's key (and the step) for its counterfactual draws
+LOOK_TOL = 0.02  # m: the look-again rise is over this close to the start height (the expert's 2 x reach_tol)
 # perturb's condition of each of KINDS: the shifts are perturb's, the drop is this module's own
 CONDITIONS = ("clean", "target_shift", "target_shift", "clean", "goal_shift")
 # Share of the worlds idle that makes a refill. A refill resets the whole batch (openpi's 10 wait
@@ -206,6 +215,9 @@ class DemoConfig:
     # share of observable events whose directive is the other side's (`counter_directive`), which
     # the expert then follows: what ties an action to the directive's words
     counterfactual: float = 0.0
+    # after a re-approach directive the expert first rises to the height its hand started the episode
+    # at (`Generator._look`), where the wrist camera sees the table around it again
+    look_again: bool = False
 
     def record(self) -> dict:
         """The settings as the manifest stores them (JSON types)."""
@@ -272,6 +284,8 @@ class Triggers:
     fired_at: jax.Array  # (N,) int32 step the perturbation fired (-1: not yet)
     open_left: jax.Array  # (N,) int32 steps the gripper stays forced open
     placing: jax.Array  # (N,) bool the expert follows a counterfactual place directive (`counter_directive`)
+    looking: jax.Array  # (N,) bool the expert rises to look again (`Generator._look`)
+    look_z: jax.Array  # (N,) the grip site's height at the episode's start [m]
 
 
 def draw(cfg: DemoConfig, task: int, positions, episodes, allowed: tuple[str, ...]) -> Draws:
@@ -402,6 +416,8 @@ class Generator:
             fired_at=jnp.full(n, -1, jnp.int32),
             open_left=jnp.zeros(n, jnp.int32),
             placing=jnp.zeros(n, bool),
+            looking=jnp.zeros(n, bool),
+            look_z=priv.eef_pos[:, 2].astype(jnp.float32),
         )
         sched = ev = None
         if self.pert is not None:
@@ -464,6 +480,23 @@ class Generator:
         placing = jnp.where(fired, place, trig.placing & ~done)
         return es_next, trig.replace(placing=placing), commanded, stage
 
+    def _look(self, label, es, es_next, trig, priv):
+        """The look-again rise (`DemoConfig.look_again`): in worlds `trig.looking` the label is
+        straight up at the expert's gain (`expert.ExpertConfig.pos_gain`), the gripper open, the
+        hand's orientation held, and the expert waits in its phase (timer 0) until the hand is within
+        LOOK_TOL of the height it started at. -> (label, es_next, trig)."""
+        up = trig.look_z - priv.eef_pos[:, 2]
+        looking = trig.looking & (up > LOOK_TOL)
+        gain = libero_expert.CONFIG.pos_gain / robot.ControllerConfig.pos_scale
+        z = jnp.clip(gain * up, -1.0, 1.0)
+        rise = jnp.zeros_like(label).at[:, 2].set(z).at[:, 6].set(-1.0)
+        label = jnp.where(looking[:, None], rise, label)
+        held = es.replace(timer=jnp.zeros_like(es.timer))
+        es_next = jax.tree.map(
+            lambda a, b: jnp.where(jnp.reshape(looking, (-1,) + (1,) * (a.ndim - 1)), a, b), held, es_next
+        )
+        return label, es_next, trig.replace(looking=looking)
+
     def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma, live, p):
         """One step of every world: the expert's clean action (the label), DART noise, the
         perturbations due, the env step, the goal test, the teacher and (`commands`) the
@@ -478,6 +511,8 @@ class Generator:
         else:
             label, es_next = self.act(state.data, contacts, es)
         label = label.astype(jnp.float32)
+        if self.cfg.look_again:
+            label, es_next, trig = self._look(label, es, es_next, trig, priv)
         executed = jnp.clip(label + dart_noise(keys, t, sigma), -1.0, 1.0)
         if self.allowed:
             trig, due_target, due_goal = self._due(trig, es, priv, t, live)
@@ -500,6 +535,9 @@ class Generator:
         recovery, commanded = out.recovery_stage, jnp.zeros_like(ok, bool)
         if self.commands():
             es_next, trig, commanded, recovery = self._follow(es_next, trig, keys, t, out, live, p)
+        if self.cfg.look_again:  # a re-approach directive (its own or commanded): look again first
+            fired = observable_events(out.failure) & live
+            trig = trig.replace(looking=jnp.where(fired, recovery == Stage.APPROACH, trig.looking))
         outputs = {
             "label": label,
             "executed": executed,
@@ -795,6 +833,12 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
         "(a pick-side stage gets the place's, a carry-side one a pick-side one); default %(default)s",
     )
     ap.add_argument(
+        "--look-again",
+        action="store_true",
+        help="after a re-approach directive the expert first rises to the height its hand started at "
+        "(the wrist camera sees the table around it again), then re-approaches",
+    )
+    ap.add_argument(
         "--flush-seconds",
         type=float,
         default=0.0,
@@ -850,6 +894,7 @@ def parse_args(argv) -> tuple[DemoConfig, str, float, str]:
             keep_failed=args.keep_failed,
             directive_span=args.directive_span,
             counterfactual=args.counterfactual,
+            look_again=args.look_again,
         ),
         args.out,
         args.flush_seconds,
@@ -901,7 +946,16 @@ def listed(manifest: dict, task: int) -> tuple[set[int], int]:
 def generator(cfg: DemoConfig, task: int) -> Generator:
     """The compiled generator of `task` (one at a time, kept for a rerun)."""
     # (whether events get counterfactual directives changes the traced step; their share does not)
-    key = (cfg.suite, task, cfg.worlds, cfg.placements, cfg.drop_steps, cfg.image_size, cfg.counterfactual > 0)
+    key = (
+        cfg.suite,
+        task,
+        cfg.worlds,
+        cfg.placements,
+        cfg.drop_steps,
+        cfg.image_size,
+        cfg.counterfactual > 0,
+        cfg.look_again,
+    )
     if key not in _GENERATORS:
         _GENERATORS.clear()
         _GENERATORS[key] = Generator(cfg.suite, task, cfg.worlds, cfg.placements, cfg)
