@@ -202,11 +202,19 @@ def test_the_expert_follows_a_counterfactual_directive_then_takes_the_task_up_ag
     assert np.asarray(es2.phase).tolist() == [P.APPROACH, P.MOVE, P.APPROACH, P.RETREAT, P.DONE, P.LIFT]
     assert np.asarray(es2.timer).tolist() == [0, 0, 0, 5, 5, 5]
     assert np.asarray(trig2.placing).tolist() == [False, True, False, True, False, False]
-    # An event that keeps its own directive (p = 0) ends a commanded place: the expert is itself again.
+    # An event during a commanded place (p = 0: none drawn) keeps it going with its directive, the
+    # expert's phase as it was; without one it ends at DONE as above.
     trig = _triggers(6, demos.NOMINAL, placing=[True] * 6)
     es3, trig3, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
+    assert np.asarray(commanded).tolist() == [True, True, False, False, False, False]
+    assert np.asarray(directive).tolist() == [Stage.PLACE, Stage.PLACE] + stage[2:]
+    assert np.asarray(es3.phase).tolist() == [P.MOVE, P.APPROACH, P.APPROACH, P.RETREAT, P.APPROACH, P.LIFT]
+    assert np.asarray(trig3.placing).tolist() == [True, True, False, True, False, True]
+    # An event that keeps its own directive (p = 0) outside a commanded place: nothing changes.
+    trig = _triggers(6, demos.NOMINAL)
+    es4, trig4, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
     assert not np.asarray(commanded).any() and (np.asarray(directive) == np.asarray(stage)).all()
-    assert np.asarray(trig3.placing).tolist() == [False, False, False, True, False, True]
+    assert np.asarray(es4.phase).tolist() == phase and not np.asarray(trig4.placing).any()
 
 
 def test_looking_again_the_expert_rises_to_its_start_height_then_re_approaches():

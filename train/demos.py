@@ -91,9 +91,9 @@ the object there, and carries, lowers and releases at the goal whatever it holds
 (`libero_expert.pretend_held`) before it takes the task up again; after a drop, a goal shift or a
 misplacement (carry side: carry it to the goal, re-place) it is told one of the pick side's (reach
 the object again, line up with it, re-grasp it) and starts the pick over, opening the gripper on
-what it carries. The segment is labelled with that directive for the
-budget as any other (attr `commanded` True). Tasks without a pick-and-place that is no slide
-(`Generator.can_command`) get none.
+what it carries. The segment is labelled with that directive for the budget as any other (attr
+`commanded` True); an event while the place goes on keeps it. Tasks without a pick-and-place that
+is no slide (`Generator.can_command`) get none.
 
 Looking again (`--look-again`). A target shifted toward the robot leaves the wrist camera's view
 from the hand's reach height (in LIBERO-Object it sits at the view's edge, a few pixels of the
@@ -464,10 +464,14 @@ class Generator:
         directive is the other side's, a pick-side one starts the pick over (the expert's APPROACH:
         the gripper opens, what it held falls) and PLACE's carries, lowers and releases at the goal
         as if the target were in the hand (`libero_expert.pretend_held`), after which the expert
-        takes the task up again (APPROACH). An event with its own directive ends a commanded place.
-        -> (es_next, trig, commanded (N,) bool, the directive's stage (N,))."""
+        takes the task up again (APPROACH). An event during a commanded place (the teacher fires
+        again on the hand it left: an empty grasp is seen every other step until the jaws move off)
+        keeps it going, with its directive. -> (es_next, trig, commanded (N,) bool, the directive's
+        stage (N,))."""
         fired = observable_events(out.failure) & live
-        commanded, stage = counter_directive(keys, t, out.recovery_stage, fired, p)
+        keep = fired & trig.placing
+        fresh = fired & ~keep
+        commanded, stage = counter_directive(keys, t, out.recovery_stage, fresh, p)
         base = self.place_offset
         done = trig.placing & ~fired & (es_next.phase == expert.Phase.DONE + base)  # the place is over
         place = commanded & (stage == Stage.PLACE)
@@ -477,8 +481,9 @@ class Generator:
         es_next = es_next.replace(
             phase=phase.astype(jnp.int32), timer=jnp.where(commanded | done, 0, es_next.timer).astype(jnp.int32)
         )
-        placing = jnp.where(fired, place, trig.placing & ~done)
-        return es_next, trig.replace(placing=placing), commanded, stage
+        placing = jnp.where(fresh, place, trig.placing & ~done)
+        stage = jnp.where(keep, jnp.int32(Stage.PLACE), stage).astype(jnp.int32)
+        return es_next, trig.replace(placing=placing), commanded | keep, stage
 
     def _look(self, label, es, es_next, trig, priv):
         """The look-again rise (`DemoConfig.look_again`): in worlds `trig.looking` the label is
