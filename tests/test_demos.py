@@ -195,7 +195,8 @@ def test_the_expert_follows_a_counterfactual_directive_then_takes_the_task_up_ag
     stage = [RECOVERY_STAGE.get(f, Stage.APPROACH) for f in failure]
     out = types.SimpleNamespace(failure=jnp.asarray(failure, jnp.int32), recovery_stage=jnp.asarray(stage, jnp.int32))
     keys = demos.episode_keys(0, 0, np.arange(6))
-    es2, trig2, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 1.0)
+    fired = np.asarray([f not in (F.NONE, F.TIMEOUT) for f in failure])  # observable_events
+    es2, trig2, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, fired, 1.0)
     assert np.asarray(commanded).tolist() == [True, True, False, False, False, False]
     directive = np.asarray(directive)
     assert directive[0] in [int(s) for s in demos.PICK_SIDE] and directive[1] == Stage.PLACE
@@ -205,14 +206,14 @@ def test_the_expert_follows_a_counterfactual_directive_then_takes_the_task_up_ag
     # An event during a commanded place (p = 0: none drawn) keeps it going with its directive, the
     # expert's phase as it was; without one it ends at DONE as above.
     trig = _triggers(6, demos.NOMINAL, placing=[True] * 6)
-    es3, trig3, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
+    es3, trig3, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, fired, 0.0)
     assert np.asarray(commanded).tolist() == [True, True, False, False, False, False]
     assert np.asarray(directive).tolist() == [Stage.PLACE, Stage.PLACE] + stage[2:]
     assert np.asarray(es3.phase).tolist() == [P.MOVE, P.APPROACH, P.APPROACH, P.RETREAT, P.APPROACH, P.LIFT]
     assert np.asarray(trig3.placing).tolist() == [True, True, False, True, False, True]
     # An event that keeps its own directive (p = 0) outside a commanded place: nothing changes.
     trig = _triggers(6, demos.NOMINAL)
-    es4, trig4, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, jnp.ones(6, bool), 0.0)
+    es4, trig4, commanded, directive = gen._follow(es, trig, keys, jnp.full(6, 30), out, fired, 0.0)
     assert not np.asarray(commanded).any() and (np.asarray(directive) == np.asarray(stage)).all()
     assert np.asarray(es4.phase).tolist() == phase and not np.asarray(trig4.placing).any()
 

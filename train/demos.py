@@ -255,7 +255,7 @@ def counter_directive(keys, t, recovery, fired, p):
 
     u = jax.vmap(one)(keys, t)
     commanded = fired & (pick | carry) & (u[:, 0] < p)
-    which = jnp.minimum((u[:, 1] * len(PICK_SIDE)).astype(jnp.int32), len(PICK_SIDE) - 1)
+    which = (u[:, 1] * len(PICK_SIDE)).astype(jnp.int32)  # u in [0, 1)
     other = jnp.asarray(PICK_SIDE, jnp.int32)[which]
     stage = jnp.where(pick, jnp.int32(Stage.PLACE), other)
     return commanded, jnp.where(commanded, stage, recovery).astype(jnp.int32)
@@ -459,16 +459,15 @@ class Generator:
         """Whether this generator's events may get counterfactual directives."""
         return self.can_command and self.cfg.counterfactual > 0
 
-    def _follow(self, es_next, trig, keys, t, out, live, p):
+    def _follow(self, es_next, trig, keys, t, out, fired, p):
         """The expert told what a directive asks (`counter_directive`): after an event whose
         directive is the other side's, a pick-side one starts the pick over (the expert's APPROACH:
         the gripper opens, what it held falls) and PLACE's carries, lowers and releases at the goal
         as if the target were in the hand (`libero_expert.pretend_held`), after which the expert
         takes the task up again (APPROACH). An event during a commanded place (the teacher fires
         again on the hand it left: an empty grasp is seen every other step until the jaws move off)
-        keeps it going, with its directive. -> (es_next, trig, commanded (N,) bool, the directive's
-        stage (N,))."""
-        fired = observable_events(out.failure) & live
+        keeps it going, with its directive. `fired` (N,) bool: this step's observable events. ->
+        (es_next, trig, commanded (N,) bool, the directive's stage (N,))."""
         keep = fired & trig.placing
         fresh = fired & ~keep
         commanded, stage = counter_directive(keys, t, out.recovery_stage, fresh, p)
@@ -496,10 +495,7 @@ class Generator:
         z = jnp.clip(gain * up, -1.0, 1.0)
         rise = jnp.zeros_like(label).at[:, 2].set(z).at[:, 6].set(-1.0)
         label = jnp.where(looking[:, None], rise, label)
-        held = es.replace(timer=jnp.zeros_like(es.timer))
-        es_next = jax.tree.map(
-            lambda a, b: jnp.where(jnp.reshape(looking, (-1,) + (1,) * (a.ndim - 1)), a, b), held, es_next
-        )
+        es_next = select_worlds(looking, es.replace(timer=jnp.zeros_like(es.timer)), es_next)
         return label, es_next, trig.replace(looking=looking)
 
     def _tick(self, state, es, ts, ev, trig, priv, sched, keys, sigma, live, p):
@@ -538,10 +534,10 @@ class Generator:
         priv = env.privileged(state)
         ts, out = self.teacher.step(ts, priv, ok)
         recovery, commanded = out.recovery_stage, jnp.zeros_like(ok, bool)
+        fired = observable_events(out.failure) & live
         if self.commands():
-            es_next, trig, commanded, recovery = self._follow(es_next, trig, keys, t, out, live, p)
+            es_next, trig, commanded, recovery = self._follow(es_next, trig, keys, t, out, fired, p)
         if self.cfg.look_again:  # a re-approach directive (its own or commanded): look again first
-            fired = observable_events(out.failure) & live
             trig = trig.replace(looking=jnp.where(fired, recovery == Stage.APPROACH, trig.looking))
         outputs = {
             "label": label,
